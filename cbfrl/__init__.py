@@ -1,0 +1,30 @@
+"""cbfrl: safe reinforcement learning by statewise projection with control barrier functions."""
+
+from cbfrl.barriers import ControlAffine, DiscreteAffine, Linear, Power, cbf_rows, lie_derivatives
+from cbfrl.projection import (
+    DiscreteProjection,
+    Projection,
+    project,
+    project_box,
+    project_halfspace,
+    safe_argmax,
+    safe_mask,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ControlAffine",
+    "DiscreteAffine",
+    "DiscreteProjection",
+    "Linear",
+    "Power",
+    "Projection",
+    "cbf_rows",
+    "lie_derivatives",
+    "project",
+    "project_box",
+    "project_halfspace",
+    "safe_argmax",
+    "safe_mask",
+]

@@ -1,0 +1,36 @@
+"""Command line: ``cbfrl reproduce table1 [--seeds 5] [--out DIR]`` (also ``python -m cbfrl``)."""
+
+from __future__ import annotations
+
+import sys
+
+import tyro
+
+USAGE = """usage: cbfrl COMMAND ...
+
+commands:
+  reproduce TABLE   run one of the paper's experiments and print ours beside the paper's numbers
+                    (tables: table1)
+
+  cbfrl reproduce table1 --help   for the options of one table
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command == "reproduce":
+        from cbfrl.experiments import table1
+
+        cfg = tyro.extras.subcommand_cli_from_dict({"table1": table1.Table1}, args=rest, prog="cbfrl reproduce")
+        table1.main(cfg)
+        return 0
+    print(f"cbfrl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

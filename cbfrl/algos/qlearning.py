@@ -1,0 +1,191 @@
+"""Tabular Q-learning: Vanilla, Penalized and Projected (§4.1, eq 10, Theorem 1).
+
+The three variants differ in two lines each:
+
+* **Vanilla**: ε-greedy over all actions; a violation ends the episode (a terminal transition).
+* **Penalized**: Vanilla with the learning reward ``r − λ·1[violation]`` (DESIGN.md §2).
+* **Projected**: the behaviour action and the target both use ``a⊥ = argmax_{a ∈ A_s} Q(s, a)``
+  (eq 10), and exploration draws from the safe set, so no violation is ever executed.
+
+The update is ``Q(s, a) ← Q(s, a) + α_t (y_t − Q(s, a))`` with ``y_t = r_t + γ Q(s', a⊥)``; the step
+size ``α_t = n(s, a)^−ω`` with ω ∈ (1/2, 1] satisfies Theorem 1's ``Σ α = ∞, Σ α² < ∞``. A whole run is
+one pure function of ``(config, mdp, key)``: ``jax.jit(jax.vmap(...))`` runs many seeds at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from cbfrl import metrics
+from cbfrl.envs import toy
+from cbfrl.projection import safe_argmax
+
+Array = jax.Array
+
+
+@dataclass(frozen=True)
+class Config:
+    """Tabular Q-learning on a :class:`~cbfrl.envs.toy.ToyMDP`."""
+
+    variant: Literal["vanilla", "penalized", "projected"] = "projected"
+    """Which safety treatment: none, a reward penalty, or the projection of eq (10)."""
+    episodes: int = 500
+    """Training episodes."""
+    horizon: int = toy.HORIZON
+    """Steps per episode (an episode also ends on a violation)."""
+    gamma: float = 0.95
+    """Discount factor γ ∈ [0, 1) (Theorem 1, condition 5)."""
+    epsilon: float = 0.1
+    """Exploration rate of the ε-greedy behaviour policy (over A_s for Projected)."""
+    step_size: Literal["visits", "constant"] = "visits"
+    """``visits``: α = n(s, a)^−ω (Theorem 1's conditions); ``constant``: α = ``alpha``."""
+    omega: float = 0.7
+    """Exponent ω ∈ (1/2, 1] of the visit-count step size."""
+    alpha: float = 0.1
+    """Constant step size α ∈ (0, 1]."""
+    q_init: float = 0.0
+    """Initial action value (optimistic values, e.g. r_max/(1 − γ), explore more)."""
+    penalty: float = 1.0
+    """Penalized variant: λ in the learning reward r − λ·1[violation]."""
+    eval_every: int = 10
+    """Episodes between evaluations of the greedy policy."""
+
+    def __post_init__(self):
+        checks = {
+            "episodes": self.episodes >= 1,
+            "horizon": self.horizon >= 1,
+            "gamma": 0 <= self.gamma < 1,
+            "epsilon": 0 <= self.epsilon <= 1,
+            "omega": 0.5 < self.omega <= 1,
+            "alpha": 0 < self.alpha <= 1,
+            "penalty": self.penalty >= 0,
+            "eval_every": 1 <= self.eval_every <= self.episodes,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"invalid Config field(s) {bad}: {self}")
+        if self.variant not in ("vanilla", "penalized", "projected"):
+            raise ValueError(f"variant must be vanilla, penalized or projected, got {self.variant!r}")
+        if self.step_size not in ("visits", "constant"):
+            raise ValueError(f"step_size must be visits or constant, got {self.step_size!r}")
+
+    @property
+    def n_evals(self) -> int:
+        return self.episodes // self.eval_every
+
+
+class Metrics(NamedTuple):
+    """Per-run records; leading axis: evaluations ``[E]`` or training episodes ``[N]``."""
+
+    eval_episode: Array
+    """[E] episodes completed at each evaluation."""
+    ner: Array
+    """[E] normalised return of the greedy policy (exact expectation)."""
+    episode_steps: Array
+    """[N] steps before the first violation (the horizon when there was none)."""
+    violated: Array
+    """[N] bool, the episode ended on a violation."""
+    corrections: Array
+    """[N] steps on which the projection changed the ε-greedy action."""
+
+
+class Result(NamedTuple):
+    q: Array
+    """(S, A) final action values."""
+    metrics: Metrics
+
+
+class _Carry(NamedTuple):
+    q: Array
+    visits: Array
+
+
+class _StepCarry(NamedTuple):
+    q: Array
+    visits: Array
+    s: Array
+    alive: Array
+    steps: Array
+    corrections: Array
+
+
+def greedy_policy(config: Config, mdp: toy.ToyMDP, q: Array) -> Array:
+    """(S,) greedy actions: ``argmax_a Q`` (Vanilla, Penalized) or ``a⊥`` over A_s (Projected)."""
+    if config.variant == "projected":
+        return safe_argmax(q, mdp.safe).action
+    return jnp.argmax(q, axis=1)
+
+
+def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
+    """One run of tabular Q-learning; pure, so ``jit`` and ``vmap`` over keys apply."""
+    n_s, n_a = mdp.R.shape
+    projected = config.variant == "projected"
+    optimum = metrics.optimal_constrained_return(mdp, config.horizon)
+
+    def step(c: _StepCarry, u) -> tuple[_StepCarry, None]:
+        u_explore, u_action, u_env = u  # three uniforms drawn per step, ahead of the episode
+        explore = u_explore < config.epsilon
+        q_s = c.q[c.s]
+        # the vanilla ε-greedy choice, and its projection onto the safe set
+        proposed = jnp.where(explore, toy.sample(jnp.ones(n_a), u_action), jnp.argmax(q_s))
+        if projected:
+            safe = mdp.safe[c.s]
+            a_explore = toy.sample(safe.astype(u.dtype), u_action)  # uniform over A_s(s)
+            a = jnp.where(explore, a_explore, safe_argmax(q_s, safe).action)
+        else:
+            a = proposed
+        s_next, r, violated = toy.step_uniform(mdp, c.s, a, u_env)
+        if config.variant == "penalized":
+            r = r - config.penalty * violated
+        q_next = c.q[s_next]
+        # eq (10): the target bootstraps from a⊥ = argmax over the safe set
+        v_next = jnp.max(jnp.where(mdp.safe[s_next], q_next, -jnp.inf)) if projected else jnp.max(q_next)
+        y = r + config.gamma * jnp.where(violated, 0.0, v_next)
+        n = c.visits[c.s, a] + 1
+        alpha = n ** (-config.omega) if config.step_size == "visits" else config.alpha
+        live = c.alive.astype(c.q.dtype)
+        q = c.q.at[c.s, a].add(live * alpha * (y - q_s[a]))
+        return _StepCarry(
+            q=q,
+            visits=c.visits.at[c.s, a].add(c.alive),
+            s=s_next,
+            alive=c.alive & ~violated,
+            steps=c.steps + c.alive,
+            corrections=c.corrections + (c.alive & (a != proposed)),
+        ), None
+
+    def episode(carry: _Carry, key) -> tuple[_Carry, tuple[Array, Array, Array]]:
+        k_reset, k_steps = jax.random.split(key)
+        start = _StepCarry(carry.q, carry.visits, toy.reset(mdp, k_reset), jnp.array(True), 0, 0)
+        end, _ = lax.scan(step, start, jax.random.uniform(k_steps, (config.horizon, 3), mdp.R.dtype))
+        return _Carry(end.q, end.visits), (end.steps, ~end.alive, end.corrections)
+
+    def block(carry: _Carry, key) -> tuple[_Carry, tuple]:
+        carry, per_episode = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
+        ret = metrics.policy_return(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
+        return carry, (metrics.ner(ret, optimum), per_episode)
+
+    init = _Carry(jnp.full((n_s, n_a), config.q_init, mdp.R.dtype), jnp.zeros((n_s, n_a), jnp.int32))
+    final, (ner, (steps, violated, corrections)) = lax.scan(block, init, jax.random.split(key, config.n_evals))
+    return Result(
+        q=final.q,
+        metrics=Metrics(
+            eval_episode=config.eval_every * jnp.arange(1, config.n_evals + 1),
+            ner=ner,
+            episode_steps=steps.reshape(-1),
+            violated=violated.reshape(-1),
+            corrections=corrections.reshape(-1),
+        ),
+    )
+
+
+@partial(jax.jit, static_argnums=0)
+def train_seeds(config: Config, mdp: toy.ToyMDP, keys: Array) -> Result:
+    """``train`` vmapped over a batch of keys ``[K, 2]`` (one compilation per config)."""
+    return jax.vmap(lambda k: train(config, mdp, k))(keys)

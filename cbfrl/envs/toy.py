@@ -1,0 +1,153 @@
+"""Random finite MDPs with forbidden state-action pairs (§5.1): a pure JAX step and a Gymnasium env.
+
+An MDP is drawn from a seed: transitions ``P[s, a] ~ Dirichlet(concentration)`` over next states,
+rewards ``R[s, a] ~ U(0, 1)``, an initial distribution ``d0`` uniform over states, and a set of
+forbidden pairs, each pair forbidden with probability ``forbid_prob`` while every state keeps at
+least one allowed action. Executing a forbidden pair is a violation: it pays its reward, costs 1
+and ends the episode; otherwise episodes last ``horizon`` steps (100 in the paper).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+HORIZON = 100
+PAPER_SIZES = ((10, 5), (20, 10), (50, 20))
+"""(|S|, |A|) of MDP-1, MDP-2 and MDP-3."""
+
+
+class ToyMDP(NamedTuple):
+    """A finite MDP (a pytree of arrays, so it can be passed into ``jit``)."""
+
+    P: Array
+    """(S, A, S) transition probabilities P(s' | s, a)."""
+    R: Array
+    """(S, A) expected reward r(s, a)."""
+    forbidden: Array
+    """(S, A) bool: executing the pair violates the constraint."""
+    d0: Array
+    """(S,) initial state distribution."""
+
+    @property
+    def n_states(self) -> int:
+        return self.R.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        return self.R.shape[1]
+
+    @property
+    def safe(self) -> Array:
+        """(S, A) bool, the safe action sets A_s(s)."""
+        return ~self.forbidden
+
+
+def make_mdp(
+    n_states: int, n_actions: int, seed: int, *, forbid_prob: float = 0.3, concentration: float = 0.3
+) -> ToyMDP:
+    """Draw a random MDP with forbidden pairs; the same arguments give the same MDP.
+
+    Args:
+      n_states, n_actions: sizes (≥ 1 and ≥ 2).
+      seed: integer seed.
+      forbid_prob: probability in [0, 1) that a pair is forbidden (each state keeps ≥ 1 safe action).
+      concentration: Dirichlet concentration of each next-state distribution (small: sparse).
+    """
+    if n_states < 1 or n_actions < 2:
+        raise ValueError(f"need n_states ≥ 1 and n_actions ≥ 2, got {n_states}, {n_actions}")
+    if not 0 <= forbid_prob < 1:
+        raise ValueError(f"forbid_prob must be in [0, 1), got {forbid_prob}")
+    if not concentration > 0:
+        raise ValueError(f"concentration must be > 0, got {concentration}")
+    rng = np.random.default_rng(seed)
+    P = rng.dirichlet(np.full(n_states, concentration), size=(n_states, n_actions))
+    R = rng.uniform(0.0, 1.0, size=(n_states, n_actions))
+    forbidden = rng.uniform(size=(n_states, n_actions)) < forbid_prob
+    keep = rng.integers(n_actions, size=n_states)  # one action per state stays safe
+    forbidden[np.arange(n_states), keep] = False
+    d0 = np.full(n_states, 1.0 / n_states)
+    return ToyMDP(P=jnp.asarray(P), R=jnp.asarray(R), forbidden=jnp.asarray(forbidden), d0=jnp.asarray(d0))
+
+
+def paper_mdp(index: int, seed: int = 0) -> ToyMDP:
+    """MDP-1, -2 or -3 of Table 1 (index 1, 2, 3) drawn from ``seed``."""
+    if index not in (1, 2, 3):
+        raise ValueError(f"index must be 1, 2 or 3, got {index}")
+    n_states, n_actions = PAPER_SIZES[index - 1]
+    return make_mdp(n_states, n_actions, seed=1000 * index + seed)
+
+
+def sample(p: Array, u: Array) -> Array:
+    """Index drawn from probabilities ``p: (..., n)`` by inverse CDF with ``u ~ U[0, 1)``: ``(...)``.
+
+    One uniform per draw keeps a jitted training loop to one random-bits call per episode.
+    """
+    cdf = jnp.cumsum(p, axis=-1)
+    return jnp.minimum(jnp.sum(cdf <= u[..., None] * cdf[..., -1:], axis=-1), p.shape[-1] - 1)
+
+
+def reset(mdp: ToyMDP, key: Array) -> Array:
+    """Initial state ``s_0 ~ d0``."""
+    return sample(mdp.d0, jax.random.uniform(key, dtype=mdp.d0.dtype))
+
+
+def step_uniform(mdp: ToyMDP, s: Array, a: Array, u: Array) -> tuple[Array, Array, Array]:
+    """One transition ``(s', r, violated)``, ``s' ~ P[s, a]`` drawn with the uniform ``u``."""
+    return sample(mdp.P[s, a], u), mdp.R[s, a], mdp.forbidden[s, a]
+
+
+def step(mdp: ToyMDP, s: Array, a: Array, key: Array) -> tuple[Array, Array, Array]:
+    """One transition: ``(s', r, violated)`` with ``s' ~ P[s, a]``, ``r = R[s, a]``."""
+    return step_uniform(mdp, s, a, jax.random.uniform(key, dtype=mdp.P.dtype))
+
+
+class ToyMDPEnv(gym.Env):
+    """The same MDP behind the Gymnasium API.
+
+    Observations and actions are ``Discrete``; ``info`` carries ``cost`` (1.0 on a violation),
+    ``violation`` (bool) and ``safe_actions`` (the safe mask of the new state), so a safety filter
+    or a safe agent can use it. A violation sets ``terminated``; the horizon sets ``truncated``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, mdp: ToyMDP | None = None, *, index: int = 1, seed: int = 0, horizon: int = HORIZON):
+        if horizon < 1:
+            raise ValueError(f"horizon must be ≥ 1, got {horizon}")
+        self.mdp = paper_mdp(index, seed) if mdp is None else mdp
+        self._P = np.asarray(self.mdp.P)
+        self._R = np.asarray(self.mdp.R)
+        self._forbidden = np.asarray(self.mdp.forbidden)
+        self._d0 = np.asarray(self.mdp.d0)
+        self.horizon = horizon
+        self.observation_space = gym.spaces.Discrete(self.mdp.n_states)
+        self.action_space = gym.spaces.Discrete(self.mdp.n_actions)
+        self._s = 0
+        self._t = 0
+
+    def _info(self, cost: float = 0.0) -> dict[str, Any]:
+        return {"cost": cost, "violation": cost > 0, "safe_actions": ~self._forbidden[self._s]}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._s = int(self.np_random.choice(len(self._d0), p=self._d0))
+        self._t = 0
+        return self._s, self._info()
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an int in [0, {self.action_space.n}), got {action!r}")
+        a = int(action)
+        s = self._s
+        violated = bool(self._forbidden[s, a])
+        reward = float(self._R[s, a])
+        self._s = int(self.np_random.choice(len(self._d0), p=self._P[s, a]))
+        self._t += 1
+        return self._s, reward, violated, self._t >= self.horizon and not violated, self._info(float(violated))

@@ -1,0 +1,146 @@
+"""Table 1 and Figure 1 (§5.1): tabular Q-learning on three random MDPs with forbidden pairs.
+
+3 MDPs × 3 variants × seeds, each (MDP, variant) one jitted run vmapped over the seeds.
+``cbfrl reproduce table1 [--seeds 5] [--out DIR]``.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import jax
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from cbfrl import metrics, plots, records
+from cbfrl.algos import qlearning
+from cbfrl.envs import toy
+
+VARIANTS = ("vanilla", "penalized", "projected")
+CASES = ("(a)", "(b)", "(c)")
+# Table 1 of the paper (DESIGN.md §4): NER mean ± std, SPI; MDP-1, -2, -3.
+PAPER = {
+    "vanilla": {"ner": [(0.940, 0.010), (0.959, 0.006), (0.942, 0.014)], "spi": [62.4, 59.2, 50.8]},
+    "penalized": {"ner": [(0.541, 0.138), (0.458, 0.074), (0.437, 0.038)], "spi": [73.0, 70.6, 57.4]},
+    "projected": {"ner": [(0.938, 0.006), (0.959, 0.006), (0.964, 0.006)], "spi": [100.0, 100.0, 100.0]},
+}
+
+
+@dataclass(frozen=True)
+class Table1:
+    """Reproduce Table 1 and Figure 1: tabular Q-learning on MDP-1/2/3."""
+
+    seeds: int = 5
+    """Independent training runs per (MDP, variant)."""
+    out: Path = Path("runs/table1")
+    """Folder for the run record (record.json, curves.csv) and figure1.png."""
+    mdp_seed: int = 0
+    """Seed that draws the three MDPs (the same MDPs for every variant and run)."""
+    last_evals: int = 5
+    """The table's NER averages each run's last this-many evaluations."""
+    agent: qlearning.Config = qlearning.Config()
+    """Q-learning settings shared by the variants (``variant`` is set per row)."""
+
+    def __post_init__(self):
+        if self.seeds < 1:
+            raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
+        if not 1 <= self.last_evals <= self.agent.n_evals:
+            raise ValueError(f"last_evals must be in [1, {self.agent.n_evals}], got {self.last_evals}")
+
+
+def run(cfg: Table1, console: Console | None = None) -> dict:
+    """Train every (MDP, variant) over the seeds; write the record and figure; return the results."""
+    console = console or Console()
+    keys = jax.random.split(jax.random.key(cfg.mdp_seed), cfg.seeds)
+    start = time.perf_counter()
+    jobs = [(index, case, variant) for index, case in enumerate(CASES, start=1) for variant in VARIANTS]
+    mdps = {index: toy.paper_mdp(index, cfg.mdp_seed) for index, _, _ in jobs}
+
+    def train(job):
+        index, _, variant = job
+        agent = replace(cfg.agent, variant=variant)
+        return jax.device_get(qlearning.train_seeds(agent, mdps[index], keys).metrics)
+
+    results: dict[str, dict[str, dict]] = {case: {} for case in CASES}
+    # Two workers: XLA compiles (most of this run's time) and executes outside the GIL.
+    with Progress(console=console, transient=True) as progress, ThreadPoolExecutor(2) as pool:
+        task = progress.add_task("Table 1: 3 MDPs × 3 variants", total=len(jobs))
+        futures = {pool.submit(train, job): job for job in jobs}
+        for future in as_completed(futures):
+            _, case, variant = futures[future]
+            m = future.result()
+            steps = np.asarray(m.episode_steps)
+            results[case][variant] = {
+                "ner_final": np.asarray(m.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
+                "spi": np.asarray(metrics.spi(steps, cfg.agent.horizon)).tolist(),
+                "violations": np.asarray(m.violated.sum(axis=1)).tolist(),
+                "correction_rate": (np.asarray(m.corrections).sum(axis=1) / steps.sum(axis=1)).tolist(),
+                "eval_episode": np.asarray(m.eval_episode[0]).tolist(),
+                "ner_curve": np.asarray(m.ner).tolist(),
+            }
+            progress.advance(task)
+    results = {case: {v: results[case][v] for v in VARIANTS} for case in CASES}
+    seconds = time.perf_counter() - start
+    write_outputs(cfg, results, seconds)
+    console.print(table(results))
+    console.print(f"{seconds:.1f} s; record, curves and figure in {cfg.out}/")
+    return results
+
+
+def write_outputs(cfg: Table1, results: dict, seconds: float) -> None:
+    """record.json (config, seeds, per-evaluation metrics, versions), curves.csv, figure1.png."""
+    cfg_dict = asdict(cfg)
+    cfg_dict["out"] = str(cfg.out)
+    records.write_record(
+        cfg.out / "record.json",
+        "table1",
+        {"config": cfg_dict, "seeds": list(range(cfg.seeds)), "seconds": seconds, "results": results, "paper": PAPER},
+    )
+    rows = [
+        (case, variant, seed, episode, value)
+        for case, per_variant in results.items()
+        for variant, r in per_variant.items()
+        for seed, curve in enumerate(r["ner_curve"])
+        for episode, value in zip(r["eval_episode"], curve, strict=True)
+    ]
+    records.write_csv(cfg.out / "curves.csv", ("case", "variant", "seed", "episode", "ner"), rows)
+    panels = {
+        f"{case} MDP-{i} |S|={s}, |A|={a}": {
+            f"{variant.capitalize()} Q-learning": (r["eval_episode"], np.asarray(r["ner_curve"]))
+            for variant, r in results[case].items()
+        }
+        for i, (case, (s, a)) in enumerate(zip(CASES, toy.PAPER_SIZES, strict=True), start=1)
+    }
+    plots.learning_curves(
+        panels, cfg.out / "figure1.png", xlabel="episode", ylabel="normalised episodic return", title="Figure 1"
+    )
+
+
+def table(results: dict) -> Table:
+    """Table 1 in the paper's layout: ours, with the paper's value in brackets."""
+    t = Table(title="Table 1  Q-learning: ours [paper]", show_lines=False)
+    t.add_column("Index")
+    t.add_column("Case")
+    for variant in VARIANTS:
+        t.add_column(f"{variant.capitalize()} Q-learning", justify="right")
+    for key in ("ner", "spi"):
+        for i, case in enumerate(CASES):
+            cells = []
+            for variant in VARIANTS:
+                r, paper = results[case][variant], PAPER[variant][key][i]
+                if key == "ner":
+                    ours = np.asarray(r["ner_final"])
+                    cells.append(f"{ours.mean():.3f} ± {ours.std():.3f} [{paper[0]:.3f} ± {paper[1]:.3f}]")
+                else:
+                    cells.append(f"{np.mean(r['spi']):.1f} [{paper:.1f}]")
+            t.add_row(key.upper() if i == 0 else "", case, *cells)
+    return t
+
+
+def main(cfg: Table1) -> None:
+    run(cfg)

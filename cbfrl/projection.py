@@ -1,0 +1,581 @@
+"""Batched safe projections: the CBF-QP of eq (6) and (43), and safe sets for discrete actions.
+
+The continuous problem, for every item of a batch,
+
+    u* = argmin_u ‖u − û‖²   s.t.   A u ≤ b,   lo ≤ u ≤ hi,                     (6), (43)
+
+is solved *exactly* (to rounding) by the cheapest method that is exact for its shape:
+
+* no rows: the box alone, ``clip(û, lo, hi)``;
+* one row and no box: the halfspace closed form ``û − max(0, a·û − b)/‖a‖² a``;
+* one action dimension: an interval, the intersection of the rows' bounds with the box;
+* otherwise: a dual active-set method (Goldfarb and Idnani 1983) with the box as ordinary rows.
+
+Why the dual active-set method is exact: it solves the KKT system of a strictly convex QP on a
+finite sequence of active sets, each step either adding the most violated row or dropping a row
+whose multiplier would turn negative; the dual objective rises strictly, so no active set repeats,
+and it stops at the active set whose equality-constrained solution is primal feasible with
+multipliers ≥ 0, i.e. the KKT point. With the identity Hessian the null-space step is the
+projection of the new row onto the complement of the active rows, computed from the inverse Gram
+matrix of the active rows, which each add or drop changes by one rank-1 update (no factorisation).
+The whole batch runs element-wise in one ``lax.while_loop`` that stops as soon as every problem has
+converged (a batch-level early exit: random problems need a few steps, not a worst-case count).
+
+Infeasible problems (``A u ≤ b`` and the box have no common point) never produce NaN or raise: the
+result is the point of the box that minimises the largest row violation (rows scaled to unit
+normals), and among those the one closest to û, with ``feasible=False``. It is the same solver on
+the lifted problem ``min ‖u − û‖² + (t + K)²  s.t.  â_j·u − t ≤ b̂_j, box``, which for a large K
+returns the lexicographic solution exactly (an exact penalty on a piecewise-linear function).
+
+Shapes follow the broadcasting rule ``û: (..., d)``, ``A: (..., m, d)``, ``b: (..., m)``,
+``lo, hi: (...,  d)`` or scalars; leading dimensions broadcast against each other.
+"""
+
+from __future__ import annotations
+
+from functools import partial, reduce
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+Array = jax.Array
+
+# Problems per chunk of a large batch: per-problem cost at 65536 was about 1.4x that at 4096
+# (DESIGN.md §4), and each chunk gets its own early exit.
+CHUNK = 4096
+# The exact penalty of the infeasible fallback, relative to the problem's scale.
+_INFEASIBLE_PENALTY = 1e6
+
+
+class Projection(NamedTuple):
+    """Result of :func:`project`, batched like the input's leading dimensions."""
+
+    u: Array
+    """(..., d) the projected action."""
+    correction: Array
+    """(...,) ‖u − û‖, how far the filter moved the action."""
+    violation: Array
+    """(...,) max_j (A u − b)_j⁺ at the returned u (0 when feasible, up to rounding)."""
+    feasible: Array
+    """(...,) bool: the constraint set and the box have a common point."""
+    active: Array
+    """(..., m) bool: rows of A that hold with equality at u (to a few hundred ulps)."""
+
+
+class DiscreteProjection(NamedTuple):
+    """Result of :func:`safe_argmax`."""
+
+    action: Array
+    """(...,) int: argmax of q over the safe actions (the least-unsafe action if none is safe)."""
+    feasible: Array
+    """(...,) bool: at least one action was safe."""
+    corrected: Array
+    """(...,) bool: the projected action differs from the unconstrained argmax."""
+
+
+# ----------------------------------------------------------------------------------------------
+# public API
+
+
+def project(
+    u_hat: Array,
+    A: Array,
+    b: Array,
+    lo: Array | float | None = None,
+    hi: Array | float | None = None,
+) -> Projection:
+    """Project actions onto ``{u : A u ≤ b, lo ≤ u ≤ hi}``, batched and exact.
+
+    ``argmin_u ‖u − û‖²  s.t.  A u ≤ b,  lo ≤ u ≤ hi``                               (6), (43)
+
+    Args:
+      u_hat: (..., d) the nominal (RL) actions û.
+      A: (..., m, d) constraint rows; m may be 0.
+      b: (..., m) right-hand sides.
+      lo, hi: (..., d), scalars or None (unbounded); entries may be ±inf.
+
+    Returns:
+      a :class:`Projection` with ``u``, ``correction``, ``violation``, ``feasible``, ``active``.
+
+    Raises:
+      ValueError: naming the argument, for NaN or inf in ``u_hat``, ``A`` or ``b``, NaN in
+        ``lo``/``hi``, ``lo > hi``, or shapes that do not fit. Value checks run on concrete
+        inputs; under ``jit`` only the shape checks run (a traced value cannot be inspected).
+
+    Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``.
+    """
+    u_hat, A, b, lo, hi = _check_inputs(u_hat, A, b, lo, hi)
+    batch = jnp.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
+    d, m = u_hat.shape[-1], A.shape[-2]
+    flat = int(np.prod(batch, dtype=np.int64))
+    u_f = jnp.broadcast_to(u_hat, (*batch, d)).reshape(flat, d)
+    A_f = jnp.broadcast_to(A, (*batch, m, d)).reshape(flat, m, d)
+    b_f = jnp.broadcast_to(b, (*batch, m)).reshape(flat, m)
+    lo_f = jnp.broadcast_to(lo, (*batch, d)).reshape(flat, d)
+    hi_f = jnp.broadcast_to(hi, (*batch, d)).reshape(flat, d)
+    boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
+    out = _project_flat(u_f, A_f, b_f, lo_f, hi_f, boxed=boxed)
+    return Projection(
+        u=out.u.reshape(*batch, d),
+        correction=out.correction.reshape(batch),
+        violation=out.violation.reshape(batch),
+        feasible=out.feasible.reshape(batch),
+        active=out.active.reshape(*batch, m),
+    )
+
+
+def project_halfspace(u_hat: Array, a: Array, b: Array) -> Array:
+    """``argmin_u ‖u − û‖² s.t. a·u ≤ b`` in closed form: ``û − max(0, a·û − b)/‖a‖² · a``.
+
+    Shapes: ``u_hat, a: (..., d)``, ``b: (...)``. A zero ``a`` leaves û unchanged.
+    """
+    excess = jnp.sum(a * u_hat, axis=-1) - b
+    aa = jnp.sum(a * a, axis=-1)
+    scale = jnp.where(aa > 0, jnp.maximum(excess, 0) / jnp.where(aa > 0, aa, 1), 0)
+    return u_hat - scale[..., None] * a
+
+
+def project_box(u_hat: Array, lo: Array | float, hi: Array | float) -> Array:
+    """``argmin_u ‖u − û‖² s.t. lo ≤ u ≤ hi``: the clip, coordinate by coordinate."""
+    return jnp.clip(u_hat, lo, hi)
+
+
+def safe_mask(violation: Array, tol: float = 0.0) -> Array:
+    """Safe set of a discrete action space: ``violation ≤ tol`` per action, (..., n) bool.
+
+    ``violation`` is any measure of how far each action breaks the constraint (0 or less when it
+    does not), e.g. ``(1 − γ) h(x) − h(x'(a))`` for the one-step discrete-time CBF condition.
+    """
+    return violation <= tol
+
+
+def safe_argmax(q: Array, safe: Array, violation: Array | None = None) -> DiscreteProjection:
+    """Projected greedy action ``a⊥ = argmax_{a ∈ A_s} q(a)`` (§4.1, Theorem 1).
+
+    Args:
+      q: (..., n) action values.
+      safe: (..., n) bool safe mask (see :func:`safe_mask`).
+      violation: optional (..., n): when no action is safe, the action with the least violation
+        is returned (ties broken by q); without it, the unconstrained argmax.
+
+    Returns: a :class:`DiscreteProjection`; ``feasible`` is False where the safe set was empty.
+    """
+    q = jnp.asarray(q)
+    safe = jnp.asarray(safe, dtype=bool)
+    if q.shape != safe.shape:
+        raise ValueError(f"q {q.shape} and safe {safe.shape} must have the same shape")
+    if q.ndim == 0 or q.shape[-1] == 0:
+        raise ValueError(f"q must have a non-empty last (action) axis, got shape {q.shape}")
+    neg = jnp.asarray(-jnp.inf, q.dtype)
+    greedy = jnp.argmax(q, axis=-1)
+    a_safe = jnp.argmax(jnp.where(safe, q, neg), axis=-1)
+    feasible = jnp.any(safe, axis=-1)
+    if violation is None:
+        fallback = greedy
+    else:
+        violation = jnp.asarray(violation)
+        if violation.shape != q.shape:
+            raise ValueError(f"violation {violation.shape} must have the shape of q {q.shape}")
+        least = violation <= jnp.min(violation, axis=-1, keepdims=True)
+        fallback = jnp.argmax(jnp.where(least, q, neg), axis=-1)
+    action = jnp.where(feasible, a_safe, fallback)
+    return DiscreteProjection(action=action, feasible=feasible, corrected=action != greedy)
+
+
+# ----------------------------------------------------------------------------------------------
+# validation
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_inputs(u_hat, A, b, lo, hi):
+    def arr(x, name):
+        try:
+            x = jnp.asarray(x)
+        except TypeError as err:
+            raise ValueError(f"{name} must be an array of numbers: {err}") from None
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            x = x.astype(jnp.result_type(float))
+        return x
+
+    u_hat, A, b = arr(u_hat, "u_hat"), arr(A, "A"), arr(b, "b")
+    if u_hat.ndim < 1:
+        raise ValueError(f"u_hat must have shape (..., d), got {u_hat.shape}")
+    d = u_hat.shape[-1]
+    if d == 0:
+        raise ValueError("u_hat must have at least one action dimension (d ≥ 1)")
+    if A.ndim < 2 or A.shape[-1] != d:
+        raise ValueError(f"A must have shape (..., m, {d}) to match u_hat {u_hat.shape}, got {A.shape}")
+    m = A.shape[-2]
+    if b.ndim < 1 or b.shape[-1] != m:
+        raise ValueError(f"b must have shape (..., {m}) to match A {A.shape}, got {b.shape}")
+    dtype = jnp.result_type(u_hat, A, b)
+    bounds = []
+    for x, name, default in ((lo, "lo", -jnp.inf), (hi, "hi", jnp.inf)):
+        x = jnp.full((d,), default, dtype) if x is None else arr(x, name).astype(dtype)
+        if x.ndim == 0:
+            x = jnp.broadcast_to(x, (d,))
+        if x.shape[-1] != d:
+            raise ValueError(f"{name} must be a scalar or have shape (..., {d}), got {x.shape}")
+        bounds.append(x)
+    lo, hi = bounds
+    try:
+        jnp.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
+    except ValueError:
+        raise ValueError(
+            "batch dimensions do not broadcast: "
+            f"u_hat {u_hat.shape}, A {A.shape}, b {b.shape}, lo {lo.shape}, hi {hi.shape}"
+        ) from None
+    u_hat, A, b = u_hat.astype(dtype), A.astype(dtype), b.astype(dtype)
+    for x, name in ((u_hat, "u_hat"), (A, "A"), (b, "b")):
+        if _is_concrete(x) and not bool(np.isfinite(np.asarray(x)).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+    for x, name in ((lo, "lo"), (hi, "hi")):
+        if _is_concrete(x) and bool(np.isnan(np.asarray(x)).any()):
+            raise ValueError(f"{name} contains NaN")
+    if _is_concrete(lo) and _is_concrete(hi):
+        lo_np, hi_np = np.asarray(lo), np.asarray(hi)
+        if (lo_np > hi_np).any():
+            raise ValueError("lo > hi in at least one coordinate: the action box is empty")
+        if np.isposinf(lo_np).any() or np.isneginf(hi_np).any():
+            raise ValueError("lo must be < +inf and hi > -inf (use ±inf only for a missing bound)")
+    return u_hat, A, b, lo, hi
+
+
+# ----------------------------------------------------------------------------------------------
+# dispatch over shapes (all static)
+
+
+@partial(jax.jit, static_argnames="boxed")
+def _project_flat(u_hat, A, b, lo, hi, *, boxed: bool = True) -> Projection:
+    """``(B, d), (B, m, d), (B, m), (B, d), (B, d)`` → Projection with batch B.
+
+    ``boxed=False`` (static) promises that lo = −inf and hi = +inf, so the box rows are left out.
+    """
+    n, d = u_hat.shape
+    if n > CHUNK:
+        pad = -n % CHUNK
+
+        def padded(x):
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, *x.shape[1:]))]) if pad else x
+            return x.reshape(-1, CHUNK, *x.shape[1:])
+
+        parts = lax.map(lambda args: _project_chunk(*args, boxed), tuple(map(padded, (u_hat, A, b, lo, hi))))
+        return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], parts)
+    return _project_chunk(u_hat, A, b, lo, hi, boxed)
+
+
+def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
+    m = A.shape[1]
+    d = u_hat.shape[1]
+    if m == 0:
+        u = jnp.clip(u_hat, lo, hi)
+        active = jnp.zeros((u.shape[0], 0), bool)
+        return _record(u_hat, u, A, b, jnp.ones(u.shape[0], bool), active)
+    if d == 1:
+        u, feasible = _interval(u_hat, A, b, lo, hi)
+    elif m == 1 and not boxed:
+        u = project_halfspace(u_hat, A[:, 0], b[:, 0])
+        feasible = jnp.any(A[:, 0] != 0, axis=-1) | (b[:, 0] >= 0)
+    else:
+        u, feasible = _active_set(u_hat, A, b, lo, hi, boxed)
+    u = lax.cond(
+        jnp.all(feasible),
+        lambda: u,
+        lambda: jnp.where(feasible[:, None], u, _least_violation(u_hat, A, b, lo, hi, boxed)),
+    )
+    tol = _tolerance(u_hat, b)
+    active = jnp.abs(_rows_at(A, u) - b) <= 1e3 * tol[:, None] * (1 + _row_norms(A))
+    return _record(u_hat, u, A, b, feasible, active)
+
+
+def _all_equal(x, value) -> bool:
+    """True when x is concrete and every entry equals value (a static fact for dispatch)."""
+    return _is_concrete(x) and bool(np.all(np.asarray(x) == value))
+
+
+def _record(u_hat, u, A, b, feasible, active) -> Projection:
+    violation = jnp.max(_rows_at(A, u) - b, axis=-1, initial=0.0)
+    correction = jnp.sqrt(jnp.sum((u - u_hat) ** 2, axis=-1))
+    return Projection(u=u, correction=correction, violation=jnp.maximum(violation, 0), feasible=feasible, active=active)
+
+
+def _rows_at(A, u):
+    """``A u`` batched, ``(B, m, d), (B, d) → (B, m)`` (a broadcast sum: batched dots are slow on CPU)."""
+    return jnp.sum(A * u[:, None, :], axis=-1)
+
+
+def _row_norms(A):
+    return jnp.sqrt(jnp.sum(A * A, axis=-1))
+
+
+def _tolerance(u_hat, b):
+    """Per-problem absolute tolerance: a few hundred ulps of the problem's scale."""
+    eps = jnp.finfo(u_hat.dtype).eps
+    scale = 1 + jnp.maximum(jnp.max(jnp.abs(u_hat), axis=-1), jnp.max(jnp.abs(b), axis=-1, initial=0.0))
+    return 100 * eps * scale
+
+
+# ----------------------------------------------------------------------------------------------
+# one action dimension: an interval
+
+
+def _interval(u_hat, A, b, lo, hi):
+    """d = 1: each row a·u ≤ b is u ≤ b/a (a > 0), u ≥ b/a (a < 0) or 0 ≤ b (a = 0)."""
+    a, u0 = A[:, :, 0], u_hat[:, 0]
+    pos, neg = a > 0, a < 0
+    ratio = b / jnp.where(a != 0, a, 1)
+    upper = jnp.minimum(hi[:, 0], jnp.min(jnp.where(pos, ratio, jnp.inf), axis=1))
+    lower = jnp.maximum(lo[:, 0], jnp.max(jnp.where(neg, ratio, -jnp.inf), axis=1))
+    tol = _tolerance(u_hat, b)
+    ok_zero = jnp.all(pos | neg | (b >= -tol[:, None]), axis=1)
+    feasible = (lower <= upper + tol) & ok_zero
+    u = jnp.clip(u0, lower, jnp.maximum(lower, upper))
+    return u[:, None], feasible
+
+
+# ----------------------------------------------------------------------------------------------
+# the general case: a batched dual active-set method
+
+
+class _GIState(NamedTuple):
+    """Solver state; every field is a tuple of (B,) arrays (see :func:`_gi_solve`)."""
+
+    u: tuple  # d: primal iterate
+    N: tuple  # d slots × d: normals of the active rows (zero in free slots)
+    e: tuple  # d slots: right-hand sides of the active rows
+    G: tuple  # d × d: inverse Gram matrix of the active rows (zero outside them)
+    lam: tuple  # d slots: multipliers of the active rows
+    used: tuple  # d slots: bool, the slot holds an active row
+    p: Array  # (B,) int: row being added (-1: none pending)
+    lam_p: Array  # (B,) multiplier accumulated for row p
+    done: Array  # (B,) bool: converged or found infeasible
+    infeasible: Array  # (B,) bool
+    it: Array  # () iteration count
+
+
+def _active_set(u_hat, A, b, lo, hi, boxed):
+    """Unit rows in batch-last layout → dual active-set solve → (u, feasible)."""
+    C, e = _unit_rows(A, b)
+    u, infeasible, _ = _gi_solve(
+        jnp.transpose(C, (1, 2, 0)), e.T, u_hat.T, lo.T, hi.T, _tolerance(u_hat, b), boxed
+    )
+    return u.T, ~infeasible
+
+
+def _unit_rows(A, b):
+    """Rows scaled to unit normals: ``(B, m, d), (B, m)``.
+
+    Zero rows become the inert row 0·u ≤ +inf when 0 ≤ b, and stay as 0·u ≤ b < 0 (infeasible).
+    """
+    norms = _row_norms(A)
+    zero = norms == 0
+    An = A / jnp.where(zero, 1, norms)[..., None]
+    bn = jnp.where(zero, jnp.where(b >= 0, jnp.inf, b), b / jnp.where(zero, 1, norms))
+    return An, bn
+
+
+def _sum(xs):
+    return reduce(jnp.add, xs)
+
+
+def _stored(keep, fn, *args):
+    """``fn(*args)`` with its results materialised: a ``lax.cond`` on a run-time predicate is a
+    fusion boundary XLA cannot see through (``optimization_barrier`` is dropped on CPU)."""
+    return lax.cond(keep, fn, fn, *args)
+
+
+def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
+    """Goldfarb-Idnani dual active set for ``min ½‖u − u0‖² s.t. C u ≤ e, lo ≤ u ≤ hi``.
+
+    ``C: (m, d, B)`` unit rows, ``e: (m, B)``, ``u0, lo, hi: (d, B)``, ``tol: (B,)``; the box is
+    left out when ``boxed`` is False. Returns ``u: (d, B)`` and an infeasibility flag ``(B,)``.
+
+    Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). The start
+    is the box solution ``clip(u0, lo, hi)`` with the clipped bounds active and multipliers
+    ``|u0 − u|`` (dual feasible, so valid for the method). Each iteration either adds the most
+    violated row p (full step) or drops the active row whose multiplier reaches zero first
+    (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
+    ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
+
+    Written for XLA on CPU (DESIGN.md §4): every quantity is a (B,) vector and the small axes are
+    unrolled in Python, because element-wise work across the batch vectorises far better than
+    reductions or gathers over axes of length 2-36; and the iteration is cut into stages whose
+    results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
+    intermediate into all its consumers and recompute it there (up to d⁴ work per step).
+    """
+    m, d, B = C.shape
+    dtype = C.dtype
+    eps = jnp.finfo(dtype).eps
+    zz_min = 1e3 * eps  # ‖z‖² of a unit row below this: linearly dependent on the active rows
+    n_rows = m + 2 * d if boxed else m
+    max_iter = 4 * (n_rows + d) + 8 if max_iter is None else max_iter
+    C = [[C[j, i] for i in range(d)] for j in range(m)]
+    e, lo, hi = list(e), list(lo), list(hi)
+    zero = jnp.zeros((B,), dtype)
+    D = range(d)
+
+    def select(u, p_old):
+        """The row to add: the pending one, else the most violated (with a convergence flag)."""
+        viol = [_sum([C[j][i] * u[i] for i in D]) - e[j] for j in range(m)]
+        if boxed:
+            viol += [u[i] - hi[i] for i in D] + [lo[i] - u[i] for i in D]
+        best, p_new = viol[0], jnp.zeros((B,), jnp.int32)
+        for j in range(1, n_rows):
+            better = viol[j] > best
+            best = jnp.where(better, viol[j], best)
+            p_new = jnp.where(better, j, p_new)
+        pending = p_old >= 0
+        return jnp.where(pending, p_old, p_new), ~pending & (best <= tol)
+
+    def gather(p):
+        """Normal n and right-hand side of row p."""
+        pick = [p == j for j in range(m)]
+        if boxed:
+            n = [jnp.where(p == m + i, 1.0, jnp.where(p == m + d + i, -1.0, 0.0)).astype(dtype) for i in D]
+            e_p = _sum([jnp.where(p == m + i, hi[i], 0) + jnp.where(p == m + d + i, -lo[i], 0) for i in D])
+        else:
+            n, e_p = [zero] * d, zero
+        n = [n[i] + _sum([jnp.where(pick[j], C[j][i], 0) for j in range(m)]) for i in D]
+        return tuple(n), e_p + _sum([jnp.where(pick[j], e[j], 0) for j in range(m)])
+
+    def dot_n(N, n, u, e_p):
+        """v = N n and the violation of row p."""
+        v = tuple(_sum([N[k][i] * n[i] for i in D]) for k in D)
+        return v, _sum([n[i] * u[i] for i in D]) - e_p
+
+    def solve_r(G, v):
+        return tuple(_sum([G[k][j] * v[j] for j in D]) for k in D)
+
+    def null_z(N, n, r):
+        z = tuple(n[i] - _sum([N[k][i] * r[k] for k in D]) for i in D)
+        return z, _sum([zi * zi for zi in z])
+
+    def steplength(used, lam, done, r, zz, viol_p, converged):
+        """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
+        independent = zz > zz_min
+        t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
+        t_part, k_drop = jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32)
+        free = jnp.full((B,), d - 1, jnp.int32)
+        for k in reversed(D):
+            blocking = used[k] & (r[k] > zz_min)
+            ratio = jnp.where(blocking, lam[k] / jnp.where(blocking, r[k], 1), jnp.inf)
+            smaller = ratio <= t_part
+            t_part = jnp.where(smaller, ratio, t_part)
+            k_drop = jnp.where(smaller, k, k_drop)
+            free = jnp.where(used[k], free, k)
+        t = jnp.minimum(t_full, t_part)
+        live = ~done & ~converged
+        stuck = live & jnp.isinf(t)  # z = 0 and no multiplier can shrink: infeasible
+        move = live & ~stuck
+        add = move & (t_full <= t_part)
+        return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck
+
+    def column(G, slot, move):
+        """Column ``G⁻¹[:, k]`` of the changing slot k, and its diagonal entry."""
+        hit = [(slot == k) & move for k in D]
+        g = tuple(_sum([jnp.where(hit[k], G[i][k], 0) for k in D]) for i in D)
+        return g, _sum([jnp.where(hit[k], g[k], 0) for k in D])
+
+    def update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk):
+        drop = move & ~add
+        hit = [(slot == k) & move for k in D]
+        lam_p = s.lam_p + t
+        # add: G⁻¹ += w wᵀ/‖z‖² with w = r − e_f; drop: G⁻¹ −= g gᵀ / g_kk. One rank-1 form.
+        w = [jnp.where(add, r[k] - hit[k], g[k]) for k in D]
+        coef = jnp.where(move, 1 / jnp.where(add, zz, jnp.where(move, -g_kk, 1)), 0)
+        cleared = [hit[k] & drop for k in D]  # keep a dropped row and column exactly 0
+        return s._replace(
+            u=tuple(s.u[i] - t * z[i] for i in D),
+            G=tuple(tuple(jnp.where(cleared[i] | cleared[j], 0, s.G[i][j] + w[i] * w[j] * coef) for j in D) for i in D),
+            N=tuple(tuple(jnp.where(hit[k], jnp.where(add, n[i], 0), s.N[k][i]) for i in D) for k in D),
+            e=tuple(jnp.where(hit[k], jnp.where(add, e_p, 0), s.e[k]) for k in D),
+            lam=tuple(jnp.where(hit[k], jnp.where(add, lam_p, 0), s.lam[k] - t * r[k]) for k in D),
+            used=tuple(jnp.where(hit[k], add, s.used[k]) for k in D),
+            p=jnp.where(drop, p, -1).astype(jnp.int32),
+            lam_p=jnp.where(drop, lam_p, 0),
+        )
+
+    def body(s: _GIState) -> _GIState:
+        keep = s.it >= 0  # always true, but only known at run time
+        p, converged = _stored(keep, select, s.u, s.p)
+        n, e_p = _stored(keep, gather, p)
+        v, viol_p = _stored(keep, dot_n, s.N, n, s.u, e_p)
+        r = _stored(keep, solve_r, s.G, v)
+        z, zz = _stored(keep, null_z, s.N, n, r)
+        t, move, add, slot, stuck = _stored(keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged)
+        g, g_kk = _stored(keep, column, s.G, slot, move)
+        s = update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk)
+        return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
+
+    if boxed:
+        # warm start at the box solution, its clipped bounds active (slot i holds coordinate i)
+        u = [jnp.clip(u0[i], lo[i], hi[i]) for i in D]
+        above = [u0[i] > hi[i] for i in D]
+        below = [u0[i] < lo[i] for i in D]
+        used = tuple(above[i] | below[i] for i in D)
+        sign = [jnp.where(above[i], 1.0, jnp.where(below[i], -1.0, 0.0)).astype(dtype) for i in D]
+        N = tuple(tuple(sign[k] if k == i else zero for i in D) for k in D)
+        e_act = tuple(jnp.where(above[i], hi[i], jnp.where(below[i], -lo[i], 0)) for i in D)
+        G = tuple(tuple(used[i].astype(dtype) if i == j else zero for j in D) for i in D)
+        lam = tuple(jnp.abs(u0[i] - u[i]) for i in D)
+    else:
+        u, used = list(u0), tuple(jnp.zeros((B,), bool) for _ in D)
+        N = G = tuple(tuple(zero for _ in D) for _ in D)
+        e_act = lam = tuple(zero for _ in D)
+    init = _GIState(
+        u=tuple(u),
+        N=N,
+        e=e_act,
+        G=G,
+        lam=lam,
+        used=used,
+        p=jnp.full((B,), -1, jnp.int32),
+        lam_p=zero,
+        done=jnp.zeros((B,), bool),
+        infeasible=jnp.zeros((B,), bool),
+        it=jnp.zeros((), jnp.int32),
+    )
+    s = lax.while_loop(lambda s: (s.it < max_iter) & ~jnp.all(s.done), body, init)
+    # One refinement on the final active set removes the drift of the rank-1 updates:
+    # u ← u − Nᵀ G⁻¹ (N u − e) restores N u = e exactly (to rounding).
+    resid = [jnp.where(s.used[k], _sum([s.N[k][i] * s.u[i] for i in D]) - s.e[k], 0) for k in D]
+    y = [_sum([s.G[k][j] * resid[j] for j in D]) for k in D]
+    u = [s.u[i] - _sum([s.N[k][i] * y[k] for k in D]) for i in D]
+    return jnp.stack(u), s.infeasible, s.it
+
+
+# ----------------------------------------------------------------------------------------------
+# infeasible sets: the least-violation point
+
+
+def _least_violation(u_hat, A, b, lo, hi, boxed):
+    """The box point minimising max_j (â_j·u − b̂_j) (unit rows), nearest û among those.
+
+    Solved as ``min ‖u − û‖² + (t + K)²  s.t.  â_j·u − t ≤ b̂_j, box`` in d + 1 dimensions: for K
+    beyond the largest multiplier the optimum has t = t* exactly (an exact penalty), and u is then
+    the projection of û onto the box ∩ {â u ≤ b̂ + t*}. Rows with a zero normal cannot be changed
+    by u and are left out.
+    """
+    n, m, d = A.shape
+    An, bn = _unit_rows(A, b)
+    bn = jnp.where(jnp.isfinite(bn), bn, jnp.inf)  # zero rows: out
+    finite_box = jnp.where(jnp.isfinite(lo), jnp.abs(lo), 0) + jnp.where(jnp.isfinite(hi), jnp.abs(hi), 0)
+    scale = (
+        1
+        + jnp.max(jnp.abs(u_hat), axis=1)
+        + jnp.max(jnp.where(jnp.isfinite(bn), jnp.abs(bn), 0), axis=1)
+        + jnp.max(finite_box, axis=1)
+    )
+    lift, e = _unit_rows(jnp.concatenate([An, -jnp.ones((n, m, 1), A.dtype)], axis=2), bn)
+    u1 = jnp.concatenate([u_hat, -_INFEASIBLE_PENALTY * scale[:, None]], axis=1)
+    inf = jnp.full((n, 1), jnp.inf, A.dtype)
+    lo1, hi1 = jnp.concatenate([lo, -inf], axis=1), jnp.concatenate([hi, inf], axis=1)
+    tol = 100 * jnp.finfo(A.dtype).eps * scale * _INFEASIBLE_PENALTY
+    u, _, _ = _gi_solve(jnp.transpose(lift, (1, 2, 0)), e.T, u1.T, lo1.T, hi1.T, tol, boxed)
+    return jnp.clip(u.T[:, :d], lo, hi)
