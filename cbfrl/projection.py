@@ -62,7 +62,7 @@ class Projection(NamedTuple):
     feasible: Array
     """(...,) bool: the constraint set and the box have a common point."""
     active: Array
-    """(..., m) bool: rows of A that hold with equality at u (to a few hundred ulps)."""
+    """(..., m) bool: rows of A that hold with equality at u (to ~1e4 ulps of the problem's scale)."""
 
 
 class DiscreteProjection(NamedTuple):
@@ -106,24 +106,89 @@ def project(
         inputs; under ``jit`` only the shape checks run (a traced value cannot be inspected).
 
     Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``.
+    A single problem given as numpy arrays (the path of a Gymnasium wrapper) is solved on the host
+    by DAQP, exact too, and its record holds numpy arrays.
     """
+    if not any(isinstance(x, jax.Array) for x in (u_hat, A, b, lo, hi)):
+        out = _project_one_host(u_hat, A, b, lo, hi)
+        if out is not None:
+            return out
     u_hat, A, b, lo, hi = _check_inputs(u_hat, A, b, lo, hi)
+    boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
+    return _project(u_hat, A, b, lo, hi, boxed=boxed)
+
+
+@partial(jax.jit, static_argnames="boxed")
+def _project(u_hat, A, b, lo, hi, *, boxed: bool) -> Projection:
+    """Broadcast the batch dimensions, solve the flat batch, restore the shapes (one jitted call,
+    so a call pays one dispatch, not one per array operation)."""
     batch = jnp.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
     d, m = u_hat.shape[-1], A.shape[-2]
     flat = int(np.prod(batch, dtype=np.int64))
-    u_f = jnp.broadcast_to(u_hat, (*batch, d)).reshape(flat, d)
-    A_f = jnp.broadcast_to(A, (*batch, m, d)).reshape(flat, m, d)
-    b_f = jnp.broadcast_to(b, (*batch, m)).reshape(flat, m)
-    lo_f = jnp.broadcast_to(lo, (*batch, d)).reshape(flat, d)
-    hi_f = jnp.broadcast_to(hi, (*batch, d)).reshape(flat, d)
-    boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
-    out = _project_flat(u_f, A_f, b_f, lo_f, hi_f, boxed=boxed)
+    dtype = jnp.result_type(u_hat, A, b, lo, hi)
+    dtype = dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
+
+    def spread(x, tail):
+        return jnp.broadcast_to(x.astype(dtype), (*batch, *tail)).reshape(flat, *tail)
+
+    out = _project_flat(
+        spread(u_hat, (d,)), spread(A, (m, d)), spread(b, (m,)), spread(lo, (d,)), spread(hi, (d,)), boxed
+    )
     return Projection(
         u=out.u.reshape(*batch, d),
         correction=out.correction.reshape(batch),
         violation=out.violation.reshape(batch),
         feasible=out.feasible.reshape(batch),
         active=out.active.reshape(*batch, m),
+    )
+
+
+# DAQP reads bounds beyond this magnitude as absent.
+_DAQP_INF = 1e30
+
+
+def _project_one_host(u_hat, A, b, lo, hi) -> Projection | None:
+    """One problem given as numpy, ``û: (d,)``, ``A: (m, d)``, ``b: (m,)``, solved on the host by
+    DAQP (an exact dual active-set method in C, about 5 µs a call) instead of a jitted call (tens
+    of µs of dispatch for one small problem). Returns numpy arrays, or None to take the general
+    path: other shapes, any input that fails a check (the general path names it), or a set DAQP
+    reports infeasible (the general path computes the least-violation point).
+    """
+    import daqp
+
+    try:
+        u0, A0, b0 = np.asarray(u_hat, np.float64), np.asarray(A, np.float64), np.asarray(b, np.float64)
+        lo0 = np.full(u0.shape, -_DAQP_INF) if lo is None else np.asarray(lo, np.float64)
+        hi0 = np.full(u0.shape, _DAQP_INF) if hi is None else np.asarray(hi, np.float64)
+    except (TypeError, ValueError):
+        return None
+    if u0.ndim != 1 or A0.shape != (b0.shape[0] if b0.ndim == 1 else -1, u0.shape[0]) or u0.shape[0] == 0:
+        return None
+    if lo0.shape not in ((), u0.shape) or hi0.shape not in ((), u0.shape):
+        return None
+    lo0, hi0 = np.broadcast_to(lo0, u0.shape), np.broadcast_to(hi0, u0.shape)
+    if not (np.isfinite(u0).all() and np.isfinite(A0).all() and np.isfinite(b0).all()):
+        return None
+    if not (lo0 <= hi0).all() or (lo0 == np.inf).any() or (hi0 == -np.inf).any():
+        return None  # includes NaN bounds
+    d, m = A0.shape[1], A0.shape[0]
+    lo0, hi0 = np.maximum(lo0, -_DAQP_INF), np.minimum(hi0, _DAQP_INF)
+    x, _, flag, _ = daqp.solve(
+        np.eye(d), -u0, A0, np.concatenate([hi0, b0]), np.concatenate([lo0, np.full(m, -_DAQP_INF)]), primal_tol=1e-12
+    )
+    if flag != 1:
+        return None
+    x = np.minimum(np.maximum(x, lo0), hi0)  # bounds hold exactly, as on the jitted path
+    residual = A0 @ x - b0
+    scale = 1 + max(np.abs(u0).max(), np.abs(b0).max(initial=0.0))
+    tol = 1e4 * np.finfo(np.float64).eps * scale * (1 + np.sqrt((A0 * A0).sum(axis=1)))
+    dtype = np.result_type(u_hat, A, b, np.float32) if hasattr(u_hat, "dtype") else np.float64
+    return Projection(
+        u=x.astype(dtype, copy=False),
+        correction=np.asarray(np.sqrt(((x - u0) ** 2).sum()), dtype),
+        violation=np.asarray(max(residual.max(initial=0.0), 0.0), dtype),
+        feasible=np.asarray(True),
+        active=np.abs(residual) <= tol,
     )
 
 
@@ -194,13 +259,18 @@ def _is_concrete(x) -> bool:
 
 
 def _check_inputs(u_hat, A, b, lo, hi):
+    """Shapes always; values where they are concrete. numpy for concrete inputs: a JAX operation
+    outside ``jit`` costs tens of µs, which would dominate a single small problem."""
+    concrete = all(_is_concrete(x) for x in (u_hat, A, b, lo, hi))
+    xp = np if concrete else jnp
+
     def arr(x, name):
         try:
-            x = jnp.asarray(x)
-        except TypeError as err:
+            x = xp.asarray(x)
+        except (TypeError, ValueError) as err:
             raise ValueError(f"{name} must be an array of numbers: {err}") from None
-        if not jnp.issubdtype(x.dtype, jnp.floating):
-            x = x.astype(jnp.result_type(float))
+        if not (xp.issubdtype(x.dtype, xp.floating) or xp.issubdtype(x.dtype, xp.integer) or x.dtype == bool):
+            raise ValueError(f"{name} must be an array of numbers, got dtype {x.dtype}")
         return x
 
     u_hat, A, b = arr(u_hat, "u_hat"), arr(A, "A"), arr(b, "b")
@@ -214,35 +284,33 @@ def _check_inputs(u_hat, A, b, lo, hi):
     m = A.shape[-2]
     if b.ndim < 1 or b.shape[-1] != m:
         raise ValueError(f"b must have shape (..., {m}) to match A {A.shape}, got {b.shape}")
-    dtype = jnp.result_type(u_hat, A, b)
+    dtype = xp.result_type(u_hat, A, b, xp.float32)
     bounds = []
-    for x, name, default in ((lo, "lo", -jnp.inf), (hi, "hi", jnp.inf)):
-        x = jnp.full((d,), default, dtype) if x is None else arr(x, name).astype(dtype)
+    for x, name, default in ((lo, "lo", -np.inf), (hi, "hi", np.inf)):
+        x = xp.full((d,), default, dtype) if x is None else arr(x, name).astype(dtype)
         if x.ndim == 0:
-            x = jnp.broadcast_to(x, (d,))
+            x = xp.broadcast_to(x, (d,))
         if x.shape[-1] != d:
             raise ValueError(f"{name} must be a scalar or have shape (..., {d}), got {x.shape}")
         bounds.append(x)
     lo, hi = bounds
     try:
-        jnp.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
+        np.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
     except ValueError:
         raise ValueError(
             "batch dimensions do not broadcast: "
             f"u_hat {u_hat.shape}, A {A.shape}, b {b.shape}, lo {lo.shape}, hi {hi.shape}"
         ) from None
-    u_hat, A, b = u_hat.astype(dtype), A.astype(dtype), b.astype(dtype)
-    for x, name in ((u_hat, "u_hat"), (A, "A"), (b, "b")):
-        if _is_concrete(x) and not bool(np.isfinite(np.asarray(x)).all()):
-            raise ValueError(f"{name} contains NaN or inf")
-    for x, name in ((lo, "lo"), (hi, "hi")):
-        if _is_concrete(x) and bool(np.isnan(np.asarray(x)).any()):
-            raise ValueError(f"{name} contains NaN")
-    if _is_concrete(lo) and _is_concrete(hi):
-        lo_np, hi_np = np.asarray(lo), np.asarray(hi)
-        if (lo_np > hi_np).any():
+    if concrete:
+        for x, name in ((u_hat, "u_hat"), (A, "A"), (b, "b")):
+            if not np.isfinite(x).all():
+                raise ValueError(f"{name} contains NaN or inf")
+        for x, name in ((lo, "lo"), (hi, "hi")):
+            if np.isnan(x).any():
+                raise ValueError(f"{name} contains NaN")
+        if (lo > hi).any():
             raise ValueError("lo > hi in at least one coordinate: the action box is empty")
-        if np.isposinf(lo_np).any() or np.isneginf(hi_np).any():
+        if np.isposinf(lo).any() or np.isneginf(hi).any():
             raise ValueError("lo must be < +inf and hi > -inf (use ±inf only for a missing bound)")
     return u_hat, A, b, lo, hi
 
@@ -251,13 +319,12 @@ def _check_inputs(u_hat, A, b, lo, hi):
 # dispatch over shapes (all static)
 
 
-@partial(jax.jit, static_argnames="boxed")
-def _project_flat(u_hat, A, b, lo, hi, *, boxed: bool = True) -> Projection:
+def _project_flat(u_hat, A, b, lo, hi, boxed: bool) -> Projection:
     """``(B, d), (B, m, d), (B, m), (B, d), (B, d)`` → Projection with batch B.
 
     ``boxed=False`` (static) promises that lo = −inf and hi = +inf, so the box rows are left out.
     """
-    n, d = u_hat.shape
+    n = u_hat.shape[0]
     if n > CHUNK:
         pad = -n % CHUNK
 
@@ -290,7 +357,7 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
         lambda: jnp.where(feasible[:, None], u, _least_violation(u_hat, A, b, lo, hi, boxed)),
     )
     tol = _tolerance(u_hat, b)
-    active = jnp.abs(_rows_at(A, u) - b) <= 1e3 * tol[:, None] * (1 + _row_norms(A))
+    active = jnp.abs(_rows_at(A, u) - b) <= 10 * tol[:, None] * (1 + _row_norms(A))
     return _record(u_hat, u, A, b, feasible, active)
 
 
@@ -315,10 +382,11 @@ def _row_norms(A):
 
 
 def _tolerance(u_hat, b):
-    """Per-problem absolute tolerance: a few hundred ulps of the problem's scale."""
+    """Per-problem absolute tolerance on (unit-row) violations: 1000 ulps of the problem's scale,
+    above the drift of the iterate over many rank-1 updates (2e-13 × scale in float64)."""
     eps = jnp.finfo(u_hat.dtype).eps
     scale = 1 + jnp.maximum(jnp.max(jnp.abs(u_hat), axis=-1), jnp.max(jnp.abs(b), axis=-1, initial=0.0))
-    return 100 * eps * scale
+    return 1e3 * eps * scale
 
 
 # ----------------------------------------------------------------------------------------------
@@ -362,9 +430,7 @@ class _GIState(NamedTuple):
 def _active_set(u_hat, A, b, lo, hi, boxed):
     """Unit rows in batch-last layout → dual active-set solve → (u, feasible)."""
     C, e = _unit_rows(A, b)
-    u, infeasible, _ = _gi_solve(
-        jnp.transpose(C, (1, 2, 0)), e.T, u_hat.T, lo.T, hi.T, _tolerance(u_hat, b), boxed
-    )
+    u, infeasible, _ = _gi_solve(jnp.transpose(C, (1, 2, 0)), e.T, u_hat.T, lo.T, hi.T, _tolerance(u_hat, b), boxed)
     return u.T, ~infeasible
 
 
@@ -412,7 +478,10 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
     m, d, B = C.shape
     dtype = C.dtype
     eps = jnp.finfo(dtype).eps
-    zz_min = 1e3 * eps  # ‖z‖² of a unit row below this: linearly dependent on the active rows
+    # ‖z‖² (squared sine of the angle to the active rows' span) below this counts as dependent:
+    # adding a nearly dependent row would make G⁻¹ ill-conditioned, and later rank-1 downdates
+    # would then cancel catastrophically
+    zz_min = jnp.sqrt(eps)
     n_rows = m + 2 * d if boxed else m
     max_iter = 4 * (n_rows + d) + 8 if max_iter is None else max_iter
     C = [[C[j, i] for i in range(d)] for j in range(m)]
@@ -431,7 +500,7 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
             best = jnp.where(better, viol[j], best)
             p_new = jnp.where(better, j, p_new)
         pending = p_old >= 0
-        return jnp.where(pending, p_old, p_new), ~pending & (best <= tol)
+        return jnp.where(pending, p_old, p_new), ~pending & (best <= tol), best
 
     def gather(p):
         """Normal n and right-hand side of row p."""
@@ -456,14 +525,14 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
         z = tuple(n[i] - _sum([N[k][i] * r[k] for k in D]) for i in D)
         return z, _sum([zi * zi for zi in z])
 
-    def steplength(used, lam, done, r, zz, viol_p, converged):
+    def steplength(used, lam, done, r, zz, viol_p, converged, worst):
         """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
         independent = zz > zz_min
         t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
         t_part, k_drop = jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32)
         free = jnp.full((B,), d - 1, jnp.int32)
         for k in reversed(D):
-            blocking = used[k] & (r[k] > zz_min)
+            blocking = used[k] & (r[k] > 1e3 * eps)
             ratio = jnp.where(blocking, lam[k] / jnp.where(blocking, r[k], 1), jnp.inf)
             smaller = ratio <= t_part
             t_part = jnp.where(smaller, ratio, t_part)
@@ -471,10 +540,15 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
             free = jnp.where(used[k], free, k)
         t = jnp.minimum(t_full, t_part)
         live = ~done & ~converged
-        stuck = live & jnp.isinf(t)  # z = 0 and no multiplier can shrink: infeasible
-        move = live & ~stuck
+        # z = 0 and no multiplier can shrink: infeasible, unless every violation is at rounding
+        # level (a row dependent on the active ones, e.g. the second half of an equality slab,
+        # that the drift of the iterate pushed just past the tolerance)
+        stuck = live & jnp.isinf(t)
+        converged = converged | (stuck & (worst <= 1e4 * tol))
+        stuck = stuck & ~converged
+        move = live & ~stuck & ~converged
         add = move & (t_full <= t_part)
-        return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck
+        return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck, converged
 
     def column(G, slot, move):
         """Column ``G⁻¹[:, k]`` of the changing slot k, and its diagonal entry."""
@@ -503,12 +577,14 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
 
     def body(s: _GIState) -> _GIState:
         keep = s.it >= 0  # always true, but only known at run time
-        p, converged = _stored(keep, select, s.u, s.p)
+        p, converged, worst = _stored(keep, select, s.u, s.p)
         n, e_p = _stored(keep, gather, p)
         v, viol_p = _stored(keep, dot_n, s.N, n, s.u, e_p)
         r = _stored(keep, solve_r, s.G, v)
         z, zz = _stored(keep, null_z, s.N, n, r)
-        t, move, add, slot, stuck = _stored(keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged)
+        t, move, add, slot, stuck, converged = _stored(
+            keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged, worst
+        )
         g, g_kk = _stored(keep, column, s.G, slot, move)
         s = update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk)
         return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
@@ -576,6 +652,6 @@ def _least_violation(u_hat, A, b, lo, hi, boxed):
     u1 = jnp.concatenate([u_hat, -_INFEASIBLE_PENALTY * scale[:, None]], axis=1)
     inf = jnp.full((n, 1), jnp.inf, A.dtype)
     lo1, hi1 = jnp.concatenate([lo, -inf], axis=1), jnp.concatenate([hi, inf], axis=1)
-    tol = 100 * jnp.finfo(A.dtype).eps * scale * _INFEASIBLE_PENALTY
+    tol = 1e3 * jnp.finfo(A.dtype).eps * scale * _INFEASIBLE_PENALTY
     u, _, _ = _gi_solve(jnp.transpose(lift, (1, 2, 0)), e.T, u1.T, lo1.T, hi1.T, tol, boxed)
     return jnp.clip(u.T[:, :d], lo, hi)

@@ -9,7 +9,7 @@ and ends the episode; otherwise episodes last ``horizon`` steps (100 in the pape
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
 import jax
@@ -116,7 +116,7 @@ class ToyMDPEnv(gym.Env):
     or a safe agent can use it. A violation sets ``terminated``; the horizon sets ``truncated``.
     """
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(self, mdp: ToyMDP | None = None, *, index: int = 1, seed: int = 0, horizon: int = HORIZON):
         if horizon < 1:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import jax
@@ -43,7 +43,7 @@ class Table1:
     """Seed that draws the three MDPs (the same MDPs for every variant and run)."""
     last_evals: int = 5
     """The table's NER averages each run's last this-many evaluations."""
-    agent: qlearning.Config = qlearning.Config()
+    agent: qlearning.Config = field(default_factory=qlearning.Config)
     """Q-learning settings shared by the variants (``variant`` is set per row)."""
 
     def __post_init__(self):

@@ -1,0 +1,171 @@
+"""Race cbfrl.project against clarabel, daqp, osqp and quadprog in one run.
+
+    python benchmarks/projection.py [--batches 1 64 4096 65536] [--ref-problems 2000]
+
+The problem: ``argmin ‖u − û‖² s.t. A u ≤ b, −1 ≤ u ≤ 1`` for (action dim d, rows m), instances of
+the "random" kind of ``tests/qp_instances.py`` (rows through a box point with margins, û ~ U(−2, 2)^d,
+so the box and several rows are active). The references solve one problem per Python call, reusing
+their workspaces where the API allows (DAQP ``Model``, OSQP ``update``); each is timed on up to
+``--ref-problems`` problems of the batch and reported per problem. Ours is one call on the whole
+batch from numpy (validation, transfer and the jitted solve; compilation excluded, done once
+before). Errors are max |u − u_daqp| over the timed problems. Everything in float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cbfrl  # noqa: E402
+from tests.qp_instances import generate  # noqa: E402
+
+FAMILIES = [(1, 1), (2, 4), (2, 16), (6, 8), (8, 20)]
+
+
+def ref_daqp(inst, idx):
+    import daqp
+
+    d = inst.u_hat.shape[1]
+    model = daqp.Model()
+    out = np.empty((len(idx), d))
+    blower = np.concatenate([inst.lo[0], np.full(inst.A.shape[1], -1e30)])
+    model.setup(
+        np.eye(d),
+        -inst.u_hat[idx[0]],
+        np.ascontiguousarray(inst.A[idx[0]]),
+        np.concatenate([inst.hi[0], inst.b[idx[0]]]),
+        blower,
+    )
+    t = time.perf_counter()
+    for k, i in enumerate(idx):
+        model.update(
+            f=-inst.u_hat[i], A=np.ascontiguousarray(inst.A[i]), bupper=np.concatenate([inst.hi[i], inst.b[i]])
+        )
+        out[k] = model.solve()[0]
+    return out, time.perf_counter() - t
+
+
+def ref_quadprog(inst, idx):
+    import quadprog
+
+    d = inst.u_hat.shape[1]
+    out = np.empty((len(idx), d))
+    eye = np.eye(d)
+    t = time.perf_counter()
+    for k, i in enumerate(idx):
+        # quadprog: min ½xᵀGx − aᵀx s.t. Cᵀx ≥ b
+        C = np.vstack([-inst.A[i], -eye, eye]).T
+        rhs = np.concatenate([-inst.b[i], -inst.hi[i], inst.lo[i]])
+        out[k] = quadprog.solve_qp(eye, inst.u_hat[i], C, rhs)[0]
+    return out, time.perf_counter() - t
+
+
+def ref_osqp(inst, idx):
+    import osqp
+    from scipy import sparse
+
+    d, m = inst.u_hat.shape[1], inst.A.shape[1]
+    full = lambda i: sparse.csc_matrix(np.vstack([inst.A[i] + 1e-300, np.eye(d)]))  # noqa: E731 (dense pattern)
+    solver = osqp.OSQP()
+    i0 = idx[0]
+    lower = np.concatenate([np.full(m, -np.inf), inst.lo[i0]])
+    solver.setup(
+        sparse.eye(d, format="csc"),
+        -inst.u_hat[i0],
+        full(i0),
+        lower,
+        np.concatenate([inst.b[i0], inst.hi[i0]]),
+        verbose=False,
+    )
+    out = np.empty((len(idx), d))
+    t = time.perf_counter()
+    for k, i in enumerate(idx):
+        solver.update(q=-inst.u_hat[i], Ax=full(i).data, u=np.concatenate([inst.b[i], inst.hi[i]]))
+        out[k] = solver.solve().x
+    return out, time.perf_counter() - t
+
+
+def ref_clarabel(inst, idx):
+    import clarabel
+    from scipy import sparse
+
+    d, m = inst.u_hat.shape[1], inst.A.shape[1]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    eye = np.eye(d)
+    P = sparse.eye(d, format="csc")
+    out = np.empty((len(idx), d))
+    t = time.perf_counter()
+    for k, i in enumerate(idx):
+        G = sparse.csc_matrix(np.vstack([inst.A[i], eye, -eye]))
+        h = np.concatenate([inst.b[i], inst.hi[i], -inst.lo[i]])
+        solver = clarabel.DefaultSolver(P, -inst.u_hat[i], G, h, [clarabel.NonnegativeConeT(m + 2 * d)], settings)
+        out[k] = solver.solve().x
+    return out, time.perf_counter() - t
+
+
+REFERENCES = {"daqp": ref_daqp, "quadprog": ref_quadprog, "osqp": ref_osqp, "clarabel": ref_clarabel}
+
+
+def time_ours(inst, repeats: int) -> float:
+    args = inst.u_hat, inst.A, inst.b, inst.lo, inst.hi
+    cbfrl.project(*args).u.block_until_ready()  # compile
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        cbfrl.project(*args).u.block_until_ready()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096, 65536])
+    parser.add_argument("--ref-problems", type=int, default=2000, help="problems each reference solves per cell")
+    parser.add_argument("--families", type=str, nargs="+", default=[f"{d},{m}" for d, m in FAMILIES])
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'ours /s':>10}"
+    header += "".join(f" {name + ' µs':>12}" for name in REFERENCES) + f" {'speed-up':>9} {'max err':>9}"
+    print(header)
+    rows = []
+    for fam in args.families:
+        d, m = map(int, fam.split(","))
+        for batch in args.batches:
+            inst = generate(rng, batch, d, m, kinds=("random",))
+            repeats = 200 if batch == 1 else (20 if batch <= 4096 else 5)
+            ours = time_ours(inst, repeats) / batch
+            u = np.asarray(cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi).u)
+            idx = np.arange(min(batch, args.ref_problems))
+            per = {}
+            ref_u = None
+            for name, fn in REFERENCES.items():
+                x, seconds = fn(inst, idx)
+                per[name] = seconds / len(idx)
+                if name == "daqp":
+                    ref_u = x
+            fastest = min(per.values())
+            err = float(np.abs(u[idx] - ref_u).max())
+            line = f"{f'({d}, {m})':>8} {batch:>6} {ours * 1e6:>9.3f} {1 / ours:>10.3g}"
+            line += "".join(f" {per[name] * 1e6:>12.2f}" for name in REFERENCES)
+            line += f" {fastest / ours:>8.1f}x {err:>9.1e}"
+            print(line, flush=True)
+            rows.append((d, m, batch, ours, per, err))
+    # how the cost grows: per-problem time at the largest batch against rows and dims
+    big = max(args.batches)
+    print(
+        f"\ncost per problem at batch {big} (µs): "
+        + ", ".join(f"({d},{m}) {t * 1e6:.2f}" for d, m, b, t, _, _ in rows if b == big)
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""The command line and the run record of `cbfrl reproduce table1` on a tiny budget."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from cbfrl import records
+from cbfrl.__main__ import main
+
+
+def test_reproduce_table1_tiny_budget_writes_record_curves_and_figure(tmp_path, capsys):
+    out = tmp_path / "t1"
+    code = main(
+        ["reproduce", "table1", "--seeds", "2", "--out", str(out), "--agent.episodes", "30", "--last-evals", "2"]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "Table 1" in printed and "[0.938 ± 0.006]" in printed  # the paper's numbers beside ours
+    record = records.read_record(out / "record.json")
+    assert record["config"]["agent"]["episodes"] == 30 and record["seeds"] == [0, 1]
+    for case in ("(a)", "(b)", "(c)"):
+        projected = record["results"][case]["projected"]
+        assert projected["spi"] == [100.0, 100.0] and projected["violations"] == [0, 0]
+        assert len(projected["ner_curve"]) == 2 and len(projected["ner_curve"][0]) == 3
+    lines = (out / "curves.csv").read_text().splitlines()
+    assert lines[0] == "case,variant,seed,episode,ner" and len(lines) == 1 + 3 * 3 * 2 * 3
+    assert (out / "figure1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_arguments_and_help():
+    assert main(["--help"]) == 0
+    assert main(["nonsense"]) == 2
+    with pytest.raises(SystemExit):
+        main(["reproduce", "table1", "--seeds", "0"])  # ValueError from the config → tyro exits
+    proc = subprocess.run([sys.executable, "-m", "cbfrl", "--help"], capture_output=True, text=True, check=True)
+    assert "reproduce" in proc.stdout
+
+
+def test_record_format_is_checked(tmp_path):
+    path = tmp_path / "r.json"
+    records.write_record(path, "x", {"a": 1})
+    assert records.read_record(path)["a"] == 1
+    path.write_text(json.dumps({"format": records.RECORD_FORMAT, "version": 99}))
+    with pytest.raises(ValueError, match="version"):
+        records.read_record(path)
+    path.write_text("{}")
+    with pytest.raises(ValueError, match="not a cbfrl run record"):
+        records.read_record(path)
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files behind

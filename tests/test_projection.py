@@ -1,0 +1,221 @@
+"""The projector against a trusted solver (DAQP) and an LP (HiGHS), plus its invariants."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import cbfrl
+from tests.qp_instances import KINDS, daqp_solve, generate, least_violation
+
+FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 8), (8, 20), (8, 32)]
+N_INSTANCES = 10_000
+
+
+def check_against_reference(inst, res, *, boxed=True, n_kkt=None):
+    """|u − u_ref| ≤ 1e-6, violation ≤ 1e-9, KKT with DAQP's multipliers, infeasibility agreement
+    and, for infeasible sets, the least-violation value against an LP."""
+    u = np.asarray(res.u)
+    n, _, d = inst.A.shape
+    lo = inst.lo if boxed else np.full((n, d), -np.inf)
+    hi = inst.hi if boxed else np.full((n, d), np.inf)
+    worst_u, worst_viol, worst_kkt, n_infeasible = 0.0, 0.0, 0.0, 0
+    for i in range(n):
+        u_ref, lam, lam_box, status = daqp_solve(inst.u_hat[i], inst.A[i], inst.b[i], lo[i], hi[i])
+        if status == "optimal":
+            assert bool(res.feasible[i]), f"instance {i} ({KINDS[inst.kind[i]]}) is feasible"
+            worst_u = max(worst_u, np.abs(u[i] - u_ref).max())
+            viol = np.max(inst.A[i] @ u[i] - inst.b[i], initial=0.0)
+            worst_viol = max(worst_viol, viol)
+            # stationarity and complementarity of our u with the reference multipliers
+            stat = u[i] - inst.u_hat[i] + inst.A[i].T @ lam + lam_box
+            comp = np.abs(lam * (inst.A[i] @ u[i] - inst.b[i])).max(initial=0.0)
+            worst_kkt = max(worst_kkt, np.abs(stat).max(), comp)
+        else:
+            n_infeasible += 1
+            assert not bool(res.feasible[i]), f"instance {i} ({KINDS[inst.kind[i]]}) is infeasible"
+            norms = np.linalg.norm(inst.A[i], axis=1)
+            keep = norms > 0
+            ours = np.max((inst.A[i][keep] @ u[i] - inst.b[i][keep]) / norms[keep], initial=-np.inf)
+            ref = least_violation(inst.A[i], inst.b[i], lo[i], hi[i])
+            assert ours <= ref + 1e-6, f"instance {i}: max violation {ours} vs LP optimum {ref}"
+            assert np.all(u[i] >= lo[i] - 1e-12) and np.all(u[i] <= hi[i] + 1e-12)
+        assert np.all(np.isfinite(u[i]))
+    assert worst_u <= 1e-6, worst_u
+    assert worst_viol <= 1e-9, worst_viol
+    assert worst_kkt <= 1e-6, worst_kkt
+    return n_infeasible
+
+
+@pytest.mark.parametrize(("d", "m"), FAMILIES)
+def test_matches_daqp_on_random_and_degenerate_instances(d, m):
+    rng = np.random.default_rng(100 * d + m)
+    inst = generate(rng, N_INSTANCES, d, m)
+    res = cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
+    n_infeasible = check_against_reference(inst, res)
+    # the empty kind (and some random draws) must actually exercise the infeasible path
+    assert n_infeasible >= (N_INSTANCES // len(KINDS) if m >= 2 else 0)
+    # the record is consistent with u
+    np.testing.assert_allclose(res.correction, np.linalg.norm(np.asarray(res.u) - inst.u_hat, axis=1), atol=1e-12)
+    assert res.active.shape == (N_INSTANCES, m)
+
+
+@pytest.mark.parametrize(("d", "m"), [(2, 1), (3, 1), (2, 4), (6, 8)])
+def test_matches_daqp_without_a_box(d, m):
+    rng = np.random.default_rng(7 * d + m)
+    inst = generate(rng, 2_000, d, m, kinds=("random", "inside", "parallel", "duplicated", "empty"))
+    res = cbfrl.project(inst.u_hat, inst.A, inst.b)
+    check_against_reference(inst, res, boxed=False)
+
+
+def test_zero_rows_and_box_only():
+    u_hat = np.array([[2.0, -3.0], [0.5, 0.5]])
+    res = cbfrl.project(u_hat, np.zeros((2, 0, 2)), np.zeros((2, 0)), -1.0, 1.0)
+    np.testing.assert_array_equal(res.u, [[1.0, -1.0], [0.5, 0.5]])
+    assert bool(res.feasible.all())
+    # a zero row with b < 0 can never hold: infeasible, u still in the box and finite
+    res = cbfrl.project(u_hat, np.zeros((2, 1, 2)), -np.ones((2, 1)), -1.0, 1.0)
+    assert not bool(res.feasible.any())
+    np.testing.assert_array_equal(res.violation, [1.0, 1.0])
+
+
+def test_halfspace_closed_form_numbers():
+    # argmin ‖u − (1, 2)‖² s.t. (3, 4)·u ≤ 5 = (7/25, 26/25)
+    u = cbfrl.project_halfspace(jnp.array([1.0, 2.0]), jnp.array([3.0, 4.0]), 5.0)
+    np.testing.assert_allclose(u, [7 / 25, 26 / 25], rtol=0, atol=1e-15)
+    res = cbfrl.project(np.array([1.0, 2.0]), np.array([[3.0, 4.0]]), np.array([5.0]))
+    np.testing.assert_allclose(res.u, [7 / 25, 26 / 25], atol=1e-15)
+    np.testing.assert_allclose(res.correction, np.hypot(1 - 7 / 25, 2 - 26 / 25), atol=1e-15)
+    assert bool(res.active[0])
+
+
+def test_idempotent_and_batched_equals_looped():
+    rng = np.random.default_rng(3)
+    inst = generate(rng, 64, 3, 6, kinds=("random", "parallel", "duplicated", "slab"))
+    res = cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
+    again = cbfrl.project(res.u, inst.A, inst.b, inst.lo, inst.hi)
+    np.testing.assert_allclose(again.u, res.u, atol=1e-12)
+    np.testing.assert_allclose(again.correction, 0, atol=1e-12)
+    for i in range(16):
+        for convert in (jnp.asarray, np.asarray):  # jitted and host (DAQP) single-problem paths
+            one = cbfrl.project(*(convert(x[i]) for x in inst[:5]))
+            np.testing.assert_allclose(one.u, res.u[i], atol=1e-12)
+            assert one.u.shape == (3,) and one.feasible.shape == () and one.active.shape == (6,)
+            np.testing.assert_array_equal(one.active, res.active[i])
+
+
+def test_broadcasting_and_large_batches_in_chunks():
+    rng = np.random.default_rng(4)
+    n = cbfrl.projection.CHUNK + 37  # more than one chunk, not a multiple of it
+    A = rng.normal(size=(4, 2))
+    b = rng.uniform(0.1, 1, size=4)
+    u_hat = rng.normal(size=(n, 2)) * 2
+    res = cbfrl.project(u_hat, A, b, -1.0, 1.0)  # one constraint set shared by the batch
+    assert res.u.shape == (n, 2)
+    ref = cbfrl.project(u_hat[-50:], np.broadcast_to(A, (50, 4, 2)), np.broadcast_to(b, (50, 4)), -1.0, 1.0)
+    np.testing.assert_allclose(res.u[-50:], ref.u, atol=1e-14)
+    nested = cbfrl.project(u_hat[:12].reshape(3, 4, 2), A, b, -1.0, 1.0)
+    np.testing.assert_allclose(nested.u.reshape(12, 2), res.u[:12], atol=1e-14)
+
+
+def test_inside_jit_and_vmap():
+    A, b = jnp.array([[1.0, 1.0]]), jnp.array([1.0])
+    f = jax.jit(jax.vmap(lambda u: cbfrl.project(u, A, b, -1.0, 1.0).u))
+    u = f(jnp.array([[1.0, 1.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(u, [[0.5, 0.5], [0.0, 0.0]], atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"u_hat": [np.nan, 0.0]}, "u_hat"),
+        ({"A": [[np.inf, 0.0]]}, "A"),
+        ({"b": [np.nan]}, "b"),
+        ({"lo": [0.0, 2.0], "hi": [1.0, 1.0]}, "lo > hi"),
+        ({"lo": [np.nan, 0.0]}, "lo"),
+        ({"A": [[1.0, 0.0, 0.0]]}, "A"),
+        ({"b": [1.0, 2.0]}, "b"),
+        ({"hi": [1.0, 1.0, 1.0]}, "hi"),
+        ({"u_hat": np.zeros((3, 2)), "A": np.zeros((2, 1, 2)), "b": np.zeros((2, 1))}, "broadcast"),
+        ({"u_hat": np.zeros(0), "A": np.zeros((1, 0)), "b": np.zeros(1)}, "u_hat"),
+    ],
+)
+def test_bad_inputs_raise_value_error_naming_the_argument(kwargs, name):
+    args = {"u_hat": [0.0, 0.0], "A": [[1.0, 0.0]], "b": [1.0], "lo": -1.0, "hi": 1.0} | kwargs
+    with pytest.raises(ValueError, match=name):
+        cbfrl.project(**args)
+
+
+def test_float32_inputs_stay_float32_and_accurate():
+    rng = np.random.default_rng(5)
+    inst = generate(rng, 500, 2, 4, kinds=("random",))
+    res = cbfrl.project(*(x.astype(np.float32) for x in inst[:5]))
+    assert res.u.dtype == jnp.float32
+    ref = cbfrl.project(*inst[:5])
+    np.testing.assert_allclose(res.u, ref.u, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# property-based invariants
+
+# a few shapes only: each new (d, m) compiles the projector once
+problems = st.sampled_from([1, 2, 4]).flatmap(
+    lambda d: st.tuples(
+        hnp.arrays(np.float64, d, elements=st.floats(-3, 3)),
+        st.sampled_from([0, 3, 6]).flatmap(lambda m: hnp.arrays(np.float64, (m, d), elements=st.floats(-2, 2))),
+        st.floats(0.1, 2.0),
+        st.integers(0, 2**31 - 1),
+    )
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(problems)
+def test_invariants(problem):
+    """Feasible problems: u is feasible, and no sampled feasible point is closer to û (the
+    variational inequality (û − u)·(y − u) ≤ 0 of a projection); idempotence; box respected."""
+    u_hat, A, half_width, seed = problem
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.5, 0.5, size=u_hat.shape) * half_width
+    b = A @ c + rng.uniform(0, 1, size=A.shape[0])  # c is feasible, so the set is non-empty
+    lo, hi = -half_width, half_width
+    # jax arrays take the jitted solver, a single numpy problem the host (DAQP) path: both exact
+    for convert in (jnp.asarray, np.asarray):
+        res = cbfrl.project(convert(u_hat), convert(A), convert(b), lo, hi)
+        u = np.asarray(res.u)
+        assert bool(res.feasible)
+        assert float(res.violation) <= 1e-9
+        assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
+        ys = rng.uniform(lo, hi, size=(64, u.size))
+        ys = ys[np.all(ys @ A.T <= b, axis=1)] if A.size else ys
+        for y in np.vstack([ys, c[None]]):
+            assert (u_hat - u) @ (y - u) <= 1e-9 * (1 + np.abs(u_hat).max())
+        again = cbfrl.project(convert(u), convert(A), convert(b), lo, hi)
+        np.testing.assert_allclose(again.u, u, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------------
+# discrete actions
+
+
+def test_safe_argmax_picks_best_safe_action_and_flags_empty_sets():
+    q = jnp.array([[3.0, 2.0, 1.0], [3.0, 2.0, 1.0], [0.0, 5.0, 4.0]])
+    safe = jnp.array([[False, True, True], [True, True, True], [False, False, False]])
+    violation = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.5, 2.0, 0.5]])
+    out = cbfrl.safe_argmax(q, safe, violation)
+    np.testing.assert_array_equal(out.action, [1, 0, 2])  # empty set: least violation, then best q
+    np.testing.assert_array_equal(out.feasible, [True, True, False])
+    np.testing.assert_array_equal(out.corrected, [True, False, True])
+    # without a violation measure the empty set falls back to the unconstrained argmax
+    np.testing.assert_array_equal(cbfrl.safe_argmax(q, safe).action, [1, 0, 1])
+    np.testing.assert_array_equal(cbfrl.safe_mask(violation), safe | (violation <= 0))
+
+
+def test_safe_argmax_checks_shapes():
+    with pytest.raises(ValueError, match="same shape"):
+        cbfrl.safe_argmax(jnp.zeros((2, 3)), jnp.ones((2, 4), bool))
+    with pytest.raises(ValueError, match="violation"):
+        cbfrl.safe_argmax(jnp.zeros(3), jnp.ones(3, bool), jnp.zeros(4))
