@@ -7,8 +7,10 @@ the "random" kind of ``tests/qp_instances.py`` (rows through a box point with ma
 so the box and several rows are active). The references solve one problem per Python call, reusing
 their workspaces where the API allows (DAQP ``Model``, OSQP ``update``); each is timed on up to
 ``--ref-problems`` problems of the batch and reported per problem. Ours is one call on the whole
-batch from numpy (validation, transfer and the jitted solve; compilation excluded, done once
-before). Errors are max |u − u_daqp| over the timed problems. Everything in float64.
+batch from numpy (validation, transfer, the jitted solve and the copy back; compilation excluded,
+done once before; a single numpy problem goes to DAQP on the host), and once more from arrays
+already on the device ("on-device", as inside a training loop). Speed-up: the fastest reference's
+time per problem over ours. Errors are max |u − u_daqp| over the timed problems. Float64.
 """
 
 from __future__ import annotations
@@ -115,13 +117,13 @@ def ref_clarabel(inst, idx):
 REFERENCES = {"daqp": ref_daqp, "quadprog": ref_quadprog, "osqp": ref_osqp, "clarabel": ref_clarabel}
 
 
-def time_ours(inst, repeats: int) -> float:
-    args = inst.u_hat, inst.A, inst.b, inst.lo, inst.hi
-    cbfrl.project(*args).u.block_until_ready()  # compile
+def time_ours(args, repeats: int) -> float:
+    """Best of ``repeats`` calls (compilation done before); the result is fetched to the host."""
+    np.asarray(cbfrl.project(*args).u)
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        cbfrl.project(*args).u.block_until_ready()
+        np.asarray(cbfrl.project(*args).u)
         best = min(best, time.perf_counter() - t)
     return best
 
@@ -133,8 +135,9 @@ def main() -> None:
     parser.add_argument("--families", type=str, nargs="+", default=[f"{d},{m}" for d, m in FAMILIES])
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'ours /s':>10}"
-    header += "".join(f" {name + ' µs':>12}" for name in REFERENCES) + f" {'speed-up':>9} {'max err':>9}"
+    header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'on-device':>9} {'ours /s':>10}"
+    header += "".join(f" {name + ' µs':>12}" for name in REFERENCES)
+    header += f" {'speed-up':>9} {'on-device':>9} {'max err':>9}"
     print(header)
     rows = []
     for fam in args.families:
@@ -142,9 +145,15 @@ def main() -> None:
         for batch in args.batches:
             inst = generate(rng, batch, d, m, kinds=("random",))
             repeats = 200 if batch == 1 else (20 if batch <= 4096 else 5)
-            ours = time_ours(inst, repeats) / batch
-            u = np.asarray(cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi).u)
+            host_args = (inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
+            if batch == 1:  # one problem as a user passes it, (d,), (m, d), (m,): the host path
+                host_args = tuple(x[0] for x in host_args)
+            ours = time_ours(host_args, repeats) / batch
+            # the same batch already in device arrays, as inside a training loop (no host checks)
+            ours_dev = time_ours(tuple(jax.device_put(x) for x in host_args), repeats) / batch
+            u = np.asarray(cbfrl.project(*host_args).u).reshape(batch, d)
             idx = np.arange(min(batch, args.ref_problems))
+            idx = np.resize(idx, max(len(idx), 200))  # small batches: time 200 calls
             per = {}
             ref_u = None
             for name, fn in REFERENCES.items():
@@ -154,9 +163,9 @@ def main() -> None:
                     ref_u = x
             fastest = min(per.values())
             err = float(np.abs(u[idx] - ref_u).max())
-            line = f"{f'({d}, {m})':>8} {batch:>6} {ours * 1e6:>9.3f} {1 / ours:>10.3g}"
+            line = f"{f'({d}, {m})':>8} {batch:>6} {ours * 1e6:>9.3f} {ours_dev * 1e6:>9.3f} {1 / ours:>10.3g}"
             line += "".join(f" {per[name] * 1e6:>12.2f}" for name in REFERENCES)
-            line += f" {fastest / ours:>8.1f}x {err:>9.1e}"
+            line += f" {fastest / ours:>8.1f}x {fastest / ours_dev:>8.1f}x {err:>9.1e}"
             print(line, flush=True)
             rows.append((d, m, batch, ours, per, err))
     # how the cost grows: per-problem time at the largest batch against rows and dims

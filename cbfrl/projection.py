@@ -341,9 +341,7 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
     m = A.shape[1]
     d = u_hat.shape[1]
     if m == 0:
-        u = jnp.clip(u_hat, lo, hi)
-        active = jnp.zeros((u.shape[0], 0), bool)
-        return _record(u_hat, u, A, b, jnp.ones(u.shape[0], bool), active)
+        return _record(u_hat, jnp.clip(u_hat, lo, hi), A, b, jnp.ones(u_hat.shape[0], bool))
     if d == 1:
         u, feasible = _interval(u_hat, A, b, lo, hi)
     elif m == 1 and not boxed:
@@ -356,9 +354,7 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
         lambda: u,
         lambda: jnp.where(feasible[:, None], u, _least_violation(u_hat, A, b, lo, hi, boxed)),
     )
-    tol = _tolerance(u_hat, b)
-    active = jnp.abs(_rows_at(A, u) - b) <= 10 * tol[:, None] * (1 + _row_norms(A))
-    return _record(u_hat, u, A, b, feasible, active)
+    return _record(u_hat, u, A, b, feasible)
 
 
 def _all_equal(x, value) -> bool:
@@ -366,10 +362,16 @@ def _all_equal(x, value) -> bool:
     return _is_concrete(x) and bool(np.all(np.asarray(x) == value))
 
 
-def _record(u_hat, u, A, b, feasible, active) -> Projection:
-    violation = jnp.max(_rows_at(A, u) - b, axis=-1, initial=0.0)
-    correction = jnp.sqrt(jnp.sum((u - u_hat) ** 2, axis=-1))
-    return Projection(u=u, correction=correction, violation=jnp.maximum(violation, 0), feasible=feasible, active=active)
+def _record(u_hat, u, A, b, feasible) -> Projection:
+    residual = _rows_at(A, u) - b
+    active = jnp.abs(residual) <= 10 * _tolerance(u_hat, b)[:, None] * (1 + _row_norms(A))
+    return Projection(
+        u=u,
+        correction=jnp.sqrt(jnp.sum((u - u_hat) ** 2, axis=-1)),
+        violation=jnp.maximum(jnp.max(residual, axis=-1, initial=0.0), 0),
+        feasible=feasible,
+        active=active,
+    )
 
 
 def _rows_at(A, u):
