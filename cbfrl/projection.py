@@ -357,37 +357,37 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
     return _record(u_hat, u, A, b, feasible)
 
 
+def _batch_last(A, b, u):
+    """``(B, m, d), (B, m), (B, d) → (m, d, B), (m, B), (d, B)``: reductions over the short axes
+    then run element-wise across the batch (reductions over a short minor axis are slow on CPU)."""
+    return jnp.transpose(A, (1, 2, 0)), b.T, u.T
+
+
 def _all_equal(x, value) -> bool:
     """True when x is concrete and every entry equals value (a static fact for dispatch)."""
     return _is_concrete(x) and bool(np.all(np.asarray(x) == value))
 
 
 def _record(u_hat, u, A, b, feasible) -> Projection:
-    residual = _rows_at(A, u) - b
-    active = jnp.abs(residual) <= 10 * _tolerance(u_hat, b)[:, None] * (1 + _row_norms(A))
+    At, bt, ut = _batch_last(A, b, u)
+    residual = jnp.sum(At * ut[None], axis=1) - bt  # (m, B)
+    tol = _tolerance(u_hat.T, bt)
+    active = jnp.abs(residual) <= 10 * tol * (1 + jnp.sqrt(jnp.sum(At * At, axis=1)))
     return Projection(
         u=u,
-        correction=jnp.sqrt(jnp.sum((u - u_hat) ** 2, axis=-1)),
-        violation=jnp.maximum(jnp.max(residual, axis=-1, initial=0.0), 0),
+        correction=jnp.sqrt(jnp.sum((ut - u_hat.T) ** 2, axis=0)),
+        violation=jnp.maximum(jnp.max(residual, axis=0, initial=0.0), 0),
         feasible=feasible,
-        active=active,
+        active=active.T,
     )
 
 
-def _rows_at(A, u):
-    """``A u`` batched, ``(B, m, d), (B, d) → (B, m)`` (a broadcast sum: batched dots are slow on CPU)."""
-    return jnp.sum(A * u[:, None, :], axis=-1)
-
-
-def _row_norms(A):
-    return jnp.sqrt(jnp.sum(A * A, axis=-1))
-
-
-def _tolerance(u_hat, b):
-    """Per-problem absolute tolerance on (unit-row) violations: 1000 ulps of the problem's scale,
-    above the drift of the iterate over many rank-1 updates (2e-13 × scale in float64)."""
-    eps = jnp.finfo(u_hat.dtype).eps
-    scale = 1 + jnp.maximum(jnp.max(jnp.abs(u_hat), axis=-1), jnp.max(jnp.abs(b), axis=-1, initial=0.0))
+def _tolerance(u, b):
+    """Per-problem absolute tolerance on (unit-row) violations, ``u: (d, B), b: (m, B) → (B,)``:
+    1000 ulps of the problem's scale, above the drift of the iterate over many rank-1 updates
+    (2e-13 × scale in float64)."""
+    eps = jnp.finfo(u.dtype).eps
+    scale = 1 + jnp.maximum(jnp.max(jnp.abs(u), axis=0), jnp.max(jnp.abs(b), axis=0, initial=0.0))
     return 1e3 * eps * scale
 
 
@@ -402,7 +402,7 @@ def _interval(u_hat, A, b, lo, hi):
     ratio = b / jnp.where(a != 0, a, 1)
     upper = jnp.minimum(hi[:, 0], jnp.min(jnp.where(pos, ratio, jnp.inf), axis=1))
     lower = jnp.maximum(lo[:, 0], jnp.max(jnp.where(neg, ratio, -jnp.inf), axis=1))
-    tol = _tolerance(u_hat, b)
+    tol = _tolerance(u_hat.T, b.T)
     ok_zero = jnp.all(pos | neg | (b >= -tol[:, None]), axis=1)
     feasible = (lower <= upper + tol) & ok_zero
     u = jnp.clip(u0, lower, jnp.maximum(lower, upper))
@@ -431,19 +431,20 @@ class _GIState(NamedTuple):
 
 def _active_set(u_hat, A, b, lo, hi, boxed):
     """Unit rows in batch-last layout → dual active-set solve → (u, feasible)."""
-    C, e = _unit_rows(A, b)
-    u, infeasible, _ = _gi_solve(jnp.transpose(C, (1, 2, 0)), e.T, u_hat.T, lo.T, hi.T, _tolerance(u_hat, b), boxed)
+    At, bt, ut = _batch_last(A, b, u_hat)
+    C, e = _unit_rows(At, bt)
+    u, infeasible, _ = _gi_solve(C, e, ut, lo.T, hi.T, _tolerance(ut, bt), boxed)
     return u.T, ~infeasible
 
 
 def _unit_rows(A, b):
-    """Rows scaled to unit normals: ``(B, m, d), (B, m)``.
+    """Rows scaled to unit normals, batch-last: ``(m, d, B), (m, B)``.
 
     Zero rows become the inert row 0·u ≤ +inf when 0 ≤ b, and stay as 0·u ≤ b < 0 (infeasible).
     """
-    norms = _row_norms(A)
+    norms = jnp.sqrt(jnp.sum(A * A, axis=1))
     zero = norms == 0
-    An = A / jnp.where(zero, 1, norms)[..., None]
+    An = A / jnp.where(zero, 1, norms)[:, None]
     bn = jnp.where(zero, jnp.where(b >= 0, jnp.inf, b), b / jnp.where(zero, 1, norms))
     return An, bn
 
@@ -458,36 +459,64 @@ def _stored(keep, fn, *args):
     return lax.cond(keep, fn, fn, *args)
 
 
-def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
-    """Goldfarb-Idnani dual active set for ``min ½‖u − u0‖² s.t. C u ≤ e, lo ≤ u ≤ hi``.
+class _GIConsts(NamedTuple):
+    """The problem data of :func:`_gi_solve`, as lists of (B,) arrays."""
 
-    ``C: (m, d, B)`` unit rows, ``e: (m, B)``, ``u0, lo, hi: (d, B)``, ``tol: (B,)``; the box is
-    left out when ``boxed`` is False. Returns ``u: (d, B)`` and an infeasibility flag ``(B,)``.
+    C: list  # m × d unit rows
+    e: list  # m right-hand sides
+    lo: list  # d lower bounds
+    hi: list  # d upper bounds
+    tol: Array  # (B,) violation tolerance
 
-    Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). The start
-    is the box solution ``clip(u0, lo, hi)`` with the clipped bounds active and multipliers
-    ``|u0 − u|`` (dual feasible, so valid for the method). Each iteration either adds the most
-    violated row p (full step) or drops the active row whose multiplier reaches zero first
-    (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
-    ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
 
-    Written for XLA on CPU (DESIGN.md §4): every quantity is a (B,) vector and the small axes are
-    unrolled in Python, because element-wise work across the batch vectorises far better than
-    reductions or gathers over axes of length 2-36; and the iteration is cut into stages whose
-    results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
-    intermediate into all its consumers and recompute it there (up to d⁴ work per step).
-    """
-    m, d, B = C.shape
-    dtype = C.dtype
+# Compaction of the active-set loop: once at most 1/COMPACT of a batch is still iterating, the live
+# problems move into a batch COMPACT times smaller, down to MIN_COMPACT problems. Each level is a
+# loop of its own in the compiled program; small batches (as inside a training step) use one.
+COMPACT = 4
+MIN_COMPACT = 128
+
+
+def _gi_run(consts: _GIConsts, s: _GIState, boxed: bool, max_iter: int, compact: bool = True) -> _GIState:
+    """Iterate until every problem has converged, moving the unfinished ones into a smaller batch
+    whenever few enough remain (their iterates are unchanged by the move, so the result is the
+    same as iterating the whole batch, at a cost that follows the mean number of steps)."""
+    B = consts.tol.shape[0]
+    sub = B // COMPACT
+    nested = compact and sub >= MIN_COMPACT
+    body = _gi_body(consts, boxed)
+
+    def go_on(s):
+        live = jnp.sum(~s.done)
+        return (s.it < max_iter) & (live > (sub if nested else 0))
+
+    s = lax.while_loop(go_on, body, s)
+    if not nested:
+        return s
+
+    def shrink(s):
+        # at most `sub` problems are live; padding repeats index 0, whose copies (live or done)
+        # evolve identically, so writing them back in any order gives the same values
+        idx = jnp.nonzero(~s.done, size=sub, fill_value=0)[0]
+        take = lambda x: x[idx] if x.ndim == 1 else x  # noqa: E731
+        inner = _gi_run(jax.tree.map(take, consts), jax.tree.map(take, s), boxed, max_iter)
+        return jax.tree.map(lambda x, y: x.at[idx].set(y) if x.ndim == 1 else y, s, inner)
+
+    live = jnp.sum(~s.done)
+    return lax.cond((live > 0) & (live <= sub) & (s.it < max_iter), shrink, lambda s: s, s)
+
+
+def _gi_body(consts: _GIConsts, boxed: bool):
+    """One step of :func:`_gi_solve` for the batch of ``consts``."""
+    C, e, lo, hi, tol = consts
+    m, d = len(C), len(lo)
+    B = tol.shape[0]
+    dtype = tol.dtype
     eps = jnp.finfo(dtype).eps
     # ‖z‖² (squared sine of the angle to the active rows' span) below this counts as dependent:
     # adding a nearly dependent row would make G⁻¹ ill-conditioned, and later rank-1 downdates
     # would then cancel catastrophically
     zz_min = jnp.sqrt(eps)
     n_rows = m + 2 * d if boxed else m
-    max_iter = 4 * (n_rows + d) + 8 if max_iter is None else max_iter
-    C = [[C[j, i] for i in range(d)] for j in range(m)]
-    e, lo, hi = list(e), list(lo), list(hi)
     zero = jnp.zeros((B,), dtype)
     D = range(d)
 
@@ -591,6 +620,38 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
         s = update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk)
         return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
 
+    return body
+
+
+def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None, compact=True):
+    """Goldfarb-Idnani dual active set for ``min ½‖u − u0‖² s.t. C u ≤ e, lo ≤ u ≤ hi``.
+
+    ``C: (m, d, B)`` unit rows, ``e: (m, B)``, ``u0, lo, hi: (d, B)``, ``tol: (B,)``; the box is
+    left out when ``boxed`` is False. Returns ``u: (d, B)`` and an infeasibility flag ``(B,)``.
+
+    Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). The start
+    is the box solution ``clip(u0, lo, hi)`` with the clipped bounds active and multipliers
+    ``|u0 − u|`` (dual feasible, so valid for the method). Each iteration either adds the most
+    violated row p (full step) or drops the active row whose multiplier reaches zero first
+    (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
+    ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
+
+    Written for XLA on CPU (DESIGN.md §4): every quantity is a (B,) vector and the small axes are
+    unrolled in Python, because element-wise work across the batch vectorises far better than
+    reductions or gathers over axes of length 2-36; and the iteration is cut into stages whose
+    results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
+    intermediate into all its consumers and recompute it there (up to d⁴ work per step).
+    The batch shrinks as it converges (:func:`_gi_run`), so the cost follows the mean number of
+    steps rather than the worst problem's.
+    """
+    m, d, B = C.shape
+    dtype = C.dtype
+    n_rows = m + 2 * d if boxed else m
+    max_iter = 4 * (n_rows + d) + 8 if max_iter is None else max_iter
+    consts = _GIConsts(C=[[C[j, i] for i in range(d)] for j in range(m)], e=list(e), lo=list(lo), hi=list(hi), tol=tol)
+    lo, hi = consts.lo, consts.hi
+    zero = jnp.zeros((B,), dtype)
+    D = range(d)
     if boxed:
         # warm start at the box solution, its clipped bounds active (slot i holds coordinate i)
         u = [jnp.clip(u0[i], lo[i], hi[i]) for i in D]
@@ -619,7 +680,7 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None):
         infeasible=jnp.zeros((B,), bool),
         it=jnp.zeros((), jnp.int32),
     )
-    s = lax.while_loop(lambda s: (s.it < max_iter) & ~jnp.all(s.done), body, init)
+    s = _gi_run(consts, init, boxed, max_iter, compact)
     # One refinement on the final active set removes the drift of the rank-1 updates:
     # u ← u − Nᵀ G⁻¹ (N u − e) restores N u = e exactly (to rounding).
     resid = [jnp.where(s.used[k], _sum([s.N[k][i] * s.u[i] for i in D]) - s.e[k], 0) for k in D]
@@ -641,19 +702,22 @@ def _least_violation(u_hat, A, b, lo, hi, boxed):
     by u and are left out.
     """
     n, m, d = A.shape
-    An, bn = _unit_rows(A, b)
+    At, bt, ut = _batch_last(A, b, u_hat)
+    lot, hit = lo.T, hi.T
+    An, bn = _unit_rows(At, bt)
     bn = jnp.where(jnp.isfinite(bn), bn, jnp.inf)  # zero rows: out
-    finite_box = jnp.where(jnp.isfinite(lo), jnp.abs(lo), 0) + jnp.where(jnp.isfinite(hi), jnp.abs(hi), 0)
+    finite_box = jnp.where(jnp.isfinite(lot), jnp.abs(lot), 0) + jnp.where(jnp.isfinite(hit), jnp.abs(hit), 0)
     scale = (
         1
-        + jnp.max(jnp.abs(u_hat), axis=1)
-        + jnp.max(jnp.where(jnp.isfinite(bn), jnp.abs(bn), 0), axis=1)
-        + jnp.max(finite_box, axis=1)
+        + jnp.max(jnp.abs(ut), axis=0)
+        + jnp.max(jnp.where(jnp.isfinite(bn), jnp.abs(bn), 0), axis=0)
+        + jnp.max(finite_box, axis=0)
     )
-    lift, e = _unit_rows(jnp.concatenate([An, -jnp.ones((n, m, 1), A.dtype)], axis=2), bn)
-    u1 = jnp.concatenate([u_hat, -_INFEASIBLE_PENALTY * scale[:, None]], axis=1)
-    inf = jnp.full((n, 1), jnp.inf, A.dtype)
-    lo1, hi1 = jnp.concatenate([lo, -inf], axis=1), jnp.concatenate([hi, inf], axis=1)
+    lift, e = _unit_rows(jnp.concatenate([An, -jnp.ones((m, 1, n), A.dtype)], axis=1), bn)
+    u1 = jnp.concatenate([ut, -_INFEASIBLE_PENALTY * scale[None]], axis=0)
+    inf = jnp.full((1, n), jnp.inf, A.dtype)
+    lo1, hi1 = jnp.concatenate([lot, -inf], axis=0), jnp.concatenate([hit, inf], axis=0)
     tol = 1e3 * jnp.finfo(A.dtype).eps * scale * _INFEASIBLE_PENALTY
-    u, _, _ = _gi_solve(jnp.transpose(lift, (1, 2, 0)), e.T, u1.T, lo1.T, hi1.T, tol, boxed)
+    # no compaction here: this rarely-taken path is not worth its extra compile time
+    u, _, _ = _gi_solve(lift, e, u1, lo1, hi1, tol, boxed, compact=False)
     return jnp.clip(u.T[:, :d], lo, hi)
