@@ -79,7 +79,9 @@ def run(cfg: Table1, console: Console | None = None) -> dict:
                 "ner_final": np.asarray(m.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
                 "spi": np.asarray(metrics.spi(steps, cfg.agent.horizon)).tolist(),
                 "violations": np.asarray(m.violated.sum(axis=1)).tolist(),
-                "correction_rate": (np.asarray(m.corrections).sum(axis=1) / steps.sum(axis=1)).tolist(),
+                "correction_rate": np.asarray(
+                    metrics.correction_rate(m.corrections.sum(axis=1), steps.sum(axis=1))
+                ).tolist(),
                 "eval_episode": np.asarray(m.eval_episode[0]).tolist(),
                 "ner_curve": np.asarray(m.ner).tolist(),
             }
