@@ -182,7 +182,8 @@ def _project_one_host(u_hat, A, b, lo, hi) -> Projection | None:
     residual = A0 @ x - b0
     scale = 1 + max(np.abs(u0).max(), np.abs(b0).max(initial=0.0))
     tol = 1e4 * np.finfo(np.float64).eps * scale * (1 + np.sqrt((A0 * A0).sum(axis=1)))
-    dtype = np.result_type(u_hat, A, b, np.float32) if hasattr(u_hat, "dtype") else np.float64
+    # the result keeps the inputs' float precision (lists and ints give float64)
+    dtype = np.result_type(*(getattr(x, "dtype", np.float64) for x in (u_hat, A, b)), np.float32)
     return Projection(
         u=x.astype(dtype, copy=False),
         correction=np.asarray(np.sqrt(((x - u0) ** 2).sum()), dtype),

@@ -149,6 +149,15 @@ def test_bad_inputs_raise_value_error_naming_the_argument(kwargs, name):
         cbfrl.project(**args)
 
 
+def test_single_host_problem_from_mixed_inputs():
+    # lists, ints and float32 arrays mixed in one call: float32 wins only when nothing is wider
+    res = cbfrl.project(np.array([1.0, 2.0], np.float32), [[3, 4]], [5.0])
+    np.testing.assert_allclose(res.u, [7 / 25, 26 / 25], rtol=1e-6)
+    assert res.u.dtype == np.float64
+    res = cbfrl.project(np.array([1.0, 2.0], np.float32), np.array([[3, 4]], np.float32), np.float32([5]))
+    assert res.u.dtype == np.float32
+
+
 def test_float32_inputs_stay_float32_and_accurate():
     rng = np.random.default_rng(5)
     inst = generate(rng, 500, 2, 4, kinds=("random",))
