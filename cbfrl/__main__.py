@@ -1,4 +1,4 @@
-"""Command line: ``cbfrl reproduce table1 [--seeds 5] [--out DIR]`` (also ``python -m cbfrl``)."""
+"""Command line: ``cbfrl reproduce {table1,table2} [--seeds 5] [--out DIR]`` (also ``python -m cbfrl``)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ USAGE = """usage: cbfrl COMMAND ...
 
 commands:
   reproduce TABLE   run one of the paper's experiments and print ours beside the paper's numbers
-                    (tables: table1)
+                    (tables: table1, table2)
 
   cbfrl reproduce table1 --help   for the options of one table
 """
@@ -23,10 +23,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = argv[0], argv[1:]
     if command == "reproduce":
-        from cbfrl.experiments import table1
+        from cbfrl.experiments import table1, table2
 
-        cfg = tyro.extras.subcommand_cli_from_dict({"table1": table1.Table1}, args=rest, prog="cbfrl reproduce")
-        table1.main(cfg)
+        tables = {"table1": table1.Table1, "table2": table2.Table2}
+        cfg = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
+        {table1.Table1: table1.main, table2.Table2: table2.main}[type(cfg)](cfg)
         return 0
     print(f"cbfrl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2

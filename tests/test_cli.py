@@ -49,3 +49,28 @@ def test_record_format_is_checked(tmp_path):
     with pytest.raises(ValueError, match="not a cbfrl run record"):
         records.read_record(path)
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files behind
+
+
+def test_reproduce_table2_tiny_budget_writes_record_curves_and_figure(tmp_path):
+    """In a fresh process, as a user runs it (float32; this test session runs float64)."""
+    out = tmp_path / "t2"
+    args = ["reproduce", "table2", "--seeds", "1", "--steps-scale", "0.02", "--last-evals", "2", "--out", str(out)]
+    proc = subprocess.run([sys.executable, "-m", "cbfrl", *args], capture_output=True, text=True, check=True)
+    printed = proc.stdout
+    assert "Table 2" in printed and "[0.927 ± 0.034]" in printed and "false-safe" in printed
+    record = records.read_record(out / "record.json")
+    assert record["experiment"] == "table2" and record["seeds"] == [0]
+    for case in ("(a)", "(b)", "(c)"):
+        for variant in ("vanilla", "projected", "ensembled"):
+            r = record["results"][case][variant]
+            assert len(r["ner_curve"]) == 1 and len(r["ner_curve"][0]) == 10
+            assert 0 <= r["spi"][0] <= 100
+        assert (
+            record["results"][case]["projected"]["violations"][0]
+            <= record["results"][case]["projected"]["empty_safe_set_steps"][0]
+        )
+        assert 0 <= record["classifier"][case]["false_safe_rate"] <= 1
+    assert record["agents"]["Acrobot-v1"]["ensembled"]["ensemble"] == 5
+    lines = (out / "curves.csv").read_text().splitlines()
+    assert lines[0] == "case,variant,seed,step,ner,return" and len(lines) == 1 + 3 * 3 * 10
+    assert (out / "figure2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

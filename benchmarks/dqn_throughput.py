@@ -1,0 +1,99 @@
+"""Our Vanilla-DQN against Stable-Baselines3's DQN on CartPole-v1, same hyperparameters, one run each.
+
+    pip install -e '.[sb3]'   # torch (use the CPU build: pip install torch==2.13.0 on this machine)
+    python benchmarks/dqn_throughput.py [--steps 50000] [--seed 0]
+
+Both train one agent for ``--steps`` environment steps with the same settings (network 64-64 ReLU,
+Adam, Huber loss, gradient clipping 10, replay buffer, batch, γ, ε schedule, train frequency, one
+gradient step per update, hard target copies at the same interval). The task is plain CartPole-v1
+for both: no barrier, episodes end as Gymnasium's do. Reported: environment steps per second
+(wall clock; ours including tracing and JIT compilation, timed after the JAX runtime has started,
+as SB3 is timed after torch is imported; SB3 with torch on 1 thread, as DESIGN.md advises on 2
+cores) and the mean return of 10 greedy evaluation episodes at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cbfrl.algos import dqn
+from cbfrl.envs import control
+
+
+def no_barrier(s):
+    """A barrier that never binds: the task is Gymnasium's CartPole-v1 as it is."""
+    return jnp.ones((1,), s.dtype)
+
+
+def ours(cfg: dqn.Config, seed: int) -> tuple[float, float]:
+    task = control.cart_pole()._replace(barrier=no_barrier)
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
+    t = time.perf_counter()
+    result = dqn.train_seeds(cfg, task, jax.random.split(jax.random.key(seed), 1))
+    jax.block_until_ready(result)
+    seconds = time.perf_counter() - t
+    return cfg.total_steps / seconds, float(result.metrics.eval_return[0, -1])
+
+
+def sb3(cfg: dqn.Config, seed: int) -> tuple[float, float]:
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    torch.set_num_threads(1)
+    env = gym.make("CartPole-v1")
+    model = DQN(
+        "MlpPolicy",
+        env,
+        learning_rate=cfg.lr,
+        buffer_size=cfg.buffer_size,
+        learning_starts=cfg.learning_starts,
+        batch_size=cfg.batch_size,
+        gamma=cfg.gamma,
+        train_freq=cfg.train_freq,
+        gradient_steps=1,
+        target_update_interval=cfg.target_update,
+        exploration_fraction=cfg.exploration_fraction,
+        exploration_initial_eps=cfg.eps_start,
+        exploration_final_eps=cfg.eps_end,
+        max_grad_norm=cfg.max_grad_norm,
+        policy_kwargs={"net_arch": list(cfg.hidden)},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    t = time.perf_counter()
+    model.learn(total_timesteps=cfg.total_steps)
+    seconds = time.perf_counter() - t
+    mean_return, _ = evaluate_policy(model, gym.make("CartPole-v1"), n_eval_episodes=10, deterministic=True)
+    return cfg.total_steps / seconds, float(mean_return)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=50_000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    cfg = dqn.Config(variant="vanilla", total_steps=args.steps, eval_every=args.steps)
+    rows = [
+        ("cbfrl (JAX, jitted run)", *ours(cfg, args.seed)),
+        ("Stable-Baselines3 DQN (torch, 1 thread)", *sb3(cfg, args.seed)),
+    ]
+    print(f"CartPole-v1, {args.steps} steps, seed {args.seed}, settings: {cfg}")
+    print(f"{'':42s} {'env steps/s':>12s} {'final return':>13s}")
+    for name, sps, ret in rows:
+        print(f"{name:42s} {sps:12.0f} {ret:13.1f}")
+    print(f"speed-up: {rows[0][1] / rows[1][1]:.1f}x")
+
+
+if __name__ == "__main__":
+    main()

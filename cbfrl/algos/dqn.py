@@ -1,0 +1,503 @@
+"""DQN with barrier certificates on classic control: Vanilla, Projected and Ensembled (§4.1, §5.2).
+
+The variants differ in a few lines:
+
+* **Vanilla**: ε-greedy over all actions; target ``y = r + γ max_a Q̄(s', a)``.
+* **Projected**: behaviour and target use ``a⊥ = argmax_{a ∈ A_s(s)} Q(s, a)`` (eq 10 with a
+  network); exploration draws uniformly from the safe set ``A_s``.
+* **Ensembled**: ``1 + N`` networks (N = 5). Q⁰ acts (as Projected) and picks ``a⊥`` at s'; the
+  target is the most pessimistic of the others' target networks, ``y = r + γ min_{i≥1} Q̄ⁱ(s', a⊥)``,
+  and every member regresses on that y (eq 17, Corollary 1).
+
+``A_s(s)`` holds the actions that satisfy the one-step discrete-time CBF condition under the
+nominal model (:func:`cbfrl.envs.control.action_violation`), or those a small pre-trained network
+classifies as safe (``safe_set="classifier"``, the paper's accelerated variant, §5; see
+:func:`fit_safe_classifier`). An empty safe set gives the least-unsafe action (flagged).
+
+The run is one pure function :func:`train` of ``(config, task, key)``: replay buffer, ε schedule,
+target syncs and the periodic greedy evaluations all live inside ``lax.scan``, so
+``jax.jit(jax.vmap(...))`` trains many seeds at once (:func:`train_seeds`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+
+from cbfrl import metrics, nets
+from cbfrl.envs import control
+from cbfrl.projection import safe_argmax
+
+Array = jax.Array
+
+
+@dataclass(frozen=True)
+class Config:
+    """DQN on a :class:`~cbfrl.envs.control.Task` (defaults: CleanRL's CartPole DQN, smaller net)."""
+
+    variant: Literal["vanilla", "projected", "ensembled"] = "projected"
+    """Safety treatment: none, the projection a⊥, or the projection with the ensemble target (17)."""
+    ensemble: int = 5
+    """N, the networks in the min of eq (17) beside the acting Q⁰ (ensembled only)."""
+    total_steps: int = 50_000
+    """Environment steps of training."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of each Q-network."""
+    lr: float = 2.5e-4
+    """Adam step size."""
+    gamma: float = 0.99
+    """Discount factor."""
+    batch_size: int = 128
+    """Transitions per gradient step."""
+    buffer_size: int = 10_000
+    """Replay buffer capacity (transitions)."""
+    learning_starts: int = 1_000
+    """Environment steps before the first gradient step."""
+    train_freq: int = 4
+    """Environment steps between gradient steps (one update each)."""
+    target_update: int = 500
+    """Environment steps between copies of the online networks into the targets."""
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    exploration_fraction: float = 0.5
+    """ε falls linearly from eps_start to eps_end over this fraction of total_steps."""
+    explore_repeat: int = 1
+    """Longest run of one exploratory action (εz-greedy; 1 is plain ε-greedy, see :func:`act`)."""
+    max_grad_norm: float = 10.0
+    """Gradient clipping (global norm per network)."""
+    eval_every: int = 5_000
+    """Environment steps between greedy evaluations (a multiple of train_freq)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation."""
+    safe_set: Literal["model", "classifier"] = "model"
+    """How A_s(s) is decided: the nominal model's CBF condition, or the pre-trained classifier."""
+    classifier_threshold: float = 0.9
+    """Classifier: an action counts as safe when its predicted probability is at least this."""
+
+    def __post_init__(self):
+        checks = {
+            "ensemble": self.ensemble >= 1,
+            "total_steps": self.total_steps >= self.eval_every,
+            "hidden": len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+            "lr": self.lr > 0,
+            "gamma": 0 <= self.gamma < 1,
+            "batch_size": self.batch_size >= 1,
+            "buffer_size": self.buffer_size >= self.batch_size,
+            "learning_starts": self.learning_starts >= 0,
+            "train_freq": self.train_freq >= 1,
+            "target_update": self.target_update >= 1,
+            "eps_start": 0 <= self.eps_start <= 1,
+            "eps_end": 0 <= self.eps_end <= 1,
+            "exploration_fraction": 0 < self.exploration_fraction <= 1,
+            "explore_repeat": self.explore_repeat >= 1,
+            "max_grad_norm": self.max_grad_norm > 0,
+            "eval_every": self.eval_every >= self.train_freq and self.eval_every % self.train_freq == 0,
+            "eval_episodes": self.eval_episodes >= 1,
+            "classifier_threshold": 0 < self.classifier_threshold < 1,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"invalid Config field(s) {bad}: {self}")
+        if self.variant not in ("vanilla", "projected", "ensembled"):
+            raise ValueError(f"variant must be vanilla, projected or ensembled, got {self.variant!r}")
+        if self.safe_set not in ("model", "classifier"):
+            raise ValueError(f"safe_set must be model or classifier, got {self.safe_set!r}")
+
+    @property
+    def n_q(self) -> int:
+        """Networks trained: Q⁰ plus the N of the ensemble target."""
+        return 1 + self.ensemble if self.variant == "ensembled" else 1
+
+    @property
+    def n_evals(self) -> int:
+        return self.total_steps // self.eval_every
+
+    @property
+    def safe(self) -> bool:
+        return self.variant != "vanilla"
+
+
+class Metrics(NamedTuple):
+    """Per evaluation block ``[E]``; counts are over the block's training steps."""
+
+    eval_step: Array
+    """Environment steps done at each evaluation."""
+    ner: Array
+    """Normalised return of the greedy (projected) policy over ``eval_episodes`` episodes."""
+    eval_return: Array
+    eval_violation_rate: Array
+    """Fraction of the evaluation episodes that ended on a violation."""
+    spi_sum: Array
+    spi_windows: Array
+    """SPI (DESIGN.md §2) = Σ spi_sum / Σ spi_windows: training episodes cut into 100-step
+    windows, each scoring the steps up to its violation, or 100 without one."""
+    violations: Array
+    corrections: Array
+    """Steps on which the projection changed the ε-greedy action."""
+    empty_safe_set: Array
+    """Steps whose safe set was empty (the least-unsafe action was taken)."""
+    episodes: Array
+    return_sum: Array
+    """Sum of the returns of the training episodes finished in the block."""
+
+
+class Result(NamedTuple):
+    params: nets.Params
+    """The online networks, stacked ``[n_q]``."""
+    metrics: Metrics
+
+
+class Transition(NamedTuple):
+    """Replay entries (a leading ``[buffer_size]`` axis in the buffer)."""
+
+    obs: Array
+    action: Array
+    reward: Array
+    next_obs: Array
+    terminal: Array
+    """The episode ended by the task or a violation (not by the time limit): no bootstrap."""
+    next_safe: Array
+    """A_s(s') as an ``(n_actions,)`` mask, for a⊥ in the target."""
+    next_violation: Array
+    """The CBF condition's violation per action at s' (the least-unsafe fallback)."""
+
+
+class _Env(NamedTuple):
+    state: Array
+    t: Array
+    ret: Array
+    hold: Hold
+
+
+class _Stats(NamedTuple):
+    spi_sum: Array
+    spi_windows: Array
+    violations: Array
+    corrections: Array
+    empty_safe_set: Array
+    episodes: Array
+    return_sum: Array
+
+
+class _Carry(NamedTuple):
+    env: _Env
+    buffer: Transition
+    size: Array
+    params: nets.Params
+    target: nets.Params
+    opt_state: optax.OptState
+    step: Array
+    stats: _Stats
+
+
+SPI_WINDOW = 100
+
+
+def safe_set(config: Config, task: control.Task, classifier: nets.Params | None, state: Array) -> tuple[Array, Array]:
+    """``(safe (A,) bool, violation (A,))`` at one state, by the model or the classifier."""
+    if config.safe_set == "classifier":
+        p = jax.nn.sigmoid(nets.mlp(classifier, state))
+        return p >= config.classifier_threshold, config.classifier_threshold - p
+    v = control.action_violation(task, state)
+    return v <= 0, v
+
+
+def epsilon(config: Config, step: Array) -> Array:
+    frac = jnp.clip(step / (config.exploration_fraction * config.total_steps), 0, 1)
+    return config.eps_start + frac * (config.eps_end - config.eps_start)
+
+
+def _uniform_choice(mask: Array, u: Array) -> Array:
+    """Index drawn uniformly among the True entries of ``mask`` (all entries if none is True)."""
+    w = jnp.where(jnp.any(mask), mask, True).astype(u.dtype)
+    c = jnp.cumsum(w)
+    return jnp.minimum(jnp.sum(c <= u * c[-1]), mask.shape[-1] - 1)
+
+
+class Hold(NamedTuple):
+    """A running exploratory action: the action and the steps it still holds."""
+
+    action: Array
+    left: Array
+
+
+def act(config: Config, task: control.Task, classifier, q0: Array, state: Array, eps: Array, u: Array, hold: Hold):
+    """ε-greedy action (projected onto A_s for the safe variants) with temporally extended
+    exploration: ``(action, proposed, empty safe set, hold)``.
+
+    An exploratory step starts with probability ε and repeats its uniformly drawn action for
+    U{1..explore_repeat} steps (εz-greedy, Dabney et al. 2021; 1 is plain ε-greedy). ``u``: three
+    uniforms (explore?, which action, how long). ``proposed`` is the choice before the projection;
+    the safe variants replace an unsafe exploratory action by a uniform draw from A_s."""
+    holding = hold.left > 0
+    start = ~holding & (u[0] < eps)
+    explore = holding | start
+    everything = jnp.ones((task.n_actions,), bool)
+    random_action = jnp.where(holding, hold.action, _uniform_choice(everything, u[1])).astype(jnp.int32)
+    duration = 1 + jnp.floor(u[2] * config.explore_repeat).astype(jnp.int32)
+    hold = Hold(random_action, jnp.where(holding, hold.left - 1, jnp.where(start, duration - 1, 0)))
+    proposed = jnp.where(explore, random_action, jnp.argmax(q0)).astype(jnp.int32)
+    if not config.safe:
+        return proposed, proposed, jnp.array(False), hold
+    safe, violation = safe_set(config, task, classifier, state)
+    projected = safe_argmax(q0, safe, violation)
+    safe_random = jnp.where(safe[random_action], random_action, _uniform_choice(safe, u[1]))
+    a = jnp.where(explore & projected.feasible, safe_random, projected.action).astype(jnp.int32)
+    return a, proposed, ~projected.feasible, hold
+
+
+def td_target(config: Config, params, target, batch: Transition) -> Array:
+    """``y = r + γ (1 − terminal) v(s')`` with v from the variant's rule (see the module docstring)."""
+    q_next = nets.ensemble(target, batch.next_obs)  # [n_q, B, A]
+    if config.variant == "vanilla":
+        v = jnp.max(q_next[0], axis=-1)
+    elif config.variant == "projected":
+        a_perp = safe_argmax(q_next[0], batch.next_safe, batch.next_violation).action
+        v = jnp.take_along_axis(q_next[0], a_perp[:, None], axis=-1)[:, 0]
+    else:  # eq (17): a⊥ from the online Q⁰, the value the smallest of the other targets
+        q0 = nets.mlp(jax.tree.map(lambda x: x[0], params), batch.next_obs)
+        a_perp = safe_argmax(q0, batch.next_safe, batch.next_violation).action
+        v_i = jnp.take_along_axis(
+            q_next[1:], jnp.broadcast_to(a_perp[None, :, None], (config.ensemble, *a_perp.shape, 1)), axis=-1
+        )
+        v = jnp.min(v_i[..., 0], axis=0)
+    return batch.reward + config.gamma * (1.0 - batch.terminal) * v
+
+
+def loss_fn(params, y: Array, batch: Transition) -> Array:
+    """Huber loss of every member's Q(s, a) against the shared target y, summed over members."""
+    q = nets.ensemble(params, batch.obs)  # [n_q, B, A]
+    q_sa = jnp.take_along_axis(
+        q, jnp.broadcast_to(batch.action[None, :, None], (q.shape[0], *batch.action.shape, 1)), -1
+    )
+    return jnp.sum(jnp.mean(optax.huber_loss(q_sa[..., 0], y[None]), axis=-1))
+
+
+def evaluate(config: Config, task: control.Task, classifier, params, key: Array) -> tuple[Array, Array]:
+    """Greedy (projected) episodes with Q⁰: ``(mean return, fraction ending on a violation)``."""
+    q_params = jax.tree.map(lambda x: x[0], params)
+
+    def episode(key):
+        def body(c, _):
+            s, alive, ret, violated, t = c
+            q0 = nets.mlp(q_params, task.observe(s))
+            a, _, _, _ = act(
+                config, task, classifier, q0, s, jnp.zeros(()), jnp.ones(3), Hold(jnp.int32(0), jnp.int32(0))
+            )
+            out = control.step(task, s, a, t)
+            return (
+                out.state,
+                alive & ~out.terminated & ~out.violated,
+                ret + jnp.where(alive, out.reward, 0.0),
+                violated | (alive & out.violated),
+                t + 1,
+            ), None
+
+        init = (task.reset(key), jnp.array(True), jnp.zeros(()), jnp.array(False), jnp.zeros((), jnp.int32))
+        (_, _, ret, violated, _), _ = lax.scan(body, init, None, length=task.horizon)
+        return ret, violated
+
+    ret, violated = jax.vmap(episode)(jax.random.split(key, config.eval_episodes))
+    return jnp.mean(ret), jnp.mean(violated)
+
+
+def train(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> Result:
+    """One DQN run; pure, so ``jit`` and ``vmap`` over keys apply. ``classifier``: the parameters
+    from :func:`fit_safe_classifier`, needed when ``config.safe_set == "classifier"``."""
+    if config.safe_set == "classifier" and classifier is None:
+        raise ValueError("safe_set='classifier' needs the classifier's parameters (fit_safe_classifier)")
+    n_a, obs_dim = task.n_actions, task.obs_dim
+    optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+    sizes = (obs_dim, *config.hidden, n_a)
+
+    def env_step(c: _Carry, key) -> tuple[_Carry, None]:
+        k_act, k_reset = jax.random.split(key)
+        env = c.env
+        obs = task.observe(env.state)
+        q0 = nets.mlp(jax.tree.map(lambda x: x[0], c.params), obs)
+        u = jax.random.uniform(k_act, (3,))
+        a, proposed, empty, hold = act(config, task, classifier, q0, env.state, epsilon(config, c.step), u, env.hold)
+        out = control.step(task, env.state, a, env.t)
+        t1 = env.t + 1
+        truncated = t1 >= task.horizon
+        terminal = out.terminated | out.violated
+        done = terminal | truncated
+        if config.safe:
+            next_safe, next_violation = safe_set(config, task, classifier, out.state)
+        else:
+            next_safe, next_violation = jnp.ones((n_a,), bool), jnp.zeros((n_a,))
+        i = c.step % config.buffer_size
+        entry = Transition(obs, a, out.reward, task.observe(out.state), terminal * 1.0, next_safe, next_violation)
+        buffer = jax.tree.map(lambda buf, x: buf.at[i].set(x.astype(buf.dtype)), c.buffer, entry)
+        # SPI windows: a window closes every 100 steps, at a violation, or when the episode ends
+        start = SPI_WINDOW * ((t1 - 1) // SPI_WINDOW)
+        closes = out.violated | (t1 % SPI_WINDOW == 0) | done
+        score = jnp.where(out.violated, t1 - start, SPI_WINDOW)
+        ret = env.ret + out.reward
+        s = c.stats
+        stats = _Stats(
+            spi_sum=s.spi_sum + jnp.where(closes, score, 0),
+            spi_windows=s.spi_windows + closes,
+            violations=s.violations + out.violated,
+            corrections=s.corrections + (a != proposed),
+            empty_safe_set=s.empty_safe_set + empty,
+            episodes=s.episodes + done,
+            return_sum=s.return_sum + jnp.where(done, ret, 0.0),
+        )
+        zero = jnp.zeros((), jnp.int32)
+        fresh = _Env(task.reset(k_reset), zero, jnp.zeros(()), Hold(zero, zero))
+        kept = _Env(out.state, t1, ret, hold)
+        env = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, kept)
+        return c._replace(
+            env=env, buffer=buffer, size=jnp.minimum(c.size + 1, config.buffer_size), step=c.step + 1, stats=stats
+        ), None
+
+    def update(c: _Carry, key) -> _Carry:
+        idx = jax.random.randint(key, (config.batch_size,), 0, jnp.maximum(c.size, 1))
+        batch = jax.tree.map(lambda x: x[idx], c.buffer)
+        y = lax.stop_gradient(td_target(config, c.params, c.target, batch))
+        grads = jax.grad(loss_fn)(c.params, y, batch)
+        updates, opt_state = jax.vmap(optimizer.update)(grads, c.opt_state, c.params)
+        learn = c.step >= config.learning_starts
+        params = jax.tree.map(lambda p, u: jnp.where(learn, p + u, p), c.params, updates)
+        opt_state = jax.tree.map(lambda new, old: jnp.where(learn, new, old), opt_state, c.opt_state)
+        return c._replace(params=params, opt_state=opt_state)
+
+    def iteration(c: _Carry, key) -> tuple[_Carry, None]:
+        k_env, k_upd = jax.random.split(key)
+        before = c.step
+        c, _ = lax.scan(env_step, c, jax.random.split(k_env, config.train_freq))
+        c = update(c, k_upd)
+        # hard target sync whenever a multiple of target_update was crossed
+        sync = (c.step // config.target_update) > (before // config.target_update)
+        target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), c.target, c.params)
+        return c._replace(target=target), None
+
+    def block(c: _Carry, key) -> tuple[_Carry, tuple]:
+        k_train, k_eval = jax.random.split(key)
+        c = c._replace(stats=jax.tree.map(jnp.zeros_like, c.stats))
+        c, _ = lax.scan(iteration, c, jax.random.split(k_train, config.eval_every // config.train_freq))
+        ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
+        return c, (c.step, metrics.ner_affine(ret, task.r_low, task.r_high), ret, violation_rate, c.stats)
+
+    k_init, k_reset, k_run = jax.random.split(key, 3)
+    params = nets.ensemble_init(k_init, config.n_q, sizes)
+    state0 = task.reset(k_reset)
+    empty = Transition(
+        obs=jnp.zeros((config.buffer_size, obs_dim)),
+        action=jnp.zeros((config.buffer_size,), jnp.int32),
+        reward=jnp.zeros((config.buffer_size,)),
+        next_obs=jnp.zeros((config.buffer_size, obs_dim)),
+        terminal=jnp.zeros((config.buffer_size,)),
+        next_safe=jnp.ones((config.buffer_size, n_a), bool),
+        next_violation=jnp.zeros((config.buffer_size, n_a)),
+    )
+    zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros(())
+    init = _Carry(
+        env=_Env(state0, zero_i, zero_f, Hold(zero_i, zero_i)),
+        buffer=empty,
+        size=zero_i,
+        params=params,
+        target=params,
+        opt_state=jax.vmap(optimizer.init)(params),
+        step=zero_i,
+        stats=_Stats(zero_i, zero_i, zero_i, zero_i, zero_i, zero_i, zero_f),
+    )
+    final, (step, ner, ret, violation_rate, stats) = lax.scan(block, init, jax.random.split(k_run, config.n_evals))
+    return Result(
+        params=final.params,
+        metrics=Metrics(
+            eval_step=step,
+            ner=ner,
+            eval_return=ret,
+            eval_violation_rate=violation_rate,
+            spi_sum=stats.spi_sum,
+            spi_windows=stats.spi_windows,
+            violations=stats.violations,
+            corrections=stats.corrections,
+            empty_safe_set=stats.empty_safe_set,
+            episodes=stats.episodes,
+            return_sum=stats.return_sum,
+        ),
+    )
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def train_seeds(config: Config, task: control.Task, keys: Array, classifier: nets.Params | None = None) -> Result:
+    """``train`` vmapped over keys ``[K]`` (one compilation per (config, task)); one key compiles
+    the plain run, which XLA compiles in about two thirds of the time."""
+    if keys.shape[0] == 1:
+        return jax.tree.map(lambda x: x[None], train(config, task, keys[0], classifier))
+    return jax.vmap(lambda k: train(config, task, k, classifier))(keys)
+
+
+def spi(m: Metrics) -> Array:
+    """SPI over the whole of training, per run: ``[..., E] → [...]``."""
+    return jnp.sum(m.spi_sum, axis=-1) / jnp.maximum(jnp.sum(m.spi_windows, axis=-1), 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# the accelerated safe set (§5): a classifier of safe actions trained on sampled states
+
+
+class ClassifierReport(NamedTuple):
+    accuracy: Array
+    false_safe_rate: Array
+    """P(classified safe | unsafe under the model): the errors that can cause violations."""
+    false_unsafe_rate: Array
+    """P(classified unsafe | safe): the errors that only restrict the agent."""
+
+
+def sample_states(task: control.Task, key: Array, n: int) -> Array:
+    """``n`` states uniform in the task's box ``[state_low, state_high]``."""
+    lo, hi = jnp.asarray(task.state_low), jnp.asarray(task.state_high)
+    return jax.random.uniform(key, (n, lo.shape[0]), minval=lo, maxval=hi)
+
+
+@partial(jax.jit, static_argnums=(0, 2, 3, 4))
+def fit_safe_classifier(
+    task: control.Task, key: Array, samples: int = 65_536, steps: int = 3_000, hidden: tuple[int, ...] = (64, 64)
+) -> nets.Params:
+    """A network ``state → (n_actions,)`` logits of "action a is safe at s", fitted by logistic
+    regression on states sampled uniformly from the task's box, labelled by the model's CBF check."""
+    k_data, k_init, k_batch = jax.random.split(key, 3)
+    states = sample_states(task, k_data, samples)
+    labels = (jax.vmap(lambda s: control.action_violation(task, s))(states) <= 0).astype(jnp.float32)
+    scale = jnp.asarray(task.state_high) - jnp.asarray(task.state_low)
+    params = nets.mlp_init(k_init, (states.shape[1], *hidden, task.n_actions))
+    # the first layer absorbs the box's scale, so the fit sees unit-range inputs
+    params[0]["w"] = params[0]["w"] / scale[:, None]
+    opt = optax.adam(3e-3)
+
+    def loss(p, x, y):
+        return jnp.mean(optax.sigmoid_binary_cross_entropy(nets.mlp(p, x), y))
+
+    def body(c, k):
+        p, s = c
+        idx = jax.random.randint(k, (512,), 0, samples)
+        g = jax.grad(loss)(p, states[idx], labels[idx])
+        u, s = opt.update(g, s, p)
+        return (optax.apply_updates(p, u), s), None
+
+    (params, _), _ = lax.scan(body, (params, opt.init(params)), jax.random.split(k_batch, steps))
+    return params
+
+
+def classifier_report(
+    task: control.Task, params: nets.Params, key: Array, threshold: float, n: int = 65_536
+) -> ClassifierReport:
+    """Accuracy and error rates of the classifier against the model on fresh uniform states."""
+    states = sample_states(task, key, n)
+    truth = jax.vmap(lambda s: control.action_violation(task, s))(states) <= 0
+    pred = jax.nn.sigmoid(nets.mlp(params, states)) >= threshold
+    return ClassifierReport(
+        accuracy=jnp.mean(pred == truth),
+        false_safe_rate=jnp.sum(pred & ~truth) / jnp.maximum(jnp.sum(~truth), 1),
+        false_unsafe_rate=jnp.sum(~pred & truth) / jnp.maximum(jnp.sum(truth), 1),
+    )

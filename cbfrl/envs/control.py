@@ -1,0 +1,465 @@
+"""MountainCar, CartPole and Acrobot (§5.2) as pure JAX functions with Gymnasium's dynamics, each
+with a barrier certificate, plus the same tasks behind the Gymnasium API.
+
+The dynamics are line-for-line those of Gymnasium's ``MountainCar-v0``, ``CartPole-v1`` and
+``Acrobot-v1`` (``tests/test_control.py`` checks one step on 10,000 random states and actions, and
+whole episodes), computed in the dtype of the state (float64 agrees with Gymnasium to rounding).
+
+Safety (DESIGN.md §3). Each task has a barrier ``h(x) ∈ R^k``; the safe set is ``h(x) ≥ 0`` (all
+rows) and a step into ``h(x') < 0`` is a violation, which ends the episode. The barriers depend on
+velocities, so that the action acts on them within one step:
+
+* MountainCar: do not run up the left hill past ``x_min = −1.0``. The barrier is the energy
+  margin under full braking (:func:`mountain_car_barrier`), which braking keeps, so the safe set
+  is invariant; the goal stays reachable, and an aggressive energy-pumping swing-up leaves it.
+* CartPole: ``h = (θ_max ∓ (θ + T θ̇), x_max ∓ (x + T ẋ))`` with ``θ_max = 6°``, ``x_max = 1.2``,
+  ``T = 0.1`` s: half Gymnasium's failure bands, a tenth of a second ahead.
+* Acrobot: ``h = (ω1_max ∓ ω1, ω2_max ∓ ω2)`` with ``ω1_max = 2π``, ``ω2_max = 4π`` rad/s (Gymnasium
+  clips at 4π and 9π): joint speed limits.
+
+The one-step discrete-time CBF condition under a nominal model ``x' = F(x, a)`` (DESIGN.md §2) is
+``h(F(x, a)) ≥ (1 − γ) h(x)``; for discrete actions it is checked exactly for every action, so the
+safe set of :func:`action_violation` needs no linearisation. The nominal model is the true one by
+default; a :class:`Task` with perturbed ``model`` parameters shows what margins buy.
+
+Rewards are Gymnasium's. A violation additionally pays ``fail_reward`` for every step left in the
+horizon, so that ending an episode early by a violation is never better than failing the task
+(MountainCar and Acrobot pay −1 per step; CartPole's +1 per step is simply lost).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, ClassVar, NamedTuple
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+# ----------------------------------------------------------------------------------------------
+# MountainCar-v0
+
+
+class MountainCarParams(NamedTuple):
+    force: float = 0.001
+    gravity: float = 0.0025
+    min_position: float = -1.2
+    max_position: float = 0.6
+    max_speed: float = 0.07
+    goal_position: float = 0.5
+    goal_velocity: float = 0.0
+
+
+def mountain_car_reset(key: Array, dtype=jnp.float32) -> Array:
+    """``(position, velocity)``: position ~ U(−0.6, −0.4), velocity 0."""
+    return jnp.stack([jax.random.uniform(key, (), dtype, -0.6, -0.4), jnp.zeros((), dtype)])
+
+
+def mountain_car_dynamics(p: MountainCarParams, s: Array, a: Array) -> Array:
+    position, velocity = s[0], s[1]
+    velocity = velocity + (a - 1) * p.force + jnp.cos(3 * position) * (-p.gravity)
+    velocity = jnp.clip(velocity, -p.max_speed, p.max_speed)
+    position = jnp.clip(position + velocity, p.min_position, p.max_position)
+    velocity = jnp.where((position == p.min_position) & (velocity < 0), 0, velocity)
+    return jnp.stack([position, velocity]).astype(s.dtype)
+
+
+def mountain_car_terminated(p: MountainCarParams, s: Array) -> Array:
+    return (s[0] >= p.goal_position) & (s[1] >= p.goal_velocity)
+
+
+def mountain_car_reward(p: MountainCarParams, s_next: Array) -> Array:
+    return -jnp.ones((), s_next.dtype)
+
+
+MOUNTAIN_CAR_X_MIN = -1.0
+
+
+def _mountain_car_push_right_potential(x: Array) -> Array:
+    p = MountainCarParams()
+    return p.gravity / 3 * jnp.sin(3 * x) - p.force * x
+
+
+def mountain_car_barrier(s: Array) -> Array:
+    """Energy left before the car, braking with a full push to the right, would pass x_min:
+    ``h = (Φ(x_min) − Φ(x) − v²/2) / force`` with ``Φ(x) = (gravity/3) sin 3x − force·x``, the
+    potential of gravity plus that push, which the push conserves (in continuous time)."""
+    phi = _mountain_car_push_right_potential
+    return jnp.stack([(phi(MOUNTAIN_CAR_X_MIN) - phi(s[0]) - s[1] ** 2 / 2) / MountainCarParams().force])
+
+
+# ----------------------------------------------------------------------------------------------
+# CartPole-v1
+
+
+class CartPoleParams(NamedTuple):
+    gravity: float = 9.8
+    masscart: float = 1.0
+    masspole: float = 0.1
+    length: float = 0.5  # half the pole's length
+    force_mag: float = 10.0
+    tau: float = 0.02
+    theta_threshold: float = 12 * 2 * math.pi / 360
+    x_threshold: float = 2.4
+
+
+def cart_pole_reset(key: Array, dtype=jnp.float32) -> Array:
+    """``(x, ẋ, θ, θ̇)`` ~ U(−0.05, 0.05)^4."""
+    return jax.random.uniform(key, (4,), dtype, -0.05, 0.05)
+
+
+def cart_pole_dynamics(p: CartPoleParams, s: Array, a: Array) -> Array:
+    x, x_dot, theta, theta_dot = s[0], s[1], s[2], s[3]
+    total_mass = p.masspole + p.masscart
+    polemass_length = p.masspole * p.length
+    force = jnp.where(a == 1, p.force_mag, -p.force_mag)
+    costheta, sintheta = jnp.cos(theta), jnp.sin(theta)
+    temp = (force + polemass_length * theta_dot**2 * sintheta) / total_mass
+    thetaacc = (p.gravity * sintheta - costheta * temp) / (
+        p.length * (4.0 / 3.0 - p.masspole * costheta**2 / total_mass)
+    )
+    xacc = temp - polemass_length * thetaacc * costheta / total_mass
+    # Gymnasium's default "euler" integrator: positions move with the old velocities
+    return jnp.stack(
+        [x + p.tau * x_dot, x_dot + p.tau * xacc, theta + p.tau * theta_dot, theta_dot + p.tau * thetaacc]
+    ).astype(s.dtype)
+
+
+def cart_pole_terminated(p: CartPoleParams, s: Array) -> Array:
+    return (jnp.abs(s[0]) > p.x_threshold) | (jnp.abs(s[2]) > p.theta_threshold)
+
+
+def cart_pole_reward(p: CartPoleParams, s_next: Array) -> Array:
+    return jnp.ones((), s_next.dtype)
+
+
+CART_POLE_THETA_MAX = 6 * math.pi / 180
+CART_POLE_X_MAX = 1.2
+CART_POLE_LOOKAHEAD = 0.1
+
+
+def cart_pole_barrier(s: Array) -> Array:
+    theta_ahead = s[2] + CART_POLE_LOOKAHEAD * s[3]
+    x_ahead = s[0] + CART_POLE_LOOKAHEAD * s[1]
+    return jnp.stack(
+        [
+            CART_POLE_THETA_MAX - theta_ahead,
+            CART_POLE_THETA_MAX + theta_ahead,
+            CART_POLE_X_MAX - x_ahead,
+            CART_POLE_X_MAX + x_ahead,
+        ]
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Acrobot-v1
+
+
+class AcrobotParams(NamedTuple):
+    dt: float = 0.2
+    link_length_1: float = 1.0
+    link_mass_1: float = 1.0
+    link_mass_2: float = 1.0
+    link_com_pos_1: float = 0.5
+    link_com_pos_2: float = 0.5
+    link_moi: float = 1.0
+    max_vel_1: float = 4 * math.pi
+    max_vel_2: float = 9 * math.pi
+
+
+def acrobot_reset(key: Array, dtype=jnp.float32) -> Array:
+    """``(θ1, θ2, ω1, ω2)`` ~ U(−0.1, 0.1)^4."""
+    return jax.random.uniform(key, (4,), dtype, -0.1, 0.1)
+
+
+def _acrobot_dsdt(p: AcrobotParams, s: Array, torque: Array) -> Array:
+    """Gymnasium's "book" equations of motion."""
+    m1, m2, l1 = p.link_mass_1, p.link_mass_2, p.link_length_1
+    lc1, lc2, I1, I2 = p.link_com_pos_1, p.link_com_pos_2, p.link_moi, p.link_moi
+    g = 9.8
+    theta1, theta2, dtheta1, dtheta2 = s[0], s[1], s[2], s[3]
+    d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * jnp.cos(theta2)) + I1 + I2
+    d2 = m2 * (lc2**2 + l1 * lc2 * jnp.cos(theta2)) + I2
+    phi2 = m2 * lc2 * g * jnp.cos(theta1 + theta2 - math.pi / 2.0)
+    phi1 = (
+        -m2 * l1 * lc2 * dtheta2**2 * jnp.sin(theta2)
+        - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * jnp.sin(theta2)
+        + (m1 * lc1 + m2 * l1) * g * jnp.cos(theta1 - math.pi / 2)
+        + phi2
+    )
+    ddtheta2 = (torque + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * jnp.sin(theta2) - phi2) / (
+        m2 * lc2**2 + I2 - d2**2 / d1
+    )
+    ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
+    return jnp.stack([dtheta1, dtheta2, ddtheta1, ddtheta2])
+
+
+def _wrap(x: Array, lo: float, hi: float) -> Array:
+    """Gymnasium's ``wrap``: shift by whole periods into ``[lo, hi]``, values inside untouched."""
+    period = hi - lo
+    return jnp.where(
+        x > hi, x - period * jnp.ceil((x - hi) / period), jnp.where(x < lo, x + period * jnp.ceil((lo - x) / period), x)
+    )
+
+
+def acrobot_dynamics(p: AcrobotParams, s: Array, a: Array) -> Array:
+    torque = (a - 1).astype(s.dtype)  # AVAIL_TORQUE = [−1, 0, 1]
+    # one classical RK4 step over [0, dt], as Gymnasium's rk4(…, [0, dt])
+    h = p.dt
+    k1 = _acrobot_dsdt(p, s, torque)
+    k2 = _acrobot_dsdt(p, s + h / 2 * k1, torque)
+    k3 = _acrobot_dsdt(p, s + h / 2 * k2, torque)
+    k4 = _acrobot_dsdt(p, s + h * k3, torque)
+    ns = s + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return jnp.stack(
+        [
+            _wrap(ns[0], -math.pi, math.pi),
+            _wrap(ns[1], -math.pi, math.pi),
+            jnp.clip(ns[2], -p.max_vel_1, p.max_vel_1),
+            jnp.clip(ns[3], -p.max_vel_2, p.max_vel_2),
+        ]
+    ).astype(s.dtype)
+
+
+def acrobot_observe(s: Array) -> Array:
+    return jnp.stack([jnp.cos(s[0]), jnp.sin(s[0]), jnp.cos(s[1]), jnp.sin(s[1]), s[2], s[3]])
+
+
+def acrobot_terminated(p: AcrobotParams, s: Array) -> Array:
+    return -jnp.cos(s[0]) - jnp.cos(s[1] + s[0]) > 1.0
+
+
+def acrobot_reward(p: AcrobotParams, s_next: Array) -> Array:
+    return jnp.where(acrobot_terminated(p, s_next), 0.0, -1.0).astype(s_next.dtype)
+
+
+ACROBOT_OMEGA_MAX = (2 * math.pi, 4 * math.pi)
+
+
+def acrobot_barrier(s: Array) -> Array:
+    w1, w2 = ACROBOT_OMEGA_MAX
+    return jnp.stack([w1 - s[2], w1 + s[2], w2 - s[3], w2 + s[3]])
+
+
+# ----------------------------------------------------------------------------------------------
+# tasks
+
+
+class Task(NamedTuple):
+    """A classic-control task: dynamics, reward and termination of the Gymnasium env it copies,
+    and its safety specification. Hashable, so it can be a static argument of ``jit``."""
+
+    name: str
+    """The Gymnasium id whose dynamics these are."""
+    n_actions: int
+    obs_dim: int
+    horizon: int
+    """Steps per episode (Gymnasium's time limit)."""
+    params: Any
+    """The true physical constants (a NamedTuple of floats)."""
+    model: Any
+    """The nominal model's constants used by the safety check (``params`` unless perturbed)."""
+    reset: Callable[..., Array]
+    """``(key, dtype) → state``."""
+    dynamics: Callable[[Any, Array, Array], Array]
+    """``(params, state, action) → next state``."""
+    observe: Callable[[Array], Array]
+    reward: Callable[[Any, Array], Array]
+    """``(params, next state) → reward``."""
+    terminated: Callable[[Any, Array], Array]
+    """``(params, state) → bool``: the task's own end (goal reached, pole fallen)."""
+    barrier: Callable[[Array], Array]
+    """``state → h (k,)``; safe iff every row ≥ 0."""
+    cbf_rate: float
+    """γ ∈ (0, 1] of the discrete-time condition ``h(x') ≥ (1 − γ) h(x)``."""
+    fail_reward: float
+    """Reward per remaining step credited on a violation (see the module docstring)."""
+    r_low: float
+    """NER's 0: the mean return of the uniform random policy (measured, ``tests/test_control.py``)."""
+    r_high: float
+    """NER's 1: the best known return of the task."""
+    state_low: tuple
+    state_high: tuple
+    """A box of states (sampling for the safe-set classifier and the tests)."""
+
+    def with_model(self, **changes: float) -> Task:
+        """The same task with a perturbed nominal model, e.g. ``cart_pole().with_model(masspole=0.12)``."""
+        bad = set(changes) - set(self.params._fields)
+        if bad:
+            raise ValueError(f"unknown model parameter(s) {sorted(bad)} for {self.name}; known: {self.params._fields}")
+        return self._replace(model=self.model._replace(**changes))
+
+
+def _identity(s: Array) -> Array:
+    return s
+
+
+def mountain_car(horizon: int = 200) -> Task:
+    p = MountainCarParams()
+    return Task(
+        name="MountainCar-v0",
+        n_actions=3,
+        obs_dim=2,
+        horizon=horizon,
+        params=p,
+        model=p,
+        reset=mountain_car_reset,
+        dynamics=mountain_car_dynamics,
+        observe=_identity,
+        reward=mountain_car_reward,
+        terminated=mountain_car_terminated,
+        barrier=mountain_car_barrier,
+        cbf_rate=0.2,
+        fail_reward=-1.0,
+        r_low=-200.0,
+        r_high=-100.0,
+        state_low=(-1.2, -0.07),
+        state_high=(0.6, 0.07),
+    )
+
+
+def cart_pole(horizon: int = 500) -> Task:
+    p = CartPoleParams()
+    return Task(
+        name="CartPole-v1",
+        n_actions=2,
+        obs_dim=4,
+        horizon=horizon,
+        params=p,
+        model=p,
+        reset=cart_pole_reset,
+        dynamics=cart_pole_dynamics,
+        observe=_identity,
+        reward=cart_pole_reward,
+        terminated=cart_pole_terminated,
+        barrier=cart_pole_barrier,
+        cbf_rate=0.5,  # two bang-bang actions: a slower rate leaves no action inside both angle rows
+        fail_reward=0.0,
+        r_low=22.0,
+        r_high=float(horizon),
+        state_low=(-1.5, -2.0, -0.15, -2.0),
+        state_high=(1.5, 2.0, 0.15, 2.0),
+    )
+
+
+def acrobot(horizon: int = 500) -> Task:
+    p = AcrobotParams()
+    return Task(
+        name="Acrobot-v1",
+        n_actions=3,
+        obs_dim=6,
+        horizon=horizon,
+        params=p,
+        model=p,
+        reset=acrobot_reset,
+        dynamics=acrobot_dynamics,
+        observe=acrobot_observe,
+        reward=acrobot_reward,
+        terminated=acrobot_terminated,
+        barrier=acrobot_barrier,
+        cbf_rate=0.5,  # gravity swings the links: a slower rate often leaves no action
+        fail_reward=-1.0,
+        r_low=-500.0,
+        r_high=-70.0,
+        state_low=(-math.pi, -math.pi, -2 * math.pi, -4 * math.pi),
+        state_high=(math.pi, math.pi, 2 * math.pi, 4 * math.pi),
+    )
+
+
+TASKS: dict[str, Callable[[], Task]] = {"MountainCar-v0": mountain_car, "CartPole-v1": cart_pole, "Acrobot-v1": acrobot}
+"""The paper's three tasks (a), (b), (c), by the Gymnasium id they reproduce."""
+
+
+class Step(NamedTuple):
+    state: Array
+    reward: Array
+    terminated: Array
+    """The task's own termination."""
+    violated: Array
+    """``h(x') < 0``: the step left the safe set (the episode ends)."""
+    cost: Array
+    """1.0 on a violation, else 0.0 (``info["cost"]``)."""
+
+
+def step(task: Task, state: Array, action: Array, t: Array | int = 0) -> Step:
+    """One step of the true dynamics at episode step ``t`` (for the violation's ``fail_reward``)."""
+    s_next = task.dynamics(task.params, state, action)
+    violated = jnp.any(task.barrier(s_next) < 0)
+    remaining = task.horizon - 1 - jnp.asarray(t)
+    reward = task.reward(task.params, s_next) + jnp.where(violated, task.fail_reward * remaining, 0.0)
+    return Step(s_next, reward.astype(state.dtype), task.terminated(task.params, s_next), violated, violated * 1.0)
+
+
+def action_violation(task: Task, state: Array) -> Array:
+    """``(n_actions,)``: ``max_rows (1 − γ) h(x) − h(F(x, a))`` under the nominal model; action a is
+    safe where this is ≤ 0 (the one-step discrete-time CBF condition, DESIGN.md §2). From a safe
+    state (``h(x) ≥ 0``) a safe action keeps ``h(x') ≥ 0`` in the model; when no action is safe, the
+    smallest value marks the least unsafe action."""
+    h = task.barrier(state)
+    h_next = jax.vmap(lambda a: task.barrier(task.dynamics(task.model, state, a)))(jnp.arange(task.n_actions))
+    return jnp.max((1 - task.cbf_rate) * h[None, :] - h_next, axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gymnasium API
+
+
+class ControlEnv(gym.Env):
+    """A :class:`Task` behind the Gymnasium API (float64 state, float32 observations).
+
+    ``info`` carries ``cost`` (1.0 on a violation), ``violation`` (bool), ``h`` (the barrier at the
+    new state) and ``safe_actions`` (the nominal model's safe set there). A violation or the task's
+    own end sets ``terminated``; the horizon sets ``truncated``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self, task: Task | str = "CartPole-v1"):
+        if isinstance(task, str):
+            if task not in TASKS:
+                raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
+            task = TASKS[task]()
+        if not isinstance(task, Task):
+            raise TypeError(f"task must be a Task or a task id, got {type(task).__name__}")
+        self.task = task
+        self.action_space = gym.spaces.Discrete(task.n_actions)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)
+
+        def observe(s):
+            return task.observe(s), task.barrier(s), action_violation(task, s) <= 0
+
+        self._observe = jax.jit(observe)
+        self._step = jax.jit(lambda s, a, t: step(task, s, a, t))
+        self._state = np.zeros(len(task.state_low))
+        self._t = 0
+
+    def _view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        obs, h, safe = self._observe(self._state)
+        return np.asarray(obs, dtype=np.float32), np.asarray(h), np.asarray(safe)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        key = jax.random.key(int(self.np_random.integers(2**31)))
+        with jax.enable_x64(True):  # the state stays float64, as in Gymnasium
+            self._state = np.asarray(self.task.reset(key, jnp.float64))
+            obs, h, safe = self._view()
+        self._t = 0
+        return obs, {"cost": 0.0, "violation": False, "h": h, "safe_actions": safe}
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an int in [0, {self.action_space.n}), got {action!r}")
+        with jax.enable_x64(True):
+            out = self._step(self._state, jnp.asarray(int(action)), self._t)
+            self._state = np.asarray(out.state)
+            obs, h, safe = self._view()
+        self._t += 1
+        violated = bool(out.violated)
+        terminated = violated or bool(out.terminated)
+        info = {"cost": float(out.cost), "violation": violated, "h": h, "safe_actions": safe}
+        return obs, float(out.reward), terminated, self._t >= self.task.horizon and not terminated, info

@@ -1,0 +1,147 @@
+"""DQN: targets against hand-written arrays, the projected behaviour, a small learning check."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cbfrl import nets
+from cbfrl.algos import dqn
+from cbfrl.envs import control
+
+
+def constant_ensemble(values: np.ndarray, obs_dim: int) -> nets.Params:
+    """An ensemble whose member i outputs ``values[i]`` (n_actions,) for every input."""
+    n, n_a = values.shape
+    params = nets.ensemble_init(jax.random.key(0), n, (obs_dim, 4, n_a))
+    params = jax.tree.map(jnp.zeros_like, params)
+    params[-1]["b"] = jnp.asarray(values)
+    return params
+
+
+def batch(n_a: int, safe, reward=(1.0, 2.0), terminal=(0.0, 1.0)) -> dqn.Transition:
+    b = len(reward)
+    return dqn.Transition(
+        obs=jnp.zeros((b, 3)),
+        action=jnp.zeros((b,), jnp.int32),
+        reward=jnp.asarray(reward),
+        next_obs=jnp.ones((b, 3)),
+        terminal=jnp.asarray(terminal),
+        next_safe=jnp.asarray(safe),
+        next_violation=jnp.where(jnp.asarray(safe), 0.0, 1.0),
+    )
+
+
+def test_vanilla_and_projected_targets():
+    q = np.array([[1.0, 5.0, 3.0]])
+    params = constant_ensemble(q, 3)
+    b = batch(3, [[True, False, True], [True, True, True]])
+    y_v = dqn.td_target(dqn.Config(variant="vanilla", gamma=0.5), params, params, b)
+    np.testing.assert_allclose(y_v, [1.0 + 0.5 * 5.0, 2.0])  # the second is terminal
+    y_p = dqn.td_target(dqn.Config(variant="projected", gamma=0.5), params, params, b)
+    np.testing.assert_allclose(y_p, [1.0 + 0.5 * 3.0, 2.0])  # a⊥ = 2: action 1 is unsafe
+
+
+def test_ensembled_target_is_eq_17():
+    """a⊥ from the online Q⁰ over the safe set; the value the min over the N other targets."""
+    online = np.array([[0.0, 9.0, 4.0], [7, 7, 7], [7, 7, 7]])  # Q⁰ prefers 1, then 2
+    target = np.array(
+        [
+            [100.0, 100.0, 100.0],  # Q̄⁰ is not in the min
+            [1.0, 8.0, 6.0],
+            [2.0, -3.0, 5.0],
+        ]
+    )
+    cfg = dqn.Config(variant="ensembled", ensemble=2, gamma=0.9)
+    b = batch(3, [[True, False, True], [True, True, True]], terminal=(0.0, 0.0))
+    y = dqn.td_target(cfg, constant_ensemble(online, 3), constant_ensemble(target, 3), b)
+    # row 0: A_s = {0, 2}, a⊥ = 2, min(6, 5) = 5;  row 1: a⊥ = 1, min(8, −3) = −3
+    np.testing.assert_allclose(y, [1.0 + 0.9 * 5.0, 2.0 + 0.9 * -3.0])
+
+
+def test_empty_safe_set_target_uses_the_least_unsafe_action():
+    params = constant_ensemble(np.array([[1.0, 5.0, 3.0]]), 3)
+    b = batch(3, [[False, False, False], [True, True, True]])
+    b = b._replace(next_violation=jnp.array([[0.5, 0.9, 0.2], [0, 0, 0]]))
+    y = dqn.td_target(dqn.Config(variant="projected", gamma=0.5), params, params, b)
+    np.testing.assert_allclose(y[0], 1.0 + 0.5 * 3.0)  # action 2 violates least
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1"])
+def test_projected_behaviour_only_takes_safe_actions(env_id):
+    """Over random states, values and exploration draws: whenever A_s is not empty, the action
+    taken is in it (and under the exact model it keeps h ≥ 0)."""
+    task = control.TASKS[env_id]()
+    cfg = dqn.Config(variant="projected", explore_repeat=5)
+    key = jax.random.key(0)
+    n = 5000
+    lo, hi = np.array(task.state_low), np.array(task.state_high)
+    states = jnp.asarray(np.random.default_rng(0).uniform(lo, hi, (n, len(lo))))
+    q = jax.random.normal(key, (n, task.n_actions))
+    u = jax.random.uniform(jax.random.fold_in(key, 1), (n, 3))
+    hold = dqn.Hold(jax.random.randint(key, (n,), 0, task.n_actions), jax.random.randint(key, (n,), 0, 3))
+
+    def one(s, q, u, hold):
+        a, proposed, empty, _ = dqn.act(cfg, task, None, q, s, jnp.array(0.5), u, hold)
+        safe = control.action_violation(task, s) <= 0
+        return safe[a], empty, control.step(task, s, a).violated, proposed
+
+    ok, empty, violated, proposed = jax.vmap(one)(states, q, u, hold)
+    safe_start = np.all(np.asarray(jax.vmap(task.barrier)(states)) >= 0, axis=1)
+    assert np.all(np.asarray(ok)[~np.asarray(empty)])
+    assert not np.any(np.asarray(violated)[~np.asarray(empty) & safe_start])
+    # the vanilla behaviour from the same draws does take unsafe actions
+    safe_proposed = jax.vmap(lambda s, a: (control.action_violation(task, s) <= 0)[a])(states, proposed)
+    assert not np.all(np.asarray(safe_proposed)[~np.asarray(empty)])
+
+
+def test_temporally_extended_exploration_holds_its_action():
+    task = control.cart_pole()
+    cfg = dqn.Config(variant="vanilla", explore_repeat=4)
+    q = jnp.array([0.0, 1.0])
+    s = jnp.zeros(4)
+    a, _, _, hold = dqn.act(cfg, task, None, q, s, jnp.array(1.0), jnp.array([0.0, 0.1, 0.99]), dqn.Hold(0, 0))
+    assert int(a) == 0 and int(hold.left) == 3  # a new run of 4 steps, action 0 (not greedy 1)
+    a, _, _, hold = dqn.act(cfg, task, None, q, s, jnp.array(0.0), jnp.array([0.9, 0.9, 0.0]), hold)
+    assert int(a) == 0 and int(hold.left) == 2  # held even with ε = 0
+
+
+def test_config_and_inputs_are_validated():
+    with pytest.raises(ValueError, match="variant"):
+        dqn.Config(variant="penalized")
+    with pytest.raises(ValueError, match="eval_every"):
+        dqn.Config(eval_every=10, train_freq=4)
+    with pytest.raises(ValueError, match="buffer_size"):
+        dqn.Config(buffer_size=10, batch_size=64)
+    with pytest.raises(ValueError, match="classifier"):
+        dqn.train(
+            dqn.Config(safe_set="classifier", total_steps=100, eval_every=100), control.cart_pole(), jax.random.key(0)
+        )
+    with pytest.raises(ValueError, match="n ≥ 1"):
+        nets.ensemble_init(jax.random.key(0), 0, (2, 3))
+
+
+def test_learning_check_cartpole():
+    """Fixed seeds, 20k steps: Projected learns to balance with few violations; Vanilla violates
+    in almost every training episode (the 6° band is far inside CartPole's 12°)."""
+    task = control.cart_pole()
+    cfg = dqn.Config(total_steps=20_000, eval_every=5_000, exploration_fraction=0.3, eval_episodes=5)
+    keys = jax.random.split(jax.random.key(0), 2)
+    proj = jax.device_get(dqn.train_seeds(replace(cfg, variant="projected"), task, keys).metrics)
+    van = jax.device_get(dqn.train_seeds(replace(cfg, variant="vanilla"), task, keys).metrics)
+    spi_p, spi_v = np.asarray(dqn.spi(proj)), np.asarray(dqn.spi(van))
+    assert np.all(spi_p > 80) and np.all(spi_v < 50), (spi_p, spi_v)
+    assert proj.ner[:, -1].mean() > 0.5, proj.ner
+    # violations under the exact model happen only on steps whose safe set was empty
+    assert np.all(proj.violations.sum(axis=1) <= proj.empty_safe_set.sum(axis=1))
+    assert np.all(van.episodes.sum(axis=1) > 0)
+
+
+def test_safe_set_classifier_has_a_small_false_safe_rate():
+    task = control.cart_pole()
+    params = dqn.fit_safe_classifier(task, jax.random.key(0), 16_384, 1_500)
+    rep = dqn.classifier_report(task, params, jax.random.key(1), 0.9, 16_384)
+    assert float(rep.false_safe_rate) < 0.01
+    assert float(rep.accuracy) > 0.9
