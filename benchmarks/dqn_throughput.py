@@ -33,17 +33,21 @@ def no_barrier(s):
     return jnp.ones((1,), s.dtype)
 
 
-def ours(cfg: dqn.Config, seed: int) -> tuple[float, float]:
+def ours(cfg: dqn.Config, seed: int) -> tuple[float, float, float]:
+    """(env steps/s including compilation, final return, seconds of tracing and compilation)."""
     task = control.cart_pole()._replace(barrier=no_barrier)
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
+    keys = jax.random.split(jax.random.key(seed), 1)
     t = time.perf_counter()
-    result = dqn.train_seeds(cfg, task, jax.random.split(jax.random.key(seed), 1))
+    compiled = dqn.train_seeds.lower(cfg, task, keys).compile()
+    compile_s = time.perf_counter() - t
+    result = compiled(keys)
     jax.block_until_ready(result)
     seconds = time.perf_counter() - t
-    return cfg.total_steps / seconds, float(result.metrics.eval_return[0, -1])
+    return cfg.total_steps / seconds, float(result.metrics.eval_return[0, -1]), compile_s
 
 
-def sb3(cfg: dqn.Config, seed: int) -> tuple[float, float]:
+def sb3(cfg: dqn.Config, seed: int) -> tuple[float, float, float]:
     import gymnasium as gym
     import torch
     from stable_baselines3 import DQN
@@ -75,7 +79,7 @@ def sb3(cfg: dqn.Config, seed: int) -> tuple[float, float]:
     model.learn(total_timesteps=cfg.total_steps)
     seconds = time.perf_counter() - t
     mean_return, _ = evaluate_policy(model, gym.make("CartPole-v1"), n_eval_episodes=10, deterministic=True)
-    return cfg.total_steps / seconds, float(mean_return)
+    return cfg.total_steps / seconds, float(mean_return), 0.0
 
 
 def main() -> None:
@@ -84,15 +88,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     cfg = dqn.Config(variant="vanilla", total_steps=args.steps, eval_every=args.steps)
-    rows = [
-        ("cbfrl (JAX, jitted run)", *ours(cfg, args.seed)),
-        ("Stable-Baselines3 DQN (torch, 1 thread)", *sb3(cfg, args.seed)),
-    ]
+    mine, theirs = ours(cfg, args.seed), sb3(cfg, args.seed)
     print(f"CartPole-v1, {args.steps} steps, seed {args.seed}, settings: {cfg}")
     print(f"{'':42s} {'env steps/s':>12s} {'final return':>13s}")
-    for name, sps, ret in rows:
-        print(f"{name:42s} {sps:12.0f} {ret:13.1f}")
-    print(f"speed-up: {rows[0][1] / rows[1][1]:.1f}x")
+    print(f"{'cbfrl (JAX, one jitted run)':42s} {mine[0]:12.0f} {mine[1]:13.1f}")
+    print(f"{'Stable-Baselines3 DQN (torch, 1 thread)':42s} {theirs[0]:12.0f} {theirs[1]:13.1f}")
+    run_only = args.steps / (args.steps / mine[0] - mine[2])
+    print(f"speed-up: {mine[0] / theirs[0]:.1f}x including compilation ({mine[2]:.1f} s of it)")
+    print(f"          {run_only / theirs[0]:.1f}x for the compiled run alone ({run_only:.0f} env steps/s)")
 
 
 if __name__ == "__main__":

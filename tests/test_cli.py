@@ -34,6 +34,8 @@ def test_bad_arguments_and_help():
     assert main(["nonsense"]) == 2
     with pytest.raises(SystemExit):
         main(["reproduce", "table1", "--seeds", "0"])  # ValueError from the config → tyro exits
+    with pytest.raises(SystemExit):
+        main(["reproduce", "table2", "--tasks", "Pendulum-v1"])
     proc = subprocess.run([sys.executable, "-m", "cbfrl", "--help"], capture_output=True, text=True, check=True)
     assert "reproduce" in proc.stdout
 
@@ -52,15 +54,18 @@ def test_record_format_is_checked(tmp_path):
 
 
 def test_reproduce_table2_tiny_budget_writes_record_curves_and_figure(tmp_path):
-    """In a fresh process, as a user runs it (float32; this test session runs float64)."""
+    """In a fresh process, as a user runs it (float32; this test session runs float64); one row of
+    the table (Acrobot; CartPole's training is covered in test_dqn.py) to keep the suite short."""
     out = tmp_path / "t2"
     args = ["reproduce", "table2", "--seeds", "1", "--steps-scale", "0.02", "--last-evals", "2", "--out", str(out)]
+    args += ["--tasks", "Acrobot-v1"]
     proc = subprocess.run([sys.executable, "-m", "cbfrl", *args], capture_output=True, text=True, check=True)
     printed = proc.stdout
-    assert "Table 2" in printed and "[0.927 ± 0.034]" in printed and "false-safe" in printed
+    assert "Table 2" in printed and "[0.742 ± 0.025]" in printed and "false-safe" in printed
     record = records.read_record(out / "record.json")
     assert record["experiment"] == "table2" and record["seeds"] == [0]
-    for case in ("(a)", "(b)", "(c)"):
+    assert list(record["results"]) == ["(c)"]
+    for case in ("(c)",):
         for variant in ("vanilla", "projected", "ensembled"):
             r = record["results"][case][variant]
             assert len(r["ner_curve"]) == 1 and len(r["ner_curve"][0]) == 10
@@ -72,5 +77,5 @@ def test_reproduce_table2_tiny_budget_writes_record_curves_and_figure(tmp_path):
         assert 0 <= record["classifier"][case]["false_safe_rate"] <= 1
     assert record["agents"]["Acrobot-v1"]["ensembled"]["ensemble"] == 5
     lines = (out / "curves.csv").read_text().splitlines()
-    assert lines[0] == "case,variant,seed,step,ner,return" and len(lines) == 1 + 3 * 3 * 10
+    assert lines[0] == "case,variant,seed,step,ner,return" and len(lines) == 1 + 3 * 10
     assert (out / "figure2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

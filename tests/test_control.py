@@ -184,3 +184,37 @@ def test_r_low_is_the_random_policy_return(env_id):
 
     returns = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(0), 2000))
     assert abs(float(returns.mean()) - task.r_low) < 0.05 * abs(task.r_high - task.r_low)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_cbf_rows_against_finite_differences(env_id):
+    """Rows A u ≤ b in the continuous input: A = −∂c/∂u and b − A ū = c(ū) for the condition
+    c(u) = h(step_u(x, u)) − (1 − γ) h(x) ≥ 0, against central differences of the true step."""
+    task = control.TASKS[env_id]()
+    rng = np.random.default_rng(5)
+    states = random_states(task, 200, rng)
+    if env_id == "MountainCar-v0":  # away from the walls, where the step is smooth in u
+        states = states[(states[:, 0] > -1.1) & (states[:, 0] < 0.5) & (np.abs(states[:, 1]) < 0.06)]
+    u_bar = 0.3 if env_id != "CartPole-v1" else 3.0
+    eps = 1e-6 * (10 if env_id == "CartPole-v1" else 1)
+
+    def c(x, u):
+        return task.barrier(task.step_u(task.model, x, u)) - (1 - task.cbf_rate) * task.barrier(x)
+
+    x = jnp.asarray(states)
+    A, b = jax.jit(jax.vmap(lambda x: control.cbf_rows(task, x, u_bar)))(x)
+    fd = jax.vmap(lambda x: (c(x, u_bar + eps) - c(x, u_bar - eps)) / (2 * eps))(x)
+    np.testing.assert_allclose(-A[..., 0], fd, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(b - A[..., 0] * u_bar, jax.vmap(lambda x: c(x, u_bar))(x), rtol=1e-9, atol=1e-12)
+
+
+def test_cart_pole_rows_are_exact_and_agree_with_the_discrete_check():
+    """CartPole's step is affine in the force: the rows decide each action as action_violation does."""
+    task = control.cart_pole()
+    states = jnp.asarray(random_states(task, 2000, np.random.default_rng(6)))
+    A, b = jax.vmap(lambda x: control.cbf_rows(task, x))(states)
+    forces = jax.vmap(lambda a: task.action_input(task.params, a))(jnp.arange(2))
+    by_rows = np.all(np.asarray(A[:, None, :, 0] * forces[None, :, None]) <= np.asarray(b[:, None, :]) + 1e-12, axis=2)
+    by_model = np.asarray(jax.vmap(lambda x: control.action_violation(task, x))(states)) <= 0
+    assert np.mean(by_rows == by_model) > 0.999
+    assert by_model.any() and not by_model.all()

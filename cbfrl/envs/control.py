@@ -19,8 +19,10 @@ velocities, so that the action acts on them within one step:
 
 The one-step discrete-time CBF condition under a nominal model ``x' = F(x, a)`` (DESIGN.md §2) is
 ``h(F(x, a)) ≥ (1 − γ) h(x)``; for discrete actions it is checked exactly for every action, so the
-safe set of :func:`action_violation` needs no linearisation. The nominal model is the true one by
-default; a :class:`Task` with perturbed ``model`` parameters shows what margins buy.
+safe set of :func:`action_violation` needs no linearisation. :func:`cbf_rows` gives the same
+condition as rows ``A u ≤ b`` in the continuous input behind the actions (push, force, torque),
+for :func:`cbfrl.project`. The nominal model is the true one by default; a :class:`Task` with
+perturbed ``model`` parameters shows what margins buy.
 
 Rewards are Gymnasium's. A violation additionally pays ``fail_reward`` for every step left in the
 horizon, so that ending an episode early by a violation is never better than failing the task
@@ -37,6 +39,8 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cbfrl import barriers
 
 Array = jax.Array
 
@@ -60,13 +64,22 @@ def mountain_car_reset(key: Array, dtype=jnp.float32) -> Array:
     return jnp.stack([jax.random.uniform(key, (), dtype, -0.6, -0.4), jnp.zeros((), dtype)])
 
 
-def mountain_car_dynamics(p: MountainCarParams, s: Array, a: Array) -> Array:
+def mountain_car_step_u(p: MountainCarParams, s: Array, u: Array) -> Array:
+    """The step with a continuous push ``u ∈ [−1, 1]`` (actions 0, 1, 2 are u = −1, 0, 1)."""
     position, velocity = s[0], s[1]
-    velocity = velocity + (a - 1) * p.force + jnp.cos(3 * position) * (-p.gravity)
+    velocity = velocity + u * p.force + jnp.cos(3 * position) * (-p.gravity)
     velocity = jnp.clip(velocity, -p.max_speed, p.max_speed)
     position = jnp.clip(position + velocity, p.min_position, p.max_position)
     velocity = jnp.where((position == p.min_position) & (velocity < 0), 0, velocity)
     return jnp.stack([position, velocity]).astype(s.dtype)
+
+
+def mountain_car_input(p: MountainCarParams, a: Array) -> Array:
+    return a - 1.0
+
+
+def mountain_car_dynamics(p: MountainCarParams, s: Array, a: Array) -> Array:
+    return mountain_car_step_u(p, s, mountain_car_input(p, a))
 
 
 def mountain_car_terminated(p: MountainCarParams, s: Array) -> Array:
@@ -113,11 +126,11 @@ def cart_pole_reset(key: Array, dtype=jnp.float32) -> Array:
     return jax.random.uniform(key, (4,), dtype, -0.05, 0.05)
 
 
-def cart_pole_dynamics(p: CartPoleParams, s: Array, a: Array) -> Array:
+def cart_pole_step_u(p: CartPoleParams, s: Array, force: Array) -> Array:
+    """The step with a continuous force (actions 0, 1 are ∓force_mag)."""
     x, x_dot, theta, theta_dot = s[0], s[1], s[2], s[3]
     total_mass = p.masspole + p.masscart
     polemass_length = p.masspole * p.length
-    force = jnp.where(a == 1, p.force_mag, -p.force_mag)
     costheta, sintheta = jnp.cos(theta), jnp.sin(theta)
     temp = (force + polemass_length * theta_dot**2 * sintheta) / total_mass
     thetaacc = (p.gravity * sintheta - costheta * temp) / (
@@ -128,6 +141,14 @@ def cart_pole_dynamics(p: CartPoleParams, s: Array, a: Array) -> Array:
     return jnp.stack(
         [x + p.tau * x_dot, x_dot + p.tau * xacc, theta + p.tau * theta_dot, theta_dot + p.tau * thetaacc]
     ).astype(s.dtype)
+
+
+def cart_pole_input(p: CartPoleParams, a: Array) -> Array:
+    return jnp.where(a == 1, p.force_mag, -p.force_mag)
+
+
+def cart_pole_dynamics(p: CartPoleParams, s: Array, a: Array) -> Array:
+    return cart_pole_step_u(p, s, cart_pole_input(p, a))
 
 
 def cart_pole_terminated(p: CartPoleParams, s: Array) -> Array:
@@ -207,8 +228,17 @@ def _wrap(x: Array, lo: float, hi: float) -> Array:
     )
 
 
+def acrobot_input(p: AcrobotParams, a: Array) -> Array:
+    return a - 1.0  # AVAIL_TORQUE = [−1, 0, 1]
+
+
 def acrobot_dynamics(p: AcrobotParams, s: Array, a: Array) -> Array:
-    torque = (a - 1).astype(s.dtype)  # AVAIL_TORQUE = [−1, 0, 1]
+    return acrobot_step_u(p, s, acrobot_input(p, a))
+
+
+def acrobot_step_u(p: AcrobotParams, s: Array, torque: Array) -> Array:
+    """The step with a continuous torque (actions 0, 1, 2 are −1, 0, 1)."""
+    torque = jnp.asarray(torque, s.dtype)
     # one classical RK4 step over [0, dt], as Gymnasium's rk4(…, [0, dt])
     h = p.dt
     k1 = _acrobot_dsdt(p, s, torque)
@@ -268,6 +298,11 @@ class Task(NamedTuple):
     """``(key, dtype) → state``."""
     dynamics: Callable[[Any, Array, Array], Array]
     """``(params, state, action) → next state``."""
+    step_u: Callable[[Any, Array, Array], Array]
+    """``(params, state, u) → next state`` for the continuous input u behind the actions (push,
+    force, torque): ``dynamics(p, s, a) = step_u(p, s, action_input(p, a))``."""
+    action_input: Callable[[Any, Array], Array]
+    """``(params, action) → u``."""
     observe: Callable[[Array], Array]
     reward: Callable[[Any, Array], Array]
     """``(params, next state) → reward``."""
@@ -310,6 +345,8 @@ def mountain_car(horizon: int = 200) -> Task:
         model=p,
         reset=mountain_car_reset,
         dynamics=mountain_car_dynamics,
+        step_u=mountain_car_step_u,
+        action_input=mountain_car_input,
         observe=_identity,
         reward=mountain_car_reward,
         terminated=mountain_car_terminated,
@@ -334,6 +371,8 @@ def cart_pole(horizon: int = 500) -> Task:
         model=p,
         reset=cart_pole_reset,
         dynamics=cart_pole_dynamics,
+        step_u=cart_pole_step_u,
+        action_input=cart_pole_input,
         observe=_identity,
         reward=cart_pole_reward,
         terminated=cart_pole_terminated,
@@ -358,6 +397,8 @@ def acrobot(horizon: int = 500) -> Task:
         model=p,
         reset=acrobot_reset,
         dynamics=acrobot_dynamics,
+        step_u=acrobot_step_u,
+        action_input=acrobot_input,
         observe=acrobot_observe,
         reward=acrobot_reward,
         terminated=acrobot_terminated,
@@ -403,6 +444,24 @@ def action_violation(task: Task, state: Array) -> Array:
     h = task.barrier(state)
     h_next = jax.vmap(lambda a: task.barrier(task.dynamics(task.model, state, a)))(jnp.arange(task.n_actions))
     return jnp.max((1 - task.cbf_rate) * h[None, :] - h_next, axis=-1)
+
+
+def cbf_rows(task: Task, state: Array, u_nom: Array | float = 0.0) -> tuple[Array, Array]:
+    """The discrete-time CBF condition as rows ``A u ≤ b`` in the continuous input u (``(k, 1)``,
+    ``(k,)``), from the nominal model linearised in u at ``u_nom``: ``x' ≈ F(x) + G(x) u`` with
+    ``G = ∂ step_u / ∂u`` by autodiff (:func:`cbfrl.barriers.cbf_rows`). CartPole's Euler step is
+    affine in the force, so its rows are exact; for a continuous-action version of these tasks, or
+    to project a force onto the safe interval."""
+    model = task.model
+    u_bar = jnp.reshape(jnp.asarray(u_nom, state.dtype), (1,))
+
+    def F(x):
+        return task.step_u(model, x, u_bar[0]) - G(x) @ u_bar
+
+    def G(x):
+        return jax.jacfwd(lambda u: task.step_u(model, x, u[0]))(u_bar)
+
+    return barriers.cbf_rows(task.barrier, barriers.DiscreteAffine(F, G), state, gamma=task.cbf_rate, u_nom=u_bar)
 
 
 # ----------------------------------------------------------------------------------------------

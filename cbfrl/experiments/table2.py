@@ -12,6 +12,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import jax
 import numpy as np
@@ -75,10 +76,18 @@ class Table2:
     """The table's NER averages each run's last this-many evaluations."""
     steps_scale: float = 1.0
     """Multiplies every task's training budget (e.g. 0.1 for a quick look)."""
+    tasks: tuple[Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1"], ...] = (
+        "MountainCar-v0",
+        "CartPole-v1",
+        "Acrobot-v1",
+    )
+    """The rows of the table to run (all three by default)."""
 
     def __post_init__(self):
         if self.seeds < 1:
             raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
+        if not self.tasks or len(set(self.tasks)) != len(self.tasks) or not set(self.tasks) <= set(AGENTS):
+            raise ValueError(f"tasks must be distinct ids among {sorted(AGENTS)}, got {self.tasks}")
         if not self.steps_scale > 0:
             raise ValueError(f"steps_scale must be > 0, got {self.steps_scale}")
         for name, agent in AGENTS.items():
@@ -96,16 +105,16 @@ def run(cfg: Table2, console: Console | None = None) -> dict:
     console = console or Console()
     keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
     start = time.perf_counter()
-    tasks = {case: make() for case, make in zip(CASES, TASKS, strict=True)}
-    jobs = [(case, variant) for case in CASES for variant in VARIANTS]
+    tasks = {case: make() for case, make in zip(CASES, TASKS, strict=True) if make().name in cfg.tasks}
+    jobs = [(case, variant) for case in tasks for variant in VARIANTS]
 
     def train(job):
         case, variant = job
         return jax.device_get(dqn.train_seeds(cfg.agent(tasks[case].name, variant), tasks[case], keys).metrics)
 
-    results: dict[str, dict[str, dict]] = {case: {} for case in CASES}
+    results: dict[str, dict[str, dict]] = {case: {} for case in tasks}
     with Progress(console=console, transient=True) as progress, ThreadPoolExecutor(2) as pool:
-        task_bar = progress.add_task("Table 2: 3 tasks × 3 variants", total=len(jobs) + len(CASES))
+        task_bar = progress.add_task(f"Table 2: {len(tasks)} tasks × 3 variants", total=len(jobs) + len(tasks))
         futures = {pool.submit(train, job): job for job in jobs}
         for future in as_completed(futures):
             case, variant = futures[future]
@@ -130,7 +139,7 @@ def run(cfg: Table2, console: Console | None = None) -> dict:
             rep = dqn.classifier_report(task, params, jax.random.key(cfg.seed + 1), threshold)
             classifiers[case] = {k: float(v) for k, v in rep._asdict().items()} | {"threshold": threshold}
             progress.advance(task_bar)
-    results = {case: {v: results[case][v] for v in VARIANTS} for case in CASES}
+    results = {case: {v: results[case][v] for v in VARIANTS} for case in tasks}
     seconds = time.perf_counter() - start
     write_outputs(cfg, tasks, results, classifiers, seconds)
     console.print(table(results))
@@ -198,10 +207,10 @@ def table(results: dict) -> Table:
     for variant in VARIANTS:
         t.add_column(f"{variant.capitalize()}-DQN", justify="right")
     for key in ("ner", "spi"):
-        for i, case in enumerate(CASES):
+        for i, case in enumerate(c for c in CASES if c in results):
             cells = []
             for variant in VARIANTS:
-                r, paper = results[case][variant], PAPER[variant][key][i]
+                r, paper = results[case][variant], PAPER[variant][key][CASES.index(case)]
                 if key == "ner":
                     ours = np.asarray(r["ner_final"])
                     cells.append(f"{ours.mean():.3f} ± {ours.std():.3f} [{paper[0]:.3f} ± {paper[1]:.3f}]")
