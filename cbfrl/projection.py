@@ -157,7 +157,8 @@ def _project_one_host(u_hat, A, b, lo, hi) -> Projection | None:
     import daqp
 
     try:
-        u0, A0, b0 = np.asarray(u_hat, np.float64), np.asarray(A, np.float64), np.asarray(b, np.float64)
+        # copies: DAQP needs writable, C-contiguous buffers (np.asarray of a JAX array is read-only)
+        u0, A0, b0 = np.array(u_hat, np.float64), np.array(A, np.float64, order="C"), np.array(b, np.float64)
         lo0 = np.full(u0.shape, -_DAQP_INF) if lo is None else np.asarray(lo, np.float64)
         hi0 = np.full(u0.shape, _DAQP_INF) if hi is None else np.asarray(hi, np.float64)
     except (TypeError, ValueError):

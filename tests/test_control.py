@@ -157,7 +157,7 @@ def test_gymnasium_env(env_id):
         steps += 1
         done = terminated or truncated
     assert steps <= env.task.horizon
-    assert costs == float(info["violation"])  # a violation ends the episode
+    assert costs == float(info["violated"])  # a violation ends the episode
     with pytest.raises(ValueError, match="action"):
         env.step(env.task.n_actions)
     with pytest.raises(ValueError, match="unknown task"):

@@ -156,6 +156,12 @@ def test_single_host_problem_from_mixed_inputs():
     assert res.u.dtype == np.float64
     res = cbfrl.project(np.array([1.0, 2.0], np.float32), np.array([[3, 4]], np.float32), np.float32([5]))
     assert res.u.dtype == np.float32
+    # read-only and non-contiguous arrays (np.asarray of a JAX array is read-only)
+    A = np.array([[3.0, 0.0, 4.0]])[:, ::2]
+    args = [np.array([1.0, 2.0]), A, np.array([5.0])]
+    for x in args:
+        x.flags.writeable = False
+    np.testing.assert_allclose(cbfrl.project(*args).u, [7 / 25, 26 / 25])
 
 
 def test_float32_inputs_stay_float32_and_accurate():

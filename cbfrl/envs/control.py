@@ -429,7 +429,20 @@ class Step(NamedTuple):
 
 def step(task: Task, state: Array, action: Array, t: Array | int = 0) -> Step:
     """One step of the true dynamics at episode step ``t`` (for the violation's ``fail_reward``)."""
-    s_next = task.dynamics(task.params, state, action)
+    return _outcome(task, state, task.dynamics(task.params, state, action), t)
+
+
+def step_continuous(task: Task, state: Array, u: Array, t: Array | int = 0) -> Step:
+    """:func:`step` with the continuous input u (push, force, torque) in place of an action."""
+    return _outcome(task, state, task.step_u(task.params, state, u), t)
+
+
+def input_bounds(task: Task) -> tuple[float, float]:
+    """The range of the continuous input: that of the first and last actions."""
+    return float(task.action_input(task.params, 0)), float(task.action_input(task.params, task.n_actions - 1))
+
+
+def _outcome(task: Task, state: Array, s_next: Array, t) -> Step:
     violated = jnp.any(task.barrier(s_next) < 0)
     remaining = task.horizon - 1 - jnp.asarray(t)
     reward = task.reward(task.params, s_next) + jnp.where(violated, task.fail_reward * remaining, 0.0)
@@ -471,14 +484,20 @@ def cbf_rows(task: Task, state: Array, u_nom: Array | float = 0.0) -> tuple[Arra
 class ControlEnv(gym.Env):
     """A :class:`Task` behind the Gymnasium API (float64 state, float32 observations).
 
-    ``info`` carries ``cost`` (1.0 on a violation), ``violation`` (bool), ``h`` (the barrier at the
-    new state) and ``safe_actions`` (the nominal model's safe set there). A violation or the task's
-    own end sets ``terminated``; the horizon sets ``truncated``.
+    ``continuous=True`` replaces the discrete actions by the input behind them, a ``Box`` of one
+    dimension (MountainCar's push in [−1, 1], CartPole's force in [−10, 10] N, Acrobot's torque in
+    [−1, 1]); rewards and safety stay the task's. ``info`` carries ``cost`` (1.0 on a violation),
+    ``violated`` (bool), ``h`` (the barrier at the new state) and, for discrete actions,
+    ``safe_actions`` (the nominal model's safe set there). A violation or the task's own end sets
+    ``terminated``; the horizon sets ``truncated``.
+
+    The env provides its safety specification to :class:`cbfrl.wrappers.SafetyFilter`:
+    :meth:`safety_state`, and :meth:`safety_rows` (continuous) or :meth:`action_violation`.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
-    def __init__(self, task: Task | str = "CartPole-v1"):
+    def __init__(self, task: Task | str = "CartPole-v1", *, continuous: bool = False):
         if isinstance(task, str):
             if task not in TASKS:
                 raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
@@ -486,39 +505,68 @@ class ControlEnv(gym.Env):
         if not isinstance(task, Task):
             raise TypeError(f"task must be a Task or a task id, got {type(task).__name__}")
         self.task = task
-        self.action_space = gym.spaces.Discrete(task.n_actions)
+        self.continuous = bool(continuous)
+        if self.continuous:
+            lo, hi = input_bounds(task)
+            self.action_space = gym.spaces.Box(np.float32(lo), np.float32(hi), (1,), np.float32)
+        else:
+            self.action_space = gym.spaces.Discrete(task.n_actions)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)
 
         def observe(s):
             return task.observe(s), task.barrier(s), action_violation(task, s) <= 0
 
         self._observe = jax.jit(observe)
-        self._step = jax.jit(lambda s, a, t: step(task, s, a, t))
+        if self.continuous:
+            self._step = jax.jit(lambda s, u, t: step_continuous(task, s, u[0], t))
+        else:
+            self._step = jax.jit(lambda s, a, t: step(task, s, a, t))
+        self._rows = jax.jit(lambda s: cbf_rows(task, s))
+        self._violation = jax.jit(lambda s: action_violation(task, s))
         self._state = np.zeros(len(task.state_low))
         self._t = 0
 
-    def _view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _view(self) -> tuple[np.ndarray, dict[str, Any]]:
         obs, h, safe = self._observe(self._state)
-        return np.asarray(obs, dtype=np.float32), np.asarray(h), np.asarray(safe)
+        info: dict[str, Any] = {"h": np.asarray(h)}
+        if not self.continuous:
+            info["safe_actions"] = np.asarray(safe)
+        return np.asarray(obs, dtype=np.float32), info
+
+    def safety_state(self) -> np.ndarray:
+        """The current (float64) state, the argument of the barrier and the model."""
+        return self._state.copy()
+
+    def safety_rows(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The CBF condition at ``state`` as rows ``A u ≤ b`` in the continuous input (:func:`cbf_rows`)."""
+        with jax.enable_x64(True):
+            A, b = self._rows(jnp.asarray(state, jnp.float64))
+            return np.asarray(A), np.asarray(b)
+
+    def action_violation(self, state: np.ndarray) -> np.ndarray:
+        """Per discrete action, the violation of the one-step CBF condition (:func:`action_violation`)."""
+        with jax.enable_x64(True):
+            return np.asarray(self._violation(jnp.asarray(state, jnp.float64)))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         key = jax.random.key(int(self.np_random.integers(2**31)))
         with jax.enable_x64(True):  # the state stays float64, as in Gymnasium
             self._state = np.asarray(self.task.reset(key, jnp.float64))
-            obs, h, safe = self._view()
+            obs, info = self._view()
         self._t = 0
-        return obs, {"cost": 0.0, "violation": False, "h": h, "safe_actions": safe}
+        return obs, {"cost": 0.0, "violated": False, **info}
 
     def step(self, action):
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be an int in [0, {self.action_space.n}), got {action!r}")
+        if not self.action_space.contains(action if not self.continuous else np.asarray(action, np.float32)):
+            raise ValueError(f"action must be in {self.action_space}, got {action!r}")
         with jax.enable_x64(True):
-            out = self._step(self._state, jnp.asarray(int(action)), self._t)
+            a = jnp.asarray(action, jnp.float64).reshape(1) if self.continuous else jnp.asarray(int(action))
+            out = self._step(self._state, a, self._t)
             self._state = np.asarray(out.state)
-            obs, h, safe = self._view()
+            obs, info = self._view()
         self._t += 1
         violated = bool(out.violated)
         terminated = violated or bool(out.terminated)
-        info = {"cost": float(out.cost), "violation": violated, "h": h, "safe_actions": safe}
+        info = {"cost": float(out.cost), "violated": violated, **info}
         return obs, float(out.reward), terminated, self._t >= self.task.horizon and not terminated, info

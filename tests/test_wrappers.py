@@ -1,0 +1,138 @@
+"""SafetyFilter: what the base env receives, under Box and Discrete actions and vector envs."""
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cbfrl import barriers
+from cbfrl.envs import control
+from cbfrl.wrappers import SafetyFilter
+
+
+class Recorder(gym.Wrapper):
+    """Records the action its base env received."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.received = []
+
+    def step(self, action):
+        self.received.append(np.array(action))
+        return self.env.step(action)
+
+
+def run(env, episodes, seed=0):
+    env.action_space.seed(seed)
+    infos, costs = [], 0.0
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            infos.append(info)
+            costs += info["cost"]
+            done = terminated or truncated
+    return infos, costs
+
+
+def test_box_actions_are_projected_and_the_base_env_receives_the_projection():
+    base = Recorder(control.ControlEnv("CartPole-v1", continuous=True))
+    env = SafetyFilter(base)
+    infos, costs = run(env, 5)
+    received = np.array(base.received)[:, 0]
+    proposed = np.array([i["proposed_action"][0] for i in infos])
+    corrections = np.array([i["correction"] for i in infos])
+    np.testing.assert_allclose(np.abs(received - proposed), corrections, atol=1e-5)
+    assert np.all(np.abs(received) <= 10.0 + 1e-6)
+    assert corrections.max() > 1.0  # the filter did change actions
+    # under the exact model a violation can only follow an infeasible projection
+    infeasible = sum(not i["feasible"] for i in infos)
+    assert costs <= infeasible
+    # the same random agent without the filter violates in every episode
+    _, raw_costs = run(control.ControlEnv("CartPole-v1", continuous=True), 5)
+    assert raw_costs == 5
+    assert len(infos) > 5 * 100
+
+
+def test_discrete_actions_pass_when_safe_and_are_replaced_when_not():
+    base = Recorder(control.ControlEnv("CartPole-v1"))
+    env = SafetyFilter(base)
+    infos, costs = run(env, 5)
+    received = np.array(base.received)
+    proposed = np.array([i["proposed_action"] for i in infos])
+    changed = received != proposed
+    np.testing.assert_array_equal(changed, [i["correction"] == 1.0 for i in infos])
+    assert changed.any() and not changed.all()
+    assert all(i["violation"] <= 0 for i in infos if i["feasible"])
+    assert costs <= sum(not i["feasible"] for i in infos)
+
+
+def test_under_a_vector_env():
+    envs = gym.vector.SyncVectorEnv([lambda: SafetyFilter(control.ControlEnv("Acrobot-v1", continuous=True))] * 2)
+    envs.reset(seed=0)
+    for _ in range(20):
+        _, _, _, _, info = envs.step(envs.action_space.sample())
+    assert info["correction"].shape == (2,) and info["feasible"].dtype == bool and "cost" in info
+    envs.close()
+
+
+class SingleIntegrator(gym.Env):
+    """x' = x + 0.1 u in the plane, observation = state; no safety spec of its own."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.zeros(2)
+        return self.x.copy(), {}
+
+    def step(self, u):
+        self.x = self.x + 0.1 * np.asarray(u)
+        return self.x.copy(), 0.0, False, False, {"cost": float(np.any(np.abs(self.x) > 0.5))}
+
+
+def test_user_supplied_rows_from_a_barrier_and_model():
+    """|x_i| ≤ 0.5 with the discrete-time rows of cbfrl.barriers: pushing outwards is stopped."""
+    model = barriers.DiscreteAffine(F=lambda x: x, G=lambda x: 0.1 * jnp.eye(2))
+
+    def h(x):
+        return jnp.concatenate([0.5 - x, 0.5 + x])
+
+    rows_fn = jax.jit(lambda x: barriers.cbf_rows(h, model, x, gamma=0.5))
+    env = Recorder(SingleIntegrator())
+    filt = SafetyFilter(env, rows=lambda x: tuple(np.asarray(r) for r in rows_fn(jnp.asarray(x))))
+    filt.reset(seed=0)
+    for _ in range(50):
+        _, _, _, _, info = filt.step(np.array([1.0, -1.0]))
+        assert info["cost"] == 0.0 and info["feasible"]
+    np.testing.assert_allclose(env.unwrapped.x, [0.5, -0.5], atol=1e-6)  # approaches the edge, never past
+    assert info["correction"] > 0
+
+
+def test_clear_errors():
+    multi = SingleIntegrator()
+    multi.action_space = gym.spaces.MultiDiscrete([2, 3])
+    with pytest.raises(TypeError, match="Box and Discrete"):
+        SafetyFilter(multi)
+    image = SingleIntegrator()
+    image.action_space = gym.spaces.Box(-1, 1, (2, 2))
+    with pytest.raises(TypeError, match="1-D Box"):
+        SafetyFilter(image)
+    env = SingleIntegrator()
+    with pytest.raises(ValueError, match="rows"):
+        SafetyFilter(env)
+    bad = SafetyFilter(SingleIntegrator(), rows=lambda x: (np.ones((1, 3)), np.ones(1)))
+    bad.reset()
+    with pytest.raises(ValueError, match="rows must give"):
+        bad.step(np.zeros(2))
+    ok = SafetyFilter(SingleIntegrator(), rows=lambda x: (np.ones((1, 2)), np.ones(1)))
+    with pytest.raises(RuntimeError, match="reset"):
+        ok.step(np.zeros(2))
+    ok.reset()
+    with pytest.raises(ValueError, match="shape"):
+        ok.step(np.zeros(3))
+    with pytest.raises(ValueError, match="violation"):
+        SafetyFilter(gym.make("CartPole-v1"))
