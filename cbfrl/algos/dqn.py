@@ -39,7 +39,9 @@ Array = jax.Array
 
 @dataclass(frozen=True)
 class Config:
-    """DQN on a :class:`~cbfrl.envs.control.Task` (defaults: CleanRL's CartPole DQN, smaller net)."""
+    """DQN on a :class:`~cbfrl.envs.control.Task`. Defaults: CleanRL's CartPole settings (step
+    size, batch, buffer, target interval, ε schedule) with a 64-64 network, an update every 4 steps
+    and learning from step 1,000, for budgets of about 50k steps."""
 
     variant: Literal["vanilla", "projected", "ensembled"] = "projected"
     """Safety treatment: none, the projection a⊥, or the projection with the ensemble target (17)."""
@@ -316,12 +318,11 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
     sizes = (obs_dim, *config.hidden, n_a)
 
-    def env_step(c: _Carry, key) -> tuple[_Carry, None]:
-        k_act, k_reset = jax.random.split(key)
+    def env_step(c: _Carry, xs) -> tuple[_Carry, None]:
+        u, reset_state = xs  # drawn for the whole iteration: no PRNG inside the step (compile time)
         env = c.env
         obs = task.observe(env.state)
         q0 = nets.mlp(jax.tree.map(lambda x: x[0], c.params), obs)
-        u = jax.random.uniform(k_act, (3,))
         a, proposed, empty, hold = act(config, task, classifier, q0, env.state, epsilon(config, c.step), u, env.hold)
         out = control.step(task, env.state, a, env.t)
         t1 = env.t + 1
@@ -351,7 +352,7 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
             return_sum=s.return_sum + jnp.where(done, ret, 0.0),
         )
         zero = jnp.zeros((), jnp.int32)
-        fresh = _Env(task.reset(k_reset), zero, jnp.zeros(()), Hold(zero, zero))
+        fresh = _Env(reset_state, zero, jnp.zeros(()), Hold(zero, zero))
         kept = _Env(out.state, t1, ret, hold)
         env = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, kept)
         return c._replace(
@@ -370,9 +371,11 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
         return c._replace(params=params, opt_state=opt_state)
 
     def iteration(c: _Carry, key) -> tuple[_Carry, None]:
-        k_env, k_upd = jax.random.split(key)
+        k_act, k_reset, k_upd = jax.random.split(key, 3)
         before = c.step
-        c, _ = lax.scan(env_step, c, jax.random.split(k_env, config.train_freq))
+        u = jax.random.uniform(k_act, (config.train_freq, 3))
+        resets = jax.vmap(task.reset)(jax.random.split(k_reset, config.train_freq))
+        c, _ = lax.scan(env_step, c, (u, resets))
         c = update(c, k_upd)
         # hard target sync whenever a multiple of target_update was crossed
         sync = (c.step // config.target_update) > (before // config.target_update)
