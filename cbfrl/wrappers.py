@@ -57,8 +57,8 @@ class SafetyFilter(gym.ActionWrapper):
         space = env.action_space
         base = env.unwrapped
         if isinstance(space, gym.spaces.Box):
-            if len(space.shape) != 1:
-                raise TypeError(f"SafetyFilter needs a 1-D Box action space, got shape {space.shape}")
+            if len(space.shape) != 1 or not np.issubdtype(space.dtype, np.floating):
+                raise TypeError(f"SafetyFilter needs a 1-D float Box action space, got {space}")
             rows = rows or getattr(base, "safety_rows", None)
             if rows is None:
                 raise ValueError("Box actions need rows=state → (A, b), or an env with safety_rows()")
@@ -97,7 +97,11 @@ class SafetyFilter(gym.ActionWrapper):
             d = space.shape[0]
             if A.ndim != 2 or A.shape[1] != d or b.shape != (A.shape[0],):
                 raise ValueError(f"rows must give A (k, {d}) and b (k,), got {A.shape} and {b.shape}")
-            res = project(u_hat, A, b, space.low.astype(np.float64), space.high.astype(np.float64))
+            # The action is handed over in the space's dtype: tighten each row by what rounding u to
+            # that dtype can cost, so a policy riding the boundary (h = 0) is not pushed past it
+            scale = max(1.0, float(np.abs(space.low).max()), float(np.abs(space.high).max()))
+            slack = np.abs(A).sum(axis=1) * np.finfo(space.dtype).eps * scale if space.dtype != np.float64 else 0.0
+            res = project(u_hat, A, b - slack, space.low.astype(np.float64), space.high.astype(np.float64))
             u = np.asarray(res.u, dtype=space.dtype)
             self._record = {
                 "correction": float(res.correction),

@@ -119,7 +119,7 @@ def test_clear_errors():
         SafetyFilter(multi)
     image = SingleIntegrator()
     image.action_space = gym.spaces.Box(-1, 1, (2, 2))
-    with pytest.raises(TypeError, match="1-D Box"):
+    with pytest.raises(TypeError, match="1-D float Box"):
         SafetyFilter(image)
     env = SingleIntegrator()
     with pytest.raises(ValueError, match="rows"):

@@ -177,6 +177,13 @@ def cart_pole_barrier(s: Array) -> Array:
     )
 
 
+def cart_pole_angle_barrier(s: Array) -> Array:
+    """The angle rows of :func:`cart_pole_barrier` only. With a continuous force they form an
+    invariant set (±10 N can always hold the pole's predicted angle); with the position rows added,
+    a cart near its limit may have to tilt the pole past its band to turn back."""
+    return cart_pole_barrier(s)[:2]
+
+
 # ----------------------------------------------------------------------------------------------
 # Acrobot-v1
 
@@ -360,7 +367,8 @@ def mountain_car(horizon: int = 200) -> Task:
     )
 
 
-def cart_pole(horizon: int = 500) -> Task:
+def cart_pole(horizon: int = 500, position_band: bool = True) -> Task:
+    """CartPole-v1; ``position_band=False`` keeps only the angle rows (:func:`cart_pole_angle_barrier`)."""
     p = CartPoleParams()
     return Task(
         name="CartPole-v1",
@@ -376,7 +384,7 @@ def cart_pole(horizon: int = 500) -> Task:
         observe=_identity,
         reward=cart_pole_reward,
         terminated=cart_pole_terminated,
-        barrier=cart_pole_barrier,
+        barrier=cart_pole_barrier if position_band else cart_pole_angle_barrier,
         cbf_rate=0.5,  # two bang-bang actions: a slower rate leaves no action inside both angle rows
         fail_reward=0.0,
         r_low=22.0,
