@@ -11,7 +11,8 @@ velocities, so that the action acts on them within one step:
 
 * MountainCar: do not run up the left hill past ``x_min = −1.0``. The barrier is the energy
   margin under full braking (:func:`mountain_car_barrier`), which braking keeps, so the safe set
-  is invariant; the goal stays reachable, and an aggressive energy-pumping swing-up leaves it.
+  is invariant; the goal stays reachable, while an aggressive energy-pumping swing-up leaves
+  the safe set (in 76 % of its episodes).
 * CartPole: ``h = (θ_max ∓ (θ + T θ̇), x_max ∓ (x + T ẋ))`` with ``θ_max = 6°``, ``x_max = 1.2``,
   ``T = 0.1`` s: half Gymnasium's failure bands, a tenth of a second ahead.
 * Acrobot: ``h = (ω1_max ∓ ω1, ω2_max ∓ ω2)`` with ``ω1_max = 2π``, ``ω2_max = 4π`` rad/s (Gymnasium
