@@ -1,7 +1,7 @@
 """Stable-Baselines3 PPO on continuous-force CartPole, with and without cbfrl's SafetyFilter.
 
     pip install -e '.[sb3]'      # on a CPU-only machine, install torch's CPU build first
-    python examples/sb3_safety_filter.py [--steps 20000] [--seed 0] [--out docs/sb3_safety_filter.png]
+    python examples/sb3_safety_filter.py [--steps 20000] [--seed 0] [--out runs/sb3_safety_filter.png]
 
 The agent is SB3's PPO, unchanged; the filter is one wrapper around the env. The safety spec keeps
 the pole's angle 0.1 s ahead within 6° (``cbfrl.envs.control.cart_pole(position_band=False)``),
@@ -86,7 +86,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("sb3_safety_filter.png"))
+    parser.add_argument("--out", type=Path, default=Path("runs/sb3_safety_filter.png"))
     args = parser.parse_args()
     if args.steps < 1:
         parser.error("--steps must be ≥ 1")
