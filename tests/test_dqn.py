@@ -84,7 +84,7 @@ def test_projected_behaviour_only_takes_safe_actions(env_id):
     hold = dqn.Hold(jax.random.randint(key, (n,), 0, task.n_actions), jax.random.randint(key, (n,), 0, 3))
 
     def one(s, q, u, hold):
-        a, proposed, empty, _ = dqn.act(cfg, task, None, q, s, jnp.array(0.5), u, hold)
+        a, proposed, empty, _ = dqn.act(cfg, q, *dqn.safe_set(cfg, task, None, s), jnp.array(0.5), u, hold)
         safe = control.action_violation(task, s) <= 0
         return safe[a], empty, control.step(task, s, a).violated, proposed
 
@@ -102,9 +102,10 @@ def test_temporally_extended_exploration_holds_its_action():
     cfg = dqn.Config(variant="vanilla", explore_repeat=4)
     q = jnp.array([0.0, 1.0])
     s = jnp.zeros(4)
-    a, _, _, hold = dqn.act(cfg, task, None, q, s, jnp.array(1.0), jnp.array([0.0, 0.1, 0.99]), dqn.Hold(0, 0))
+    safe = dqn.behaviour_safe_set(cfg, task, None, s)
+    a, _, _, hold = dqn.act(cfg, q, *safe, jnp.array(1.0), jnp.array([0.0, 0.1, 0.99]), dqn.Hold(0, 0))
     assert int(a) == 0 and int(hold.left) == 3  # a new run of 4 steps, action 0 (not greedy 1)
-    a, _, _, hold = dqn.act(cfg, task, None, q, s, jnp.array(0.0), jnp.array([0.9, 0.9, 0.0]), hold)
+    a, _, _, hold = dqn.act(cfg, q, *safe, jnp.array(0.0), jnp.array([0.9, 0.9, 0.0]), hold)
     assert int(a) == 0 and int(hold.left) == 2  # held even with ε = 0
 
 

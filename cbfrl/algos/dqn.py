@@ -175,6 +175,9 @@ class _Env(NamedTuple):
     t: Array
     ret: Array
     hold: Hold
+    safe: Array
+    """A_s(state), computed once per state: as s' of the previous step, or with the reset."""
+    violation: Array
 
 
 class _Stats(NamedTuple):
@@ -210,6 +213,13 @@ def safe_set(config: Config, task: control.Task, classifier: nets.Params | None,
     return v <= 0, v
 
 
+def behaviour_safe_set(config: Config, task: control.Task, classifier, state: Array) -> tuple[Array, Array]:
+    """:func:`safe_set` for the safe variants; every action for Vanilla, which never checks."""
+    if config.safe:
+        return safe_set(config, task, classifier, state)
+    return jnp.ones((task.n_actions,), bool), jnp.zeros((task.n_actions,))
+
+
 def epsilon(config: Config, step: Array) -> Array:
     frac = jnp.clip(step / (config.exploration_fraction * config.total_steps), 0, 1)
     return config.eps_start + frac * (config.eps_end - config.eps_start)
@@ -229,9 +239,10 @@ class Hold(NamedTuple):
     left: Array
 
 
-def act(config: Config, task: control.Task, classifier, q0: Array, state: Array, eps: Array, u: Array, hold: Hold):
+def act(config: Config, q0: Array, safe: Array, violation: Array, eps: Array, u: Array, hold: Hold):
     """ε-greedy action (projected onto A_s for the safe variants) with temporally extended
-    exploration: ``(action, proposed, empty safe set, hold)``.
+    exploration: ``(action, proposed, empty safe set, hold)``. ``safe``, ``violation``: A_s(s) as
+    :func:`safe_set` gives it (ignored by Vanilla).
 
     An exploratory step starts with probability ε and repeats its uniformly drawn action for
     U{1..explore_repeat} steps (εz-greedy, Dabney et al. 2021; 1 is plain ε-greedy). ``u``: three
@@ -240,14 +251,13 @@ def act(config: Config, task: control.Task, classifier, q0: Array, state: Array,
     holding = hold.left > 0
     start = ~holding & (u[0] < eps)
     explore = holding | start
-    everything = jnp.ones((task.n_actions,), bool)
+    everything = jnp.ones(q0.shape[-1:], bool)
     random_action = jnp.where(holding, hold.action, _uniform_choice(everything, u[1])).astype(jnp.int32)
     duration = 1 + jnp.floor(u[2] * config.explore_repeat).astype(jnp.int32)
     hold = Hold(random_action, jnp.where(holding, hold.left - 1, jnp.where(start, duration - 1, 0)))
     proposed = jnp.where(explore, random_action, jnp.argmax(q0)).astype(jnp.int32)
     if not config.safe:
         return proposed, proposed, jnp.array(False), hold
-    safe, violation = safe_set(config, task, classifier, state)
     projected = safe_argmax(q0, safe, violation)
     safe_random = jnp.where(safe[random_action], random_action, _uniform_choice(safe, u[1]))
     a = jnp.where(explore & projected.feasible, safe_random, projected.action).astype(jnp.int32)
@@ -289,9 +299,8 @@ def evaluate(config: Config, task: control.Task, classifier, params, key: Array)
         def body(c, _):
             s, alive, ret, violated, t = c
             q0 = nets.mlp(q_params, task.observe(s))
-            a, _, _, _ = act(
-                config, task, classifier, q0, s, jnp.zeros(()), jnp.ones(3), Hold(jnp.int32(0), jnp.int32(0))
-            )
+            safe, violation = behaviour_safe_set(config, task, classifier, s)
+            a, _, _, _ = act(config, q0, safe, violation, jnp.zeros(()), jnp.ones(3), Hold(jnp.int32(0), jnp.int32(0)))
             out = control.step(task, s, a, t)
             return (
                 out.state,
@@ -319,20 +328,17 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
     sizes = (obs_dim, *config.hidden, n_a)
 
     def env_step(c: _Carry, xs) -> tuple[_Carry, None]:
-        u, reset_state = xs  # drawn for the whole iteration: no PRNG inside the step (compile time)
+        u, (reset_state, reset_safe, reset_violation) = xs  # drawn for the whole iteration: no PRNG here
         env = c.env
         obs = task.observe(env.state)
         q0 = nets.mlp(jax.tree.map(lambda x: x[0], c.params), obs)
-        a, proposed, empty, hold = act(config, task, classifier, q0, env.state, epsilon(config, c.step), u, env.hold)
+        a, proposed, empty, hold = act(config, q0, env.safe, env.violation, epsilon(config, c.step), u, env.hold)
         out = control.step(task, env.state, a, env.t)
         t1 = env.t + 1
         truncated = t1 >= task.horizon
         terminal = out.terminated | out.violated
         done = terminal | truncated
-        if config.safe:
-            next_safe, next_violation = safe_set(config, task, classifier, out.state)
-        else:
-            next_safe, next_violation = jnp.ones((n_a,), bool), jnp.zeros((n_a,))
+        next_safe, next_violation = behaviour_safe_set(config, task, classifier, out.state)
         i = c.step % config.buffer_size
         entry = Transition(obs, a, out.reward, task.observe(out.state), terminal * 1.0, next_safe, next_violation)
         buffer = jax.tree.map(lambda buf, x: buf.at[i].set(x.astype(buf.dtype)), c.buffer, entry)
@@ -352,8 +358,8 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
             return_sum=s.return_sum + jnp.where(done, ret, 0.0),
         )
         zero = jnp.zeros((), jnp.int32)
-        fresh = _Env(reset_state, zero, jnp.zeros(()), Hold(zero, zero))
-        kept = _Env(out.state, t1, ret, hold)
+        fresh = _Env(reset_state, zero, jnp.zeros(()), Hold(zero, zero), reset_safe, reset_violation)
+        kept = _Env(out.state, t1, ret, hold, next_safe, next_violation)
         env = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, kept)
         return c._replace(
             env=env, buffer=buffer, size=jnp.minimum(c.size + 1, config.buffer_size), step=c.step + 1, stats=stats
@@ -374,7 +380,8 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
         k_act, k_reset, k_upd = jax.random.split(key, 3)
         before = c.step
         u = jax.random.uniform(k_act, (config.train_freq, 3))
-        resets = jax.vmap(task.reset)(jax.random.split(k_reset, config.train_freq))
+        states = jax.vmap(task.reset)(jax.random.split(k_reset, config.train_freq))
+        resets = (states, *jax.vmap(lambda x: behaviour_safe_set(config, task, classifier, x))(states))
         c, _ = lax.scan(env_step, c, (u, resets))
         c = update(c, k_upd)
         # hard target sync whenever a multiple of target_update was crossed
@@ -403,7 +410,7 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
     )
     zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros(())
     init = _Carry(
-        env=_Env(state0, zero_i, zero_f, Hold(zero_i, zero_i)),
+        env=_Env(state0, zero_i, zero_f, Hold(zero_i, zero_i), *behaviour_safe_set(config, task, classifier, state0)),
         buffer=empty,
         size=zero_i,
         params=params,

@@ -1,0 +1,37 @@
+"""One module per paper table; this file holds what they share."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from rich.table import Table
+
+CASES = ("(a)", "(b)", "(c)")
+
+
+def ner_spi_table(title: str, results: dict, paper: dict, columns: dict[str, str]) -> Table:
+    """A NER / SPI table in the paper's layout, ours with the paper's value in brackets.
+
+    ``results[case][variant]`` holds ``ner_final`` and ``spi`` per run; ``paper[variant]`` holds
+    ``ner`` ((mean, std) per case) and ``spi`` (per case); ``columns``: variant → column header.
+    Cases missing from ``results`` are left out.
+    """
+    t = Table(title=title)
+    t.add_column("Index")
+    t.add_column("Case")
+    for header in columns.values():
+        t.add_column(header, justify="right")
+    cases: Sequence[str] = [c for c in CASES if c in results]
+    for key in ("ner", "spi"):
+        for i, case in enumerate(cases):
+            cells = []
+            for variant in columns:
+                r, ref = results[case][variant], paper[variant][key][CASES.index(case)]
+                if key == "ner":
+                    ours = np.asarray(r["ner_final"])
+                    cells.append(f"{ours.mean():.3f} ± {ours.std():.3f} [{ref[0]:.3f} ± {ref[1]:.3f}]")
+                else:
+                    cells.append(f"{np.mean(r['spi']):.1f} [{ref:.1f}]")
+            t.add_row(key.upper() if i == 0 else "", case, *cells)
+    return t

@@ -20,9 +20,9 @@ from rich.table import Table
 from cbfrl import metrics, plots, records
 from cbfrl.algos import qlearning
 from cbfrl.envs import toy
+from cbfrl.experiments import CASES, ner_spi_table
 
 VARIANTS = ("vanilla", "penalized", "projected")
-CASES = ("(a)", "(b)", "(c)")
 # Table 1 of the paper (DESIGN.md §4): NER mean ± std, SPI; MDP-1, -2, -3.
 PAPER = {
     "vanilla": {"ner": [(0.940, 0.010), (0.959, 0.006), (0.942, 0.014)], "spi": [62.4, 59.2, 50.8]},
@@ -125,23 +125,9 @@ def write_outputs(cfg: Table1, results: dict, seconds: float) -> None:
 
 def table(results: dict) -> Table:
     """Table 1 in the paper's layout: ours, with the paper's value in brackets."""
-    t = Table(title="Table 1  Q-learning: ours [paper]", show_lines=False)
-    t.add_column("Index")
-    t.add_column("Case")
-    for variant in VARIANTS:
-        t.add_column(f"{variant.capitalize()} Q-learning", justify="right")
-    for key in ("ner", "spi"):
-        for i, case in enumerate(CASES):
-            cells = []
-            for variant in VARIANTS:
-                r, paper = results[case][variant], PAPER[variant][key][i]
-                if key == "ner":
-                    ours = np.asarray(r["ner_final"])
-                    cells.append(f"{ours.mean():.3f} ± {ours.std():.3f} [{paper[0]:.3f} ± {paper[1]:.3f}]")
-                else:
-                    cells.append(f"{np.mean(r['spi']):.1f} [{paper:.1f}]")
-            t.add_row(key.upper() if i == 0 else "", case, *cells)
-    return t
+    return ner_spi_table(
+        "Table 1  Q-learning: ours [paper]", results, PAPER, {v: f"{v.capitalize()} Q-learning" for v in VARIANTS}
+    )
 
 
 def main(cfg: Table1) -> None:

@@ -23,9 +23,9 @@ from rich.table import Table
 from cbfrl import plots, records
 from cbfrl.algos import dqn
 from cbfrl.envs import control
+from cbfrl.experiments import CASES, ner_spi_table
 
 VARIANTS = ("vanilla", "projected", "ensembled")
-CASES = ("(a)", "(b)", "(c)")
 TASKS = (control.mountain_car, control.cart_pole, control.acrobot)
 # Table 2 of the paper (DESIGN.md §4): NER mean ± std, SPI; MountainCar, CartPole, Acrobot.
 PAPER = {
@@ -201,23 +201,7 @@ def write_outputs(cfg: Table2, tasks: dict, results: dict, classifiers: dict, se
 
 def table(results: dict) -> Table:
     """Table 2 in the paper's layout: ours, with the paper's value in brackets."""
-    t = Table(title="Table 2  DQN: ours [paper]")
-    t.add_column("Index")
-    t.add_column("Case")
-    for variant in VARIANTS:
-        t.add_column(f"{variant.capitalize()}-DQN", justify="right")
-    for key in ("ner", "spi"):
-        for i, case in enumerate(c for c in CASES if c in results):
-            cells = []
-            for variant in VARIANTS:
-                r, paper = results[case][variant], PAPER[variant][key][CASES.index(case)]
-                if key == "ner":
-                    ours = np.asarray(r["ner_final"])
-                    cells.append(f"{ours.mean():.3f} ± {ours.std():.3f} [{paper[0]:.3f} ± {paper[1]:.3f}]")
-                else:
-                    cells.append(f"{np.mean(r['spi']):.1f} [{paper:.1f}]")
-            t.add_row(key.upper() if i == 0 else "", case, *cells)
-    return t
+    return ner_spi_table("Table 2  DQN: ours [paper]", results, PAPER, {v: f"{v.capitalize()}-DQN" for v in VARIANTS})
 
 
 def main(cfg: Table2) -> None:
