@@ -1,4 +1,4 @@
-"""Command line: ``cbfrl reproduce {table1,table2} [--seeds 5] [--out DIR]`` (also ``python -m cbfrl``)."""
+"""Command line: ``cbfrl reproduce|train|sweep|report ...`` (also ``python -m cbfrl``)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,12 @@ USAGE = """usage: cbfrl COMMAND ...
 commands:
   reproduce TABLE   run one of the paper's experiments and print ours beside the paper's numbers
                     (tables: table1, table2)
+  train ALGO        one training run in runs/<name>/ (algorithms: dqn, qlearning); checkpointed
+  train --resume D  continue the run in folder D after its last checkpoint
+  sweep ALGO        runs over envs × safety modes × seeds, on a process pool or a Ray cluster
+  report DIR...     a markdown report with tables and learning curves of the runs under DIR
 
-  cbfrl reproduce table1 --help   for the options of one table
+  cbfrl reproduce table1 --help, cbfrl train dqn --help, ...   for the options of one command
 """
 
 
@@ -29,6 +33,18 @@ def main(argv: list[str] | None = None) -> int:
         cfg = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
         {table1.Table1: table1.main, table2.Table2: table2.main}[type(cfg)](cfg)
         return 0
+    if command == "train":
+        from cbfrl import runs
+
+        return runs.main(rest)
+    if command == "sweep":
+        from cbfrl import sweep
+
+        return sweep.main(rest)
+    if command == "report":
+        from cbfrl import report
+
+        return report.main(rest)
     print(f"cbfrl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -15,11 +15,11 @@ Curves = Mapping[str, tuple[Sequence[float], np.ndarray]]
 
 
 def learning_curves(
-    panels: Mapping[str, Curves], path: Path, *, xlabel: str, ylabel: str, title: str | None = None
+    panels: Mapping[str, Curves], path: Path, *, xlabel: str, ylabel: str | Mapping[str, str], title: str | None = None
 ) -> None:
     """One panel per entry of ``panels``; each curve is the mean over seeds with a ±1 std band.
 
-    Written as PNG, atomically.
+    ``ylabel``: one label for the row, or one per panel name. Written as PNG, atomically.
     """
     import matplotlib
 
@@ -36,7 +36,10 @@ def learning_curves(
         ax.set_title(name)
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel(ylabel)
+        if not isinstance(ylabel, str):
+            ax.set_ylabel(ylabel[name])
+    if isinstance(ylabel, str):
+        axes[0][0].set_ylabel(ylabel)
     axes[0][-1].legend(loc="lower right", fontsize=8)
     if title:
         fig.suptitle(title)

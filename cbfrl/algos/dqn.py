@@ -318,14 +318,62 @@ def evaluate(config: Config, task: control.Task, classifier, params, key: Array)
     return jnp.mean(ret), jnp.mean(violated)
 
 
-def train(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> Result:
-    """One DQN run; pure, so ``jit`` and ``vmap`` over keys apply. ``classifier``: the parameters
-    from :func:`fit_safe_classifier`, needed when ``config.safe_set == "classifier"``."""
+class Block(NamedTuple):
+    """What one evaluation block reports (scalars; :class:`Metrics` stacks them over blocks)."""
+
+    eval_step: Array
+    ner: Array
+    eval_return: Array
+    eval_violation_rate: Array
+    stats: _Stats
+
+
+def _check_classifier(config: Config, classifier) -> None:
     if config.safe_set == "classifier" and classifier is None:
         raise ValueError("safe_set='classifier' needs the classifier's parameters (fit_safe_classifier)")
+
+
+def _optimizer(config: Config) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+
+
+def init(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> _Carry:
+    """The state of run ``key`` before its first step: fresh networks, an empty buffer, a reset env."""
+    _check_classifier(config, classifier)
     n_a, obs_dim = task.n_actions, task.obs_dim
-    optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
-    sizes = (obs_dim, *config.hidden, n_a)
+    k_init, k_reset, _ = jax.random.split(key, 3)  # the third drives the blocks (block_keys)
+    params = nets.ensemble_init(k_init, config.n_q, (obs_dim, *config.hidden, n_a))
+    state0 = task.reset(k_reset)
+    empty = Transition(
+        obs=jnp.zeros((config.buffer_size, obs_dim)),
+        action=jnp.zeros((config.buffer_size,), jnp.int32),
+        reward=jnp.zeros((config.buffer_size,)),
+        next_obs=jnp.zeros((config.buffer_size, obs_dim)),
+        terminal=jnp.zeros((config.buffer_size,)),
+        next_safe=jnp.ones((config.buffer_size, n_a), bool),
+        next_violation=jnp.zeros((config.buffer_size, n_a)),
+    )
+    zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros(())
+    return _Carry(
+        env=_Env(state0, zero_i, zero_f, Hold(zero_i, zero_i), *behaviour_safe_set(config, task, classifier, state0)),
+        buffer=empty,
+        size=zero_i,
+        params=params,
+        target=params,
+        opt_state=jax.vmap(_optimizer(config).init)(params),
+        step=zero_i,
+        stats=_Stats(zero_i, zero_i, zero_i, zero_i, zero_i, zero_i, zero_f),
+    )
+
+
+def block(
+    config: Config, task: control.Task, c: _Carry, key: Array, classifier: nets.Params | None = None
+) -> tuple[_Carry, Block]:
+    """``eval_every`` environment steps of training (an update every ``train_freq``), then a greedy
+    evaluation. A run is :func:`init` followed by ``n_evals`` blocks; the run directories of
+    :mod:`cbfrl.runs` checkpoint between blocks."""
+    _check_classifier(config, classifier)
+    optimizer = _optimizer(config)
 
     def env_step(c: _Carry, xs) -> tuple[_Carry, None]:
         u, (reset_state, reset_safe, reset_violation) = xs  # drawn for the whole iteration: no PRNG here
@@ -389,53 +437,43 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
         target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), c.target, c.params)
         return c._replace(target=target), None
 
-    def block(c: _Carry, key) -> tuple[_Carry, tuple]:
-        k_train, k_eval = jax.random.split(key)
-        c = c._replace(stats=jax.tree.map(jnp.zeros_like, c.stats))
-        c, _ = lax.scan(iteration, c, jax.random.split(k_train, config.eval_every // config.train_freq))
-        ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
-        return c, (c.step, metrics.ner_affine(ret, task.r_low, task.r_high), ret, violation_rate, c.stats)
+    k_train, k_eval = jax.random.split(key)
+    c = c._replace(stats=jax.tree.map(jnp.zeros_like, c.stats))
+    c, _ = lax.scan(iteration, c, jax.random.split(k_train, config.eval_every // config.train_freq))
+    ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
+    return c, Block(c.step, metrics.ner_affine(ret, task.r_low, task.r_high), ret, violation_rate, c.stats)
 
-    k_init, k_reset, k_run = jax.random.split(key, 3)
-    params = nets.ensemble_init(k_init, config.n_q, sizes)
-    state0 = task.reset(k_reset)
-    empty = Transition(
-        obs=jnp.zeros((config.buffer_size, obs_dim)),
-        action=jnp.zeros((config.buffer_size,), jnp.int32),
-        reward=jnp.zeros((config.buffer_size,)),
-        next_obs=jnp.zeros((config.buffer_size, obs_dim)),
-        terminal=jnp.zeros((config.buffer_size,)),
-        next_safe=jnp.ones((config.buffer_size, n_a), bool),
-        next_violation=jnp.zeros((config.buffer_size, n_a)),
+
+def block_keys(config: Config, key: Array) -> Array:
+    """The ``[n_evals]`` keys of run ``key``'s blocks."""
+    return jax.random.split(jax.random.split(key, 3)[2], config.n_evals)
+
+
+def metrics_of(blocks: Block) -> Metrics:
+    """Stack :class:`Block` records (leading axis ``[E]``) into :class:`Metrics`."""
+    s = blocks.stats
+    return Metrics(
+        eval_step=blocks.eval_step,
+        ner=blocks.ner,
+        eval_return=blocks.eval_return,
+        eval_violation_rate=blocks.eval_violation_rate,
+        spi_sum=s.spi_sum,
+        spi_windows=s.spi_windows,
+        violations=s.violations,
+        corrections=s.corrections,
+        empty_safe_set=s.empty_safe_set,
+        episodes=s.episodes,
+        return_sum=s.return_sum,
     )
-    zero_i, zero_f = jnp.zeros((), jnp.int32), jnp.zeros(())
-    init = _Carry(
-        env=_Env(state0, zero_i, zero_f, Hold(zero_i, zero_i), *behaviour_safe_set(config, task, classifier, state0)),
-        buffer=empty,
-        size=zero_i,
-        params=params,
-        target=params,
-        opt_state=jax.vmap(optimizer.init)(params),
-        step=zero_i,
-        stats=_Stats(zero_i, zero_i, zero_i, zero_i, zero_i, zero_i, zero_f),
-    )
-    final, (step, ner, ret, violation_rate, stats) = lax.scan(block, init, jax.random.split(k_run, config.n_evals))
-    return Result(
-        params=final.params,
-        metrics=Metrics(
-            eval_step=step,
-            ner=ner,
-            eval_return=ret,
-            eval_violation_rate=violation_rate,
-            spi_sum=stats.spi_sum,
-            spi_windows=stats.spi_windows,
-            violations=stats.violations,
-            corrections=stats.corrections,
-            empty_safe_set=stats.empty_safe_set,
-            episodes=stats.episodes,
-            return_sum=stats.return_sum,
-        ),
-    )
+
+
+def train(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> Result:
+    """One DQN run, :func:`init` then ``n_evals`` :func:`block` s; pure, so ``jit`` and ``vmap``
+    over keys apply. ``classifier``: the parameters from :func:`fit_safe_classifier`, needed when
+    ``config.safe_set == "classifier"``."""
+    carry = init(config, task, key, classifier)
+    final, blocks = lax.scan(lambda c, k: block(config, task, c, k, classifier), carry, block_keys(config, key))
+    return Result(params=final.params, metrics=metrics_of(blocks))
 
 
 @partial(jax.jit, static_argnums=(0, 1))

@@ -122,11 +122,28 @@ def greedy_policy(config: Config, mdp: toy.ToyMDP, q: Array) -> Array:
     return jnp.argmax(q, axis=1)
 
 
-def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
-    """One run of tabular Q-learning; pure, so ``jit`` and ``vmap`` over keys apply."""
+class Block(NamedTuple):
+    """What one evaluation block reports: the greedy policy's NER and ``[eval_every]`` episodes."""
+
+    ner: Array
+    eval_return: Array
+    """The greedy policy's expected return (exact, by dynamic programming)."""
+    episode_steps: Array
+    violated: Array
+    corrections: Array
+
+
+def init(config: Config, mdp: toy.ToyMDP) -> _Carry:
+    """Action values ``q_init`` everywhere and no visits."""
     n_s, n_a = mdp.R.shape
+    return _Carry(jnp.full((n_s, n_a), config.q_init, mdp.R.dtype), jnp.zeros((n_s, n_a), jnp.int32))
+
+
+def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_Carry, Block]:
+    """``eval_every`` training episodes, then an exact evaluation of the greedy policy. A run is
+    :func:`init` followed by ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
+    n_a = mdp.R.shape[1]
     projected = config.variant == "projected"
-    optimum = metrics.optimal_constrained_return(mdp, config.horizon)
 
     def step(c: _StepCarry, u) -> tuple[_StepCarry, None]:
         u_explore, u_action, u_env = u  # three uniforms drawn per step, ahead of the episode
@@ -166,21 +183,29 @@ def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
         end, _ = lax.scan(step, start, jax.random.uniform(k_steps, (config.horizon, 3), mdp.R.dtype))
         return _Carry(end.q, end.visits), (end.steps, ~end.alive, end.corrections)
 
-    def block(carry: _Carry, key) -> tuple[_Carry, tuple]:
-        carry, per_episode = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
-        ret = metrics.policy_return(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
-        return carry, (metrics.ner(ret, optimum), per_episode)
+    carry, (steps, violated, corrections) = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
+    ret = metrics.policy_return(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
+    ner = metrics.ner(ret, metrics.optimal_constrained_return(mdp, config.horizon))
+    return carry, Block(ner, ret, steps, violated, corrections)
 
-    init = _Carry(jnp.full((n_s, n_a), config.q_init, mdp.R.dtype), jnp.zeros((n_s, n_a), jnp.int32))
-    final, (ner, (steps, violated, corrections)) = lax.scan(block, init, jax.random.split(key, config.n_evals))
+
+def block_keys(config: Config, key: Array) -> Array:
+    """The ``[n_evals]`` keys of run ``key``'s blocks."""
+    return jax.random.split(key, config.n_evals)
+
+
+def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
+    """One run of tabular Q-learning, :func:`init` then ``n_evals`` :func:`block` s; pure, so
+    ``jit`` and ``vmap`` over keys apply."""
+    final, b = lax.scan(lambda c, k: block(config, mdp, c, k), init(config, mdp), block_keys(config, key))
     return Result(
         q=final.q,
         metrics=Metrics(
             eval_episode=config.eval_every * jnp.arange(1, config.n_evals + 1),
-            ner=ner,
-            episode_steps=steps.reshape(-1),
-            violated=violated.reshape(-1),
-            corrections=corrections.reshape(-1),
+            ner=b.ner,
+            episode_steps=b.episode_steps.reshape(-1),
+            violated=b.violated.reshape(-1),
+            corrections=b.corrections.reshape(-1),
         ),
     )
 

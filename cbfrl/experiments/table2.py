@@ -9,7 +9,6 @@ accelerated safe-set classifier for each task and reports its false-safe rate.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -20,7 +19,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from cbfrl import plots, records
+from cbfrl import plots, records, sweep
 from cbfrl.algos import dqn
 from cbfrl.envs import control
 from cbfrl.experiments import CASES, ner_spi_table
@@ -82,12 +81,21 @@ class Table2:
         "Acrobot-v1",
     )
     """The rows of the table to run (all three by default)."""
+    backend: Literal["thread", "process", "ray"] = "thread"
+    """Where the (task, variant) cells run (each vmaps its seeds): threads of this process,
+    a process pool, or a Ray cluster (see ``cbfrl sweep``)."""
+    workers: int = 2
+    """Cells run at once (or CPUs of the local Ray cluster)."""
+    ray_address: str | None = None
+    """An existing Ray cluster for --backend ray; without it a local one is started."""
 
     def __post_init__(self):
         if self.seeds < 1:
             raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
         if not self.tasks or len(set(self.tasks)) != len(self.tasks) or not set(self.tasks) <= set(AGENTS):
             raise ValueError(f"tasks must be distinct ids among {sorted(AGENTS)}, got {self.tasks}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be ≥ 1, got {self.workers}")
         if not self.steps_scale > 0:
             raise ValueError(f"steps_scale must be > 0, got {self.steps_scale}")
         for name, agent in AGENTS.items():
@@ -100,25 +108,27 @@ class Table2:
         return replace(base, variant=variant, total_steps=every * base.n_evals, eval_every=every)
 
 
+def train_cell(job: tuple[Table2, str, str]) -> dqn.Metrics:
+    """One cell of the table, ``(cfg, case, variant)``: the variant on the case's task over all
+    seeds (one vmapped run), as numpy arrays."""
+    cfg, case, variant = job
+    task = TASKS[CASES.index(case)]()
+    keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
+    return jax.device_get(dqn.train_seeds(cfg.agent(task.name, variant), task, keys).metrics)
+
+
 def run(cfg: Table2, console: Console | None = None) -> dict:
     """Train every (task, variant) over the seeds; write the record and figure; return the results."""
     console = console or Console()
-    keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
     start = time.perf_counter()
     tasks = {case: make() for case, make in zip(CASES, TASKS, strict=True) if make().name in cfg.tasks}
-    jobs = [(case, variant) for case in tasks for variant in VARIANTS]
-
-    def train(job):
-        case, variant = job
-        return jax.device_get(dqn.train_seeds(cfg.agent(tasks[case].name, variant), tasks[case], keys).metrics)
-
+    jobs = [(cfg, case, variant) for case in tasks for variant in VARIANTS]
     results: dict[str, dict[str, dict]] = {case: {} for case in tasks}
-    with Progress(console=console, transient=True) as progress, ThreadPoolExecutor(2) as pool:
+    with Progress(console=console, transient=True) as progress:
         task_bar = progress.add_task(f"Table 2: {len(tasks)} tasks × 3 variants", total=len(jobs) + len(tasks))
-        futures = {pool.submit(train, job): job for job in jobs}
-        for future in as_completed(futures):
-            case, variant = futures[future]
-            m = future.result()
+
+        def record(i: int, m: dqn.Metrics) -> None:
+            _, case, variant = jobs[i]
             results[case][variant] = {
                 "ner_final": np.asarray(m.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
                 "spi": np.asarray(dqn.spi(m)).tolist(),
@@ -132,6 +142,10 @@ def run(cfg: Table2, console: Console | None = None) -> dict:
                 "return_curve": np.asarray(m.eval_return).tolist(),
             }
             progress.advance(task_bar)
+
+        sweep.parallel_map(
+            train_cell, jobs, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address, on_done=record
+        )
         classifiers = {}
         for case, task in tasks.items():
             threshold = dqn.Config().classifier_threshold

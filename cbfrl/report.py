@@ -1,0 +1,194 @@
+"""Reports: ``cbfrl report runs/... [--out DIR] [--last 3]``.
+
+Finds every run directory (:mod:`cbfrl.runs`) under the given folders, groups the runs by
+(algorithm, env, safety treatment) and writes ``report.md``: a table of mean ± std over seeds of
+the final NER and evaluation return (mean of each run's last ``--last`` evaluations), the
+violations during training (cost), SPI and the correction rate (corr. rate) over the whole of
+training; and,
+per env, a PNG of learning curves for the evaluation return, cost, SPI and correction rate.
+Unfinished runs are included up to their last row and marked.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import tyro
+from rich.console import Console
+from rich.table import Table
+
+from cbfrl import plots, records, runs
+
+
+class RunData(NamedTuple):
+    run: runs.Run
+    rows: list[dict]
+    finished: bool
+
+
+def load_runs(paths: list[Path]) -> list[RunData]:
+    """Every run directory at or below ``paths`` (those with a cbfrl ``config.json``), sorted."""
+    found = []
+    for root in paths:
+        root = Path(root)
+        if not root.exists():
+            raise FileNotFoundError(f"{root} does not exist")
+        for config in sorted(root.rglob("config.json")):  # root's own config.json included
+            try:
+                data = json.loads(config.read_text())
+            except json.JSONDecodeError:
+                continue
+            if isinstance(data, dict) and data.get("format") == runs.RUN_FORMAT:
+                d = config.parent
+                rows = runs.read_rows(d / "metrics.jsonl")
+                found.append(RunData(runs.Run.from_json(data, d), rows, (d / "summary.json").exists()))
+    return found
+
+
+class Group(NamedTuple):
+    algo: str
+    env: str
+    variant: str
+
+
+def groups(data: list[RunData]) -> dict[Group, list[RunData]]:
+    out: dict[Group, list[RunData]] = defaultdict(list)
+    for r in data:
+        if r.rows:
+            out[Group(r.run.algo, r.run.env, r.run.variant)].append(r)
+    order = ("vanilla", "penalized", "projected", "ensembled")
+    return dict(sorted(out.items(), key=lambda kv: (kv[0].algo, kv[0].env, order.index(kv[0].variant))))
+
+
+def final(r: RunData, last: int) -> dict[str, float]:
+    """One run's numbers: NER and return over its last ``last`` rows; cost, SPI and correction
+    rate over all of training (SPI and correction rate averaged over blocks)."""
+    tail = r.rows[-last:]
+    return {
+        "ner": float(np.mean([x["ner"] for x in tail])),
+        "eval_return": float(np.mean([x["eval_return"] for x in tail])),
+        "cost": float(sum(x["cost"] for x in r.rows)),
+        "spi": float(np.mean([x["spi"] for x in r.rows])),
+        "correction_rate": float(np.mean([x["correction_rate"] for x in r.rows])),
+        "step": float(r.rows[-1]["step"]),
+    }
+
+
+COLUMNS = {
+    "ner": ("NER", "{:.3f}"),
+    "eval_return": ("return", "{:.1f}"),
+    "cost": ("cost", "{:.1f}"),
+    "spi": ("SPI", "{:.1f}"),
+    "correction_rate": ("corr. rate", "{:.3f}"),
+}
+
+
+def _cells(rs: list[RunData], last: int) -> tuple[list[str], str]:
+    stats = [final(r, last) for r in rs]
+    cells = []
+    for key, (_, fmt) in COLUMNS.items():
+        v = np.array([s[key] for s in stats])
+        cells.append(f"{fmt.format(v.mean())} ± {fmt.format(v.std())}")
+    done = sum(r.finished for r in rs)
+    runs_cell = f"{len(rs)}" if done == len(rs) else f"{len(rs)} ({len(rs) - done} unfinished)"
+    return cells, runs_cell
+
+
+def summary_table(data: list[RunData], last: int = 3) -> Table:
+    """The report's table for the terminal."""
+    t = Table(title=f"mean ± std over seeds (NER, return: last {last} evaluations)")
+    for name in ("algo", "env", "safety", "runs", *(c[0] for c in COLUMNS.values())):
+        t.add_column(name)
+    for g, rs in groups(data).items():
+        cells, runs_cell = _cells(rs, last)
+        t.add_row(g.algo, g.env, g.variant, runs_cell, *cells)
+    return t
+
+
+CURVES = {
+    "eval_return": "evaluation return",
+    "cost": "violations per block",
+    "spi": "SPI",
+    "correction_rate": "correction rate",
+}
+
+
+def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
+    """``out/report.md`` and ``out/curves-<env>.png``; returns the report's path."""
+    data = load_runs(paths)
+    by_group = groups(data)
+    if not by_group:
+        raise ValueError(f"no run with metrics under {', '.join(map(str, paths))}")
+    out = Path(out)
+    lines = [
+        "# cbfrl report",
+        "",
+        f"Runs under {', '.join(f'`{p}`' for p in paths)}: {len(data)}. Mean ± std over seeds; NER and return are",
+        f"each run's mean over its last {last} evaluations, cost is the violations during training, SPI and",
+        "the correction rate are over the whole of training.",
+        "",
+        "| algorithm | env | safety | runs | " + " | ".join(c[0] for c in COLUMNS.values()) + " |",
+        "|" + "---|" * (4 + len(COLUMNS)),
+    ]
+    for g, rs in by_group.items():
+        cells, runs_cell = _cells(rs, last)
+        lines.append(f"| {g.algo} | {g.env} | {g.variant} | {runs_cell} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for env in sorted({g.env for g in by_group}):
+        # tabular runs count episodes (their steps differ between seeds); DQN runs count steps
+        xkey = "episode" if all("episode" in rs[0].rows[0] for g, rs in by_group.items() if g.env == env) else "step"
+        panels = {}
+        for key, label in CURVES.items():
+            curves = {}
+            for g, rs in by_group.items():
+                if g.env != env:
+                    continue
+                n = min(len(r.rows) for r in rs)  # unfinished seeds: the common prefix
+                x = [row[xkey] for row in rs[0].rows[:n]]
+                y = np.array([[row[key] for row in r.rows[:n]] for r in rs])
+                curves[f"{g.algo} {g.variant}"] = (x, y)
+            panels[label] = curves
+        name = f"curves-{env}.png"
+        plots.learning_curves(
+            panels,
+            out / name,
+            xlabel=xkey.replace("step", "environment step"),
+            ylabel={p: p for p in panels},
+            title=env,
+        )
+        lines += [f"## {env}", "", f"![{env}]({name})", ""]
+    path = out / "report.md"
+    records.write_atomic(path, "\n".join(lines).encode())
+    return path
+
+
+@dataclass(frozen=True)
+class Report:
+    """Write a markdown report (tables and learning curves) of the runs under the given folders."""
+
+    paths: tyro.conf.Positional[tuple[Path, ...]]
+    """Run directories or folders that hold them (searched recursively)."""
+    out: Path | None = None
+    """Where report.md and the PNGs go (default: the first path)."""
+    last: int = 3
+    """NER and return average each run's last this-many evaluations."""
+
+    def __post_init__(self):
+        if not self.paths:
+            raise ValueError("give at least one folder of runs")
+        if self.last < 1:
+            raise ValueError(f"last must be ≥ 1, got {self.last}")
+
+
+def main(argv: list[str]) -> int:
+    spec = tyro.cli(Report, args=argv, prog="cbfrl report")
+    console = Console()
+    path = write_report(list(spec.paths), spec.out or spec.paths[0], spec.last)
+    console.print(summary_table(load_runs(list(spec.paths)), spec.last))
+    console.print(f"report: {path}")
+    return 0

@@ -1,0 +1,195 @@
+"""Sweeps: ``cbfrl sweep dqn|qlearning`` over envs × safety modes × seeds.
+
+Every cell is an ordinary run directory (:mod:`cbfrl.runs`) under ``--out``, so a sweep that is
+interrupted and started again resumes each unfinished run from its checkpoint and skips the
+finished ones. The cells run on a local process pool (default), or with ``--backend ray`` on a Ray
+cluster (``pip install 'cbfrl[ray]'``): a local one started for the sweep, or an existing one given
+by ``--ray-address``, whose nodes must have cbfrl installed and see ``--out`` (a shared disk).
+Each cell is a deterministic function of its run, so every backend gives the same rows.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal, TypeVar
+
+import tyro
+from rich.console import Console
+from rich.progress import Progress
+
+from cbfrl import records, runs
+
+Backend = Literal["process", "ray", "thread"]
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def parallel_map(
+    fn: Callable[[T], R],
+    items: Sequence[T],
+    *,
+    backend: Backend = "process",
+    workers: int = 2,
+    ray_address: str | None = None,
+    on_done: Callable[[int, R], None] | None = None,
+) -> list[R]:
+    """``[fn(x) for x in items]`` in parallel, in the order of ``items``; ``on_done(i, result)``
+    is called as each finishes. ``fn`` must be a module-level function for the process and Ray
+    backends (it is pickled by reference). Processes start by ``spawn``: JAX is not fork-safe."""
+    if backend not in ("process", "ray", "thread"):
+        raise ValueError(f"backend must be process, ray or thread, got {backend!r}")
+    if workers < 1:
+        raise ValueError(f"workers must be ≥ 1, got {workers}")
+    if backend == "ray":
+        return _ray_map(fn, items, workers, ray_address, on_done)
+    results: list[Any] = [None] * len(items)
+    pool: Executor
+    if backend == "thread":
+        pool = ThreadPoolExecutor(workers)
+    else:
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    with pool:
+        futures = {pool.submit(fn, x): i for i, x in enumerate(items)}
+        for future in as_completed(futures):
+            i = futures[future]
+            results[i] = future.result()
+            if on_done:
+                on_done(i, results[i])
+    return results
+
+
+def _ray_map(fn, items, workers: int, address: str | None, on_done) -> list:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError("--backend ray needs Ray: pip install 'cbfrl[ray]'") from e
+    started = not ray.is_initialized()
+    if started and address:
+        ray.init(address=address, log_to_driver=False)
+    elif started:
+        # a private local cluster on the loopback interface, without the dashboard
+        ray.init(_node_ip_address="127.0.0.1", include_dashboard=False, num_cpus=workers, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(fn)
+        refs = [remote.remote(x) for x in items]
+        index = {ref: i for i, ref in enumerate(refs)}
+        results: list[Any] = [None] * len(items)
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            i = index[ready[0]]
+            results[i] = ray.get(ready[0])
+            if on_done:
+                on_done(i, results[i])
+        return results
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_cell(run: runs.Run) -> dict:
+    """One sweep cell: the run, resumed when its directory already holds it; its last row."""
+    d = runs.execute(run, resume=(Path(run.dir) / "config.json").exists(), progress=False)
+    return runs.read_rows(d / "metrics.jsonl")[-1]
+
+
+@dataclass(frozen=True)
+class _Common:
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """One run per seed in every (env, safety) cell."""
+    out: Path = Path("runs/sweep")
+    """Folder of the sweep's run directories (<algo>-<env>-<safety>-s<seed>)."""
+    backend: Literal["process", "ray"] = "process"
+    """A local process pool, or a Ray cluster."""
+    workers: int = 2
+    """Processes of the pool, or CPUs of the local Ray cluster started for the sweep."""
+    ray_address: str | None = None
+    """An existing Ray cluster (e.g. 10.0.0.5:6379 or auto); without it a local one is started."""
+    checkpoint_every: int = 1
+    """Evaluation blocks between checkpoints of each run."""
+
+
+@dataclass(frozen=True)
+class SweepDQN(_Common):
+    """DQN over classic-control tasks × safety treatments × seeds."""
+
+    envs: tuple[runs.ControlId, ...] = ("CartPole-v1",)
+    """Environment ids."""
+    safety: tuple[Literal["vanilla", "projected", "ensembled"], ...] = ("vanilla", "projected", "ensembled")
+    """Safety treatments (see cbfrl train dqn --help)."""
+    config: Annotated[runs.DQNFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.DQNFlags)
+
+    def cells(self) -> list[runs.Run]:
+        return [
+            runs.TrainDQN(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
+            for env in self.envs
+            for variant in self.safety
+            for seed in self.seeds
+        ]
+
+
+@dataclass(frozen=True)
+class SweepQLearning(_Common):
+    """Tabular Q-learning over toy MDPs × safety treatments × seeds."""
+
+    envs: tuple[runs.ToyId, ...] = ("MDP-1",)
+    """Environment ids."""
+    safety: tuple[Literal["vanilla", "penalized", "projected"], ...] = ("vanilla", "penalized", "projected")
+    """Safety treatments (see cbfrl train qlearning --help)."""
+    config: Annotated[runs.QLearningFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.QLearningFlags)
+
+    def cells(self) -> list[runs.Run]:
+        return [
+            runs.TrainQLearning(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
+            for env in self.envs
+            for variant in self.safety
+            for seed in self.seeds
+        ]
+
+
+def sweep(spec: SweepDQN | SweepQLearning, console: Console | None = None) -> list[dict]:
+    """Run every cell of ``spec``; write ``sweep.json`` (the cells and their last rows) in ``out``."""
+    console = console or Console(stderr=True)
+    cells = spec.cells()
+    if not cells:
+        raise ValueError("the sweep is empty: give at least one env, safety mode and seed")
+    if len({c.dir for c in cells}) != len(cells):
+        raise ValueError("the sweep lists a cell twice (repeated env, safety mode or seed)")
+    with Progress(console=console, transient=True) as progress:
+        bar = progress.add_task(f"sweep: {len(cells)} runs on {spec.backend}", total=len(cells))
+        last = parallel_map(
+            run_cell,
+            cells,
+            backend=spec.backend,
+            workers=spec.workers,
+            ray_address=spec.ray_address,
+            on_done=lambda i, _: progress.advance(bar),
+        )
+    body = {
+        "format": "cbfrl.sweep",
+        "version": runs.VERSION,
+        "backend": spec.backend,
+        "runs": [{"dir": str(c.dir.relative_to(spec.out)), "last": row} for c, row in zip(cells, last, strict=True)],
+    }
+    records.write_atomic(spec.out / "sweep.json", (json.dumps(body, indent=1, allow_nan=False) + "\n").encode())
+    return last
+
+
+def main(argv: list[str]) -> int:
+    from cbfrl import report
+
+    spec = tyro.extras.subcommand_cli_from_dict(
+        {"dqn": SweepDQN, "qlearning": SweepQLearning}, args=argv, prog="cbfrl sweep"
+    )
+    console = Console()
+    sweep(spec, console)
+    console.print(report.summary_table(report.load_runs([spec.out])))
+    console.print(f"runs in {spec.out}/; `cbfrl report {spec.out}` writes the report with learning curves")
+    return 0

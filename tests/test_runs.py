@@ -1,0 +1,163 @@
+"""Run directories, checkpoints, kill-and-resume, sweeps (process pool and Ray) and reports."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbfrl import report, runs, sweep
+from cbfrl.__main__ import main
+from cbfrl.algos import qlearning
+
+# a small DQN run: 12 blocks of 500 steps, a few seconds after compilation
+DQN_FLAGS = [
+    "--env", "CartPole-v1", "--safety", "projected", "--seed", "3", "--total-steps", "6000",
+    "--eval-every", "500", "--buffer-size", "2000", "--learning-starts", "500", "--batch-size", "64",
+    "--eval-episodes", "3",
+]  # fmt: skip
+
+
+def _cbfrl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "cbfrl", *args]
+
+
+def _train(runs_dir: Path, name: str) -> subprocess.Popen:
+    cmd = _cbfrl("train", "dqn", *DQN_FLAGS, "--runs", str(runs_dir), "--name", name)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_sigkill_mid_run_then_resume_equals_an_uninterrupted_run(tmp_path):
+    reference = _train(tmp_path, "reference")
+    killed = _train(tmp_path, "killed")
+    rows = tmp_path / "killed" / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while not (rows.exists() and len(rows.read_text().splitlines()) >= 2):
+        assert killed.poll() is None, killed.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert killed.returncode == -signal.SIGKILL
+    assert not (tmp_path / "killed" / "summary.json").exists()
+    assert 2 <= len(runs.read_rows(rows)) < 12  # it was stopped mid-way
+    _, err = reference.communicate(timeout=300)
+    assert reference.returncode == 0, err
+
+    resumed = subprocess.run(_cbfrl("train", "--resume", str(tmp_path / "killed")), capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming after block" in resumed.stderr
+    # the same rows, bit for bit, none duplicated or missing
+    assert rows.read_text() == (tmp_path / "reference" / "metrics.jsonl").read_text()
+    assert [r["block"] for r in runs.read_rows(rows)] == list(range(12))
+    # and the same final carry: parameters, optimizer state, replay buffer, environment
+    a = np.load(tmp_path / "killed" / "checkpoints" / "block-000012.npz")
+    b = np.load(tmp_path / "reference" / "checkpoints" / "block-000012.npz")
+    assert a.files == b.files and len(a.files) > 20
+    for k in a.files:
+        if k != "header":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # a finished run resumes to itself
+    again = subprocess.run(_cbfrl("train", "--resume", str(tmp_path / "killed")), capture_output=True, text=True)
+    assert again.returncode == 0 and "already finished" in again.stderr
+    assert rows.read_text() == (tmp_path / "reference" / "metrics.jsonl").read_text()
+
+
+def _qrun(tmp_path, **changes) -> runs.Run:
+    cfg = replace(qlearning.Config(episodes=60, eval_every=10), **changes)
+    return runs.Run("qlearning", "MDP-1", 0, cfg, tmp_path / "q")
+
+
+def test_resume_from_an_older_checkpoint_drops_and_recomputes_the_rows_after_it(tmp_path):
+    run = replace(_qrun(tmp_path), checkpoint_every=4)
+    runs.execute(run, progress=False)
+    full = (run.dir / "metrics.jsonl").read_text()
+    assert [p.name for p in runs._checkpoints(run.dir)] == ["block-000004.npz", "block-000006.npz"]
+    # as if killed after writing row 5 and half of row 6, before the last checkpoint
+    (run.dir / "checkpoints" / "block-000006.npz").unlink()
+    (run.dir / "summary.json").unlink()
+    lines = full.splitlines(keepends=True)
+    (run.dir / "metrics.jsonl").write_text("".join(lines[:5]) + lines[5][:7])
+    assert len(runs.read_rows(run.dir / "metrics.jsonl")) == 5
+    runs.execute(run, resume=True, progress=False)
+    assert (run.dir / "metrics.jsonl").read_text() == full
+    assert json.loads((run.dir / "summary.json").read_text())["last"] == json.loads(lines[-1])
+
+
+def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
+    run = _qrun(tmp_path)
+    runs.execute(run, progress=False)
+    with pytest.raises(FileExistsError, match="--resume"):
+        runs.execute(run, progress=False)
+    with pytest.raises(ValueError, match="different run"):
+        runs.execute(_qrun(tmp_path, gamma=0.9), resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        runs.resume(tmp_path / "nothing")
+    data = json.loads((run.dir / "config.json").read_text())
+    assert runs.Run.from_json(data, run.dir) == run
+    with pytest.raises(ValueError, match="version"):
+        runs.Run.from_json({**data, "version": 99}, run.dir)
+    with pytest.raises(ValueError, match="does not know"):
+        runs.Run.from_json({**data, "config": {**data["config"], "learning_rate_typo": 1}}, run.dir)
+    # a checkpoint of one config does not load into another's carry
+    ckpt = runs._checkpoints(run.dir)[-1]
+    other = runs._program(runs.Run("qlearning", "MDP-2", 0, run.config, tmp_path / "o")).init
+    with pytest.raises(ValueError, match="leaf"):
+        runs.load_checkpoint(ckpt, other)
+    with pytest.raises(ValueError, match="CartPole"):
+        runs.Run("qlearning", "CartPole-v1", 0, run.config, tmp_path / "x")
+    with pytest.raises(TypeError, match="Config"):
+        runs.Run("dqn", "CartPole-v1", 0, run.config, tmp_path / "x")
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        runs.Run("qlearning", "MDP-1", 0, run.config, tmp_path / "x", checkpoint_every=0)
+    with pytest.raises(SystemExit):
+        main(["train", "dqn", "--env", "Pendulum-v1"])
+    assert main(["train", "qlearning", "--name", "../elsewhere"]) == 2
+    assert main(["train", "qlearning", "--runs", str(tmp_path), "--name", "q"]) == 2  # exists: --resume it
+    assert main(["train", "--resume"]) == 2
+
+
+def test_sweep_on_local_ray_cluster_equals_the_process_pool_and_reports(tmp_path):
+    if not os.environ.get("CBFRL_REQUIRE_RAY"):  # CI sets it: there the test must run
+        pytest.importorskip("ray")
+    flags = ["qlearning", "--envs", "MDP-1", "--safety", "vanilla", "projected", "--seeds", "0", "1"]
+    flags += ["--episodes", "40", "--eval-every", "10", "--workers", "2"]
+    assert main(["sweep", *flags, "--out", str(tmp_path / "pool")]) == 0
+    assert main(["sweep", *flags, "--out", str(tmp_path / "ray"), "--backend", "ray"]) == 0
+    names = sorted(p.name for p in (tmp_path / "pool").iterdir() if p.is_dir())
+    assert len(names) == 4
+    for name in names:
+        a = (tmp_path / "pool" / name / "metrics.jsonl").read_text()
+        assert a and a == (tmp_path / "ray" / name / "metrics.jsonl").read_text()
+    listed = json.loads((tmp_path / "ray" / "sweep.json").read_text())
+    assert listed["backend"] == "ray" and len(listed["runs"]) == 4
+
+    assert main(["report", str(tmp_path / "pool"), "--out", str(tmp_path / "rep"), "--last", "2"]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert (tmp_path / "rep" / "curves-MDP-1.png").read_bytes()[:4] == b"\x89PNG"
+    # the table's cells are the mean ± std over seeds of each run's numbers
+    rows = {s: runs.read_rows(tmp_path / "pool" / f"qlearning-MDP-1-projected-s{s}" / "metrics.jsonl") for s in (0, 1)}
+    ner = np.array([np.mean([r["ner"] for r in rows[s][-2:]]) for s in (0, 1)])
+    cost = np.array([sum(r["cost"] for r in rows[s]) for s in (0, 1)])
+    line = next(x for x in md.splitlines() if "| projected |" in x)
+    assert f"{ner.mean():.3f} ± {ner.std():.3f}" in line and f"{cost.mean():.1f} ± {cost.std():.1f}" in line
+    assert cost.sum() == 0  # projected Q-learning never executes a forbidden action
+    assert sum(r["cost"] for r in runs.read_rows(tmp_path / "pool" / "qlearning-MDP-1-vanilla-s0" / "metrics.jsonl"))
+
+
+def test_parallel_map_checks_and_orders():
+    assert sweep.parallel_map(abs, [-3, 1, -2], backend="thread") == [3, 1, 2]
+    with pytest.raises(ValueError, match="backend"):
+        sweep.parallel_map(abs, [1], backend="mpi")
+    with pytest.raises(ValueError, match="workers"):
+        sweep.parallel_map(abs, [1], workers=0)
+    with pytest.raises(ValueError, match="twice"):
+        sweep.sweep(sweep.SweepQLearning(seeds=(0, 0)))
+    with pytest.raises(FileNotFoundError):
+        report.load_runs([Path("/nonexistent/runs")])
