@@ -108,6 +108,9 @@ class Run:
             raise ValueError(f"{dir}/config.json is not a cbfrl run configuration")
         if data.get("version") != VERSION:
             raise ValueError(f"{dir}/config.json has version {data.get('version')}, this cbfrl reads {VERSION}")
+        missing = {"algo", "env", "seed", "checkpoint_every", "config"} - set(data)
+        if missing:
+            raise ValueError(f"{dir}/config.json lacks {sorted(missing)}")
         cls = dqn.Config if data["algo"] == "dqn" else qlearning.Config
         known = {f.name for f in fields(cls)}
         unknown = set(data["config"]) - known

@@ -103,6 +103,8 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
     assert runs.Run.from_json(data, run.dir) == run
     with pytest.raises(ValueError, match="version"):
         runs.Run.from_json({**data, "version": 99}, run.dir)
+    with pytest.raises(ValueError, match="lacks"):
+        runs.Run.from_json({k: v for k, v in data.items() if k != "seed"}, run.dir)
     with pytest.raises(ValueError, match="does not know"):
         runs.Run.from_json({**data, "config": {**data["config"], "learning_rate_typo": 1}}, run.dir)
     # a checkpoint of one config does not load into another's carry

@@ -3,11 +3,29 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from rich.table import Table
 
 CASES = ("(a)", "(b)", "(c)")
+
+
+@dataclass(frozen=True)
+class Cells:
+    """Where a table's (case, variant) cells run; each cell vmaps its seeds in one jitted run."""
+
+    backend: Literal["thread", "process", "ray"] = "thread"
+    """Threads of this process, a process pool, or a Ray cluster (as in ``cbfrl sweep``)."""
+    workers: int = 2
+    """Cells run at once (or CPUs of the local Ray cluster)."""
+    ray_address: str | None = None
+    """An existing Ray cluster for --backend ray; without it a local one is started."""
+
+    def __post_init__(self):
+        if self.workers < 1:
+            raise ValueError(f"workers must be ≥ 1, got {self.workers}")
 
 
 def ner_spi_table(title: str, results: dict, paper: dict, columns: dict[str, str]) -> Table:

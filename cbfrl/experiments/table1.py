@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -17,10 +16,10 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from cbfrl import metrics, plots, records
+from cbfrl import metrics, plots, records, sweep
 from cbfrl.algos import qlearning
 from cbfrl.envs import toy
-from cbfrl.experiments import CASES, ner_spi_table
+from cbfrl.experiments import CASES, Cells, ner_spi_table
 
 VARIANTS = ("vanilla", "penalized", "projected")
 # Table 1 of the paper (DESIGN.md §4): NER mean ± std, SPI; MDP-1, -2, -3.
@@ -32,7 +31,7 @@ PAPER = {
 
 
 @dataclass(frozen=True)
-class Table1:
+class Table1(Cells):
     """Reproduce Table 1 and Figure 1: tabular Q-learning on MDP-1/2/3."""
 
     seeds: int = 5
@@ -47,35 +46,35 @@ class Table1:
     """Q-learning settings shared by the variants (``variant`` is set per row)."""
 
     def __post_init__(self):
+        super().__post_init__()
         if self.seeds < 1:
             raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
         if not 1 <= self.last_evals <= self.agent.n_evals:
             raise ValueError(f"last_evals must be in [1, {self.agent.n_evals}], got {self.last_evals}")
 
 
+def train_cell(job: tuple[Table1, int, str]) -> qlearning.Metrics:
+    """One cell of the table, ``(cfg, MDP index, variant)``: all seeds in one vmapped run, as numpy."""
+    cfg, index, variant = job
+    keys = jax.random.split(jax.random.key(cfg.mdp_seed), cfg.seeds)
+    agent = replace(cfg.agent, variant=variant)
+    return jax.device_get(qlearning.train_seeds(agent, toy.paper_mdp(index, cfg.mdp_seed), keys).metrics)
+
+
 def run(cfg: Table1, console: Console | None = None) -> dict:
     """Train every (MDP, variant) over the seeds; write the record and figure; return the results."""
     console = console or Console()
-    keys = jax.random.split(jax.random.key(cfg.mdp_seed), cfg.seeds)
     start = time.perf_counter()
-    jobs = [(index, case, variant) for index, case in enumerate(CASES, start=1) for variant in VARIANTS]
-    mdps = {index: toy.paper_mdp(index, cfg.mdp_seed) for index, _, _ in jobs}
-
-    def train(job):
-        index, _, variant = job
-        agent = replace(cfg.agent, variant=variant)
-        return jax.device_get(qlearning.train_seeds(agent, mdps[index], keys).metrics)
-
+    jobs = [(cfg, index, variant) for index in range(1, len(CASES) + 1) for variant in VARIANTS]
     results: dict[str, dict[str, dict]] = {case: {} for case in CASES}
-    # Two workers: XLA compiles (most of this run's time) and executes outside the GIL.
-    with Progress(console=console, transient=True) as progress, ThreadPoolExecutor(2) as pool:
+    # Two workers by default: XLA compiles (most of this run's time) and executes outside the GIL.
+    with Progress(console=console, transient=True) as progress:
         task = progress.add_task("Table 1: 3 MDPs × 3 variants", total=len(jobs))
-        futures = {pool.submit(train, job): job for job in jobs}
-        for future in as_completed(futures):
-            _, case, variant = futures[future]
-            m = future.result()
+
+        def record(i: int, m: qlearning.Metrics) -> None:
+            _, index, variant = jobs[i]
             steps = np.asarray(m.episode_steps)
-            results[case][variant] = {
+            results[CASES[index - 1]][variant] = {
                 "ner_final": np.asarray(m.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
                 "spi": np.asarray(metrics.spi(steps, cfg.agent.horizon)).tolist(),
                 "violations": np.asarray(m.violated.sum(axis=1)).tolist(),
@@ -86,6 +85,10 @@ def run(cfg: Table1, console: Console | None = None) -> dict:
                 "ner_curve": np.asarray(m.ner).tolist(),
             }
             progress.advance(task)
+
+        sweep.parallel_map(
+            train_cell, jobs, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address, on_done=record
+        )
     results = {case: {v: results[case][v] for v in VARIANTS} for case in CASES}
     seconds = time.perf_counter() - start
     write_outputs(cfg, results, seconds)

@@ -22,7 +22,7 @@ from rich.table import Table
 from cbfrl import plots, records, sweep
 from cbfrl.algos import dqn
 from cbfrl.envs import control
-from cbfrl.experiments import CASES, ner_spi_table
+from cbfrl.experiments import CASES, Cells, ner_spi_table
 
 VARIANTS = ("vanilla", "projected", "ensembled")
 TASKS = (control.mountain_car, control.cart_pole, control.acrobot)
@@ -62,7 +62,7 @@ AGENTS = {
 
 
 @dataclass(frozen=True)
-class Table2:
+class Table2(Cells):
     """Reproduce Table 2 and Figure 2: DQN variants on MountainCar, CartPole and Acrobot."""
 
     seeds: int = 5
@@ -81,21 +81,13 @@ class Table2:
         "Acrobot-v1",
     )
     """The rows of the table to run (all three by default)."""
-    backend: Literal["thread", "process", "ray"] = "thread"
-    """Where the (task, variant) cells run (each vmaps its seeds): threads of this process,
-    a process pool, or a Ray cluster (see ``cbfrl sweep``)."""
-    workers: int = 2
-    """Cells run at once (or CPUs of the local Ray cluster)."""
-    ray_address: str | None = None
-    """An existing Ray cluster for --backend ray; without it a local one is started."""
 
     def __post_init__(self):
         if self.seeds < 1:
             raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
         if not self.tasks or len(set(self.tasks)) != len(self.tasks) or not set(self.tasks) <= set(AGENTS):
             raise ValueError(f"tasks must be distinct ids among {sorted(AGENTS)}, got {self.tasks}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be ≥ 1, got {self.workers}")
+        super().__post_init__()
         if not self.steps_scale > 0:
             raise ValueError(f"steps_scale must be > 0, got {self.steps_scale}")
         for name, agent in AGENTS.items():
