@@ -1,0 +1,125 @@
+"""Projection in policy-parameter space (§3.2, eq 7-8, Appendix C, eq 36).
+
+One policy update in two steps, each linearised at the current parameters θᵏ with
+``Δ = θ − θᵏ``, the surrogate-advantage gradient μ1, the gradient μ2 of the expected CBF condition
+``E_{s∼d, a∼πθ}[L_f h(s) + L_g h(s) a]`` and the KL Hessian (Fisher matrix) H:
+
+* reward step (7) / (C1): ``max μ1ᵀΔ  s.t.  ½ ΔᵀHΔ ≤ δ``
+  → ``Δ½ = √(2δ / μ1ᵀH⁻¹μ1) · H⁻¹μ1`` (the natural gradient scaled to the trust region);
+* projection (8) / (C2): ``min ½ (Δ − Δ½)ᵀH(Δ − Δ½)  s.t.  c + μ2ᵀΔ ≥ 0``
+  → ``Δ = Δ½ + λ H⁻¹μ2``,  ``λ = max(0, −(c + μ2ᵀΔ½) / μ2ᵀH⁻¹μ2)``.
+
+With c = 0 this is the paper's eq (36). (The intermediate lines of Appendix C have two slips that
+eq (36) does not: (C5) writes the trust-region scale inverted, and the first line of (C8) moves
+against H⁻¹μ2; the KKT conditions (C4), (C7) give the forms above.) ``constraint=c`` keeps the
+constraint's current value, as PCPO does (Yang et al. 2020), so a currently violated constraint
+is pulled back towards feasibility; ``metric="l2"`` projects in the Euclidean norm instead of H's.
+
+H⁻¹v comes from conjugate gradient on Hessian-vector products (:func:`kl_hvp`), never from H
+itself. The natural gradient is CG's solution x = H⁻¹μ1 used as it is; a widely copied PCPO
+implementation multiplies by H instead, which quietly turns the step into a plain-gradient one.
+
+When θᵏ is feasible (c ≥ 0), the projection is onto a convex set that contains Δ = 0, so it
+cannot lengthen the step in the H-norm: ``½ ΔᵀHΔ ≤ ½ Δ½ᵀHΔ½ = δ``, Lemma 4's bound (26) in the
+quadratic model (exact for the KL when H is exact and the metric is "kl").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Array = jax.Array
+
+
+def conjugate_gradient(hvp: Callable[[Array], Array], g: Array, iters: int = 15, tol: float = 1e-10) -> Array:
+    """x ≈ H⁻¹g for a symmetric positive definite H given as ``hvp(v) = H v``: at most ``iters``
+    steps of conjugate gradient from x = 0, stopping once ‖r‖² ≤ tol·‖g‖² (exact in n steps in
+    exact arithmetic for n parameters)."""
+    if iters < 1:
+        raise ValueError(f"iters must be ≥ 1, got {iters}")
+    g = jnp.asarray(g)
+    if g.ndim != 1:
+        raise ValueError(f"g must be a flat vector, got shape {g.shape}")
+    stop = tol * jnp.vdot(g, g)
+
+    def body(c):
+        i, x, r, p, rr = c
+        hp = hvp(p)
+        alpha = rr / jnp.maximum(jnp.vdot(p, hp), jnp.finfo(g.dtype).tiny)
+        x, r = x + alpha * p, r - alpha * hp
+        rr_new = jnp.vdot(r, r)
+        return i + 1, x, r, r + (rr_new / rr) * p, rr_new
+
+    def go_on(c):
+        i, _, _, _, rr = c
+        return (i < iters) & (rr > stop)
+
+    init = (0, jnp.zeros_like(g), g, g, jnp.vdot(g, g))
+    return lax.while_loop(go_on, body, init)[1]
+
+
+def kl_hvp(kl: Callable[[Array], Array], theta: Array, damping: float = 0.0) -> Callable[[Array], Array]:
+    """``v ↦ (∇²KL(θ) + damping·I) v``: the Fisher-vector product of a policy, from ``kl(θ')`` =
+    the mean KL divergence between the policy at θ (held fixed inside ``kl``) and at θ', by
+    forward-over-reverse autodiff at θ' = θ (no matrix is formed). Damping keeps CG well posed
+    when the sampled Fisher matrix is singular."""
+    if damping < 0:
+        raise ValueError(f"damping must be ≥ 0, got {damping}")
+    grad = jax.grad(kl)
+    return lambda v: jax.jvp(grad, (theta,), (v,))[1] + damping * v
+
+
+class ProjectedStep(NamedTuple):
+    step: Array
+    """Δ = θᵏ⁺¹ − θᵏ, the update to apply."""
+    reward_step: Array
+    """Δ½ = θᵏ⁺½ − θᵏ, the trust-region reward step (7) alone."""
+    lam: Array
+    """λ ≥ 0 of (C7): zero when the reward step already satisfies the constraint."""
+    kl: Array
+    """½ ΔᵀHΔ, the step's KL divergence in the quadratic model ("kl" metric)."""
+    constraint: Array
+    """c + μ2ᵀΔ, the linearised constraint after the step (≥ 0 up to CG's accuracy)."""
+
+
+def projected_step(
+    mu1: Array,
+    mu2: Array,
+    hvp: Callable[[Array], Array],
+    delta: float,
+    *,
+    constraint: Array | float | None = None,
+    metric: Literal["kl", "l2"] = "kl",
+    cg_iters: int = 15,
+    cg_tol: float = 1e-10,
+) -> ProjectedStep:
+    """The two-step update of eq (7)-(8) in closed form (eq 36; see the module docstring).
+
+    ``mu1``, ``mu2``: flat gradients of the surrogate advantage and of the expected CBF condition
+    at θᵏ; ``hvp``: ``v ↦ H v`` (e.g. :func:`kl_hvp`); ``delta``: the trust region δ > 0;
+    ``constraint``: the condition's current value c (None: the paper's c = 0); ``metric``: "kl"
+    projects in H's norm, "l2" in the Euclidean one (the reward step uses H either way). A zero μ1
+    gives a zero reward step and a zero μ2 no projection. ``cg_iters``, ``cg_tol``: see
+    :func:`conjugate_gradient`. Jittable (``hvp`` and the options static)."""
+    mu1, mu2 = jnp.asarray(mu1), jnp.asarray(mu2)
+    if mu1.ndim != 1 or mu1.shape != mu2.shape:
+        raise ValueError(f"mu1 and mu2 must be flat vectors of one length, got {mu1.shape} and {mu2.shape}")
+    if isinstance(delta, int | float) and not delta > 0:  # (a traced δ cannot be checked)
+        raise ValueError(f"delta must be > 0, got {delta}")
+    if metric not in ("kl", "l2"):
+        raise ValueError(f"metric must be kl or l2, got {metric!r}")
+    tiny = jnp.finfo(mu1.dtype).tiny
+    x1 = conjugate_gradient(hvp, mu1, cg_iters, cg_tol)  # H⁻¹μ1: the natural gradient
+    g1 = jnp.vdot(mu1, x1)
+    reward_step = jnp.where(g1 > tiny, jnp.sqrt(2 * delta / jnp.maximum(g1, tiny)), 0.0) * x1
+    x2 = conjugate_gradient(hvp, mu2, cg_iters, cg_tol) if metric == "kl" else mu2  # M⁻¹μ2
+    g2 = jnp.vdot(mu2, x2)
+    c = jnp.zeros((), mu1.dtype) if constraint is None else jnp.asarray(constraint, mu1.dtype)
+    lam = jnp.where(g2 > tiny, jnp.maximum(0.0, -(c + jnp.vdot(mu2, reward_step)) / jnp.maximum(g2, tiny)), 0.0)
+    step = reward_step + lam * x2
+    return ProjectedStep(step, reward_step, lam, 0.5 * jnp.vdot(step, hvp(step)), c + jnp.vdot(mu2, step))

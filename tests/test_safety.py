@@ -1,0 +1,139 @@
+"""The policy-space projection (eq 7-8, 36): against a dense solve of (C1)-(C2), Lemma 4's KL
+bound, and the natural gradient on a linear-Gaussian policy whose KL is exactly quadratic."""
+
+import functools
+
+import clarabel
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import sparse
+
+from cbfrl import safety
+
+
+def _spd(rng, n, cond=50.0):
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    return q @ np.diag(np.geomspace(1.0, cond, n)) @ q.T
+
+
+def _solve(P, q, A, b, cones):
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
+    sol = clarabel.DefaultSolver(sparse.csc_matrix(P), q, sparse.csc_matrix(A), b, cones, settings).solve()
+    assert str(sol.status) in ("Solved", "AlmostSolved"), sol.status
+    return np.array(sol.x)
+
+
+def dense_c1_c2(mu1, mu2, H, delta, c):
+    """(C1) as a second-order cone program and (C2) as a QP, by Clarabel, on the explicit H."""
+    n = len(mu1)
+    L = np.linalg.cholesky(H)  # ½ xᵀHx ≤ δ  ⇔  ‖Lᵀx‖ ≤ √(2δ)
+    A = np.vstack([np.zeros((1, n)), -L.T])
+    b = np.concatenate([[np.sqrt(2 * delta)], np.zeros(n)])
+    half = _solve(np.zeros((n, n)), -mu1, A, b, [clarabel.SecondOrderConeT(n + 1)])
+    # (C2): min ½ (x − x½)ᵀH(x − x½)  s.t.  c + μ2ᵀx ≥ 0
+    step = _solve(H, -H @ half, -mu2[None, :], np.array([c]), [clarabel.NonnegativeConeT(1)])
+    return half, step
+
+
+@functools.cache
+def _step_fn(n: int, metric: str = "kl"):
+    """projected_step on an explicit H, jitted once per size; CG runs its full 4n iterations."""
+
+    def fn(mu1, mu2, H, delta, c):
+        hvp = lambda v: H @ v  # noqa: E731
+        return safety.projected_step(mu1, mu2, hvp, delta, constraint=c, metric=metric, cg_iters=4 * n, cg_tol=0.0)
+
+    return jax.jit(fn)
+
+
+def test_conjugate_gradient_solves_spd_systems():
+    rng = np.random.default_rng(0)
+    H, g = _spd(rng, 20), rng.normal(size=20)
+    x = safety.conjugate_gradient(lambda v: jnp.asarray(H) @ v, jnp.asarray(g), iters=60, tol=0.0)
+    np.testing.assert_allclose(x, np.linalg.solve(H, g), rtol=1e-8, atol=1e-10)
+    assert not np.any(safety.conjugate_gradient(lambda v: v, jnp.zeros(3)))
+    with pytest.raises(ValueError, match="iters"):
+        safety.conjugate_gradient(lambda v: v, jnp.ones(3), iters=0)
+
+
+@pytest.mark.parametrize("form", ["paper", "pcpo"])
+def test_step_equals_the_dense_solution_of_c1_c2(form):
+    rng = np.random.default_rng(1 if form == "paper" else 2)
+    active = 0
+    for _ in range(40):
+        n = int(rng.integers(2, 9))
+        H, mu1, mu2 = _spd(rng, n), rng.normal(size=n), rng.normal(size=n)
+        delta = float(rng.uniform(0.005, 0.05))
+        c = 0.0 if form == "paper" else float(rng.normal(scale=0.1))
+        res = _step_fn(n)(mu1, mu2, H, delta, c)
+        half, step = dense_c1_c2(mu1, mu2, H, delta, c)
+        np.testing.assert_allclose(res.reward_step, half, atol=1e-6 * np.linalg.norm(half))
+        np.testing.assert_allclose(res.step, step, atol=1e-6 * np.linalg.norm(step) + 1e-9)
+        assert float(res.constraint) >= -1e-9
+        active += bool(res.lam > 0)
+    assert 5 <= active <= 35  # both branches of the max in eq (36) were exercised
+
+
+def test_lemma_4_the_projection_keeps_the_kl_within_delta():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(2, 12))
+        H, mu1, mu2 = _spd(rng, n, cond=1e3), rng.normal(size=n), rng.normal(size=n)
+        c = float(rng.exponential(0.05)) if rng.random() < 0.5 else 0.0  # θᵏ feasible
+        res = _step_fn(n)(mu1, mu2, H, 0.01, c)
+        assert float(res.kl) <= 0.01 * (1 + 1e-7)
+        half_kl = 0.5 * res.reward_step @ H @ res.reward_step
+        np.testing.assert_allclose(half_kl, 0.01, rtol=1e-7)  # the reward step fills the trust region
+
+
+def test_natural_gradient_on_a_linear_gaussian_policy_and_the_l2_metric():
+    """π_θ(a|s) = N(W s + b, σ²I): KL(π_θ ‖ π_θ') = ‖(W − W')s + b − b'‖² / 2σ² averaged over
+    states, so the Fisher-vector product from autodiff is exact and the step's true KL is ½ΔᵀFΔ."""
+    rng = np.random.default_rng(4)
+    states = jnp.asarray(rng.normal(size=(64, 3)))
+    sigma, d_a = 0.5, 2
+    theta0 = jnp.asarray(rng.normal(size=(3 * d_a + d_a)))
+
+    def mean(theta):
+        W, b = theta[: 3 * d_a].reshape(d_a, 3), theta[3 * d_a :]
+        return states @ W.T + b
+
+    def kl(theta):
+        return jnp.mean(jnp.sum((mean(theta0) - mean(theta)) ** 2, axis=-1)) / (2 * sigma**2)
+
+    hvp = safety.kl_hvp(kl, theta0)
+    F = jax.jacfwd(jax.grad(kl))(theta0)
+    mu1, mu2 = jnp.asarray(rng.normal(size=theta0.shape)), jnp.asarray(rng.normal(size=theta0.shape))
+    res = safety.projected_step(mu1, mu2, hvp, 0.02, cg_iters=40, cg_tol=0.0)
+    np.testing.assert_allclose(
+        F @ res.reward_step, np.sqrt(2 * 0.02 / (mu1 @ np.linalg.solve(F, mu1))) * mu1, rtol=1e-6
+    )
+    np.testing.assert_allclose(kl(theta0 + res.step), res.kl, rtol=1e-8)
+    assert float(kl(theta0 + res.step)) <= 0.02 * (1 + 1e-8)
+    # the Euclidean projection moves along μ2 itself
+    l2 = safety.projected_step(mu1, mu2, hvp, 0.02, metric="l2", cg_iters=40, cg_tol=0.0)
+    np.testing.assert_allclose(l2.reward_step, res.reward_step, rtol=1e-10)
+    np.testing.assert_allclose(l2.step - l2.reward_step, l2.lam * mu2, rtol=1e-10, atol=1e-14)
+    assert float(l2.constraint) >= -1e-9
+
+
+def test_degenerate_gradients_and_bad_inputs():
+    hvp = lambda v: v  # noqa: E731
+    zero = safety.projected_step(jnp.zeros(3), jnp.ones(3), hvp, 0.1)
+    assert not np.any(zero.step) and float(zero.lam) == 0
+    free = safety.projected_step(jnp.array([1.0, 0.0]), jnp.zeros(2), hvp, 0.5)
+    np.testing.assert_allclose(free.step, [1.0, 0.0])  # √(2δ) along μ1, nothing to project
+    with pytest.raises(ValueError, match="delta"):
+        safety.projected_step(jnp.ones(2), jnp.ones(2), hvp, 0.0)
+    with pytest.raises(ValueError, match="mu1 and mu2"):
+        safety.projected_step(jnp.ones(2), jnp.ones(3), hvp, 0.1)
+    with pytest.raises(ValueError, match="metric"):
+        safety.projected_step(jnp.ones(2), jnp.ones(2), hvp, 0.1, metric="fisher")
+    with pytest.raises(ValueError, match="damping"):
+        safety.kl_hvp(lambda t: jnp.sum(t**2), jnp.ones(2), damping=-1.0)
+    jitted = jax.jit(lambda a, b, d: safety.projected_step(a, b, hvp, d).step)
+    np.testing.assert_allclose(jitted(jnp.array([1.0, 0.0]), jnp.zeros(2), 0.5), [1.0, 0.0])
