@@ -179,9 +179,12 @@ def cart_pole_barrier(s: Array) -> Array:
 
 
 def cart_pole_angle_barrier(s: Array) -> Array:
-    """The angle rows of :func:`cart_pole_barrier` only. With a continuous force they form an
-    invariant set (±10 N can always hold the pole's predicted angle); with the position rows added,
-    a cart near its limit may have to tilt the pole past its band to turn back."""
+    """The angle rows of :func:`cart_pole_barrier` only. With a continuous force the condition is
+    feasible almost everywhere in the safe set, but not everywhere: from about 1 % of the states
+    drawn uniformly in the box with h ≥ 0 (a fast-swinging pole near its band) no force in ±10 N
+    satisfies it. Along trajectories filtered from Gymnasium's resets none was met (SB3 PPO, 20k
+    steps; shielded PPO, 80k). With the position rows added, a cart near its limit may have to
+    tilt the pole past its band to turn back, and infeasible steps are common."""
     return cart_pole_barrier(s)[:2]
 
 
@@ -447,8 +450,10 @@ def step_continuous(task: Task, state: Array, u: Array, t: Array | int = 0) -> S
 
 
 def input_bounds(task: Task) -> tuple[float, float]:
-    """The range of the continuous input: that of the first and last actions."""
-    return float(task.action_input(task.params, 0)), float(task.action_input(task.params, task.n_actions - 1))
+    """The range of the continuous input: that of the first and last actions (Python floats, also
+    when called while tracing: the task's parameters are constants)."""
+    with jax.ensure_compile_time_eval():
+        return float(task.action_input(task.params, 0)), float(task.action_input(task.params, task.n_actions - 1))
 
 
 def _outcome(task: Task, state: Array, s_next: Array, t) -> Step:

@@ -1,0 +1,95 @@
+"""PPO pieces (GAE, Gaussian KL, the normaliser), the CBF shield, and a short learning check."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cbfrl.algos import ppo
+from cbfrl.envs import control
+
+
+def test_gae_matches_a_hand_written_loop():
+    rng = np.random.default_rng(0)
+    T, E, gamma, lam = 30, 3, 0.97, 0.9
+    r, v, v_next = (rng.normal(size=(T, E)) for _ in range(3))
+    terminal = rng.random((T, E)) < 0.1
+    done = terminal | (rng.random((T, E)) < 0.1)  # some time-limit ends: bootstrap, but cut
+    want = np.zeros((T, E))
+    for e in range(E):
+        adv = 0.0
+        for t in reversed(range(T)):
+            delta = r[t, e] + gamma * v_next[t, e] * (not terminal[t, e]) - v[t, e]
+            adv = delta + gamma * lam * (not done[t, e]) * adv
+            want[t, e] = adv
+    got = ppo.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(v_next), terminal * 1.0, done * 1.0, gamma, lam)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_gaussian_kl_and_log_prob():
+    rng = np.random.default_rng(1)
+    mp, mq, sp, sq = rng.normal(size=2), rng.normal(size=2), rng.normal(size=2) * 0.3, rng.normal(size=2) * 0.3
+    a = mp + np.exp(sp) * rng.normal(size=(400_000, 2))
+    mc = np.mean(ppo.log_prob(mp, sp, a) - ppo.log_prob(mq, sq, a))  # E_p[log p − log q]
+    np.testing.assert_allclose(ppo.gaussian_kl(mp, sp, mq, sq), mc, rtol=0.02)
+    assert float(ppo.gaussian_kl(mp, sp, mp, sp)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_normalizer_merges_batches_like_one_batch():
+    rng = np.random.default_rng(2)
+    batches = [rng.normal(loc=3.0, scale=2.0, size=(n, 4)) for n in (10, 100, 37)]
+    n = ppo.Normalizer(jnp.asarray(1e-12), jnp.zeros(4), jnp.ones(4))
+    for b in batches:
+        n = ppo.update_normalizer(n, jnp.asarray(b))
+    allx = np.concatenate(batches)
+    np.testing.assert_allclose(n.mean, allx.mean(axis=0), rtol=1e-9)
+    np.testing.assert_allclose(n.var, allx.var(axis=0), rtol=1e-6)
+
+
+def test_the_shield_keeps_cart_pole_in_its_safe_set():
+    """From safe states, any input the policy proposes is projected to one whose exact next state
+    is still safe, wherever the condition is feasible. (It is not everywhere: ±10 N cannot always
+    catch a fast-swinging pole near its band; about 1 % of uniform safe states.)"""
+    task = control.cart_pole(position_band=False)
+    rng = np.random.default_rng(3)
+    states = rng.uniform(task.state_low, task.state_high, size=(20_000, 4))
+    states = states[np.asarray(jax.vmap(lambda s: jnp.all(task.barrier(s) >= 0))(jnp.asarray(states)))]
+    u = jnp.asarray(rng.uniform(-30, 30, size=(len(states), 1)))
+    u_safe, feasible = jax.vmap(lambda s, a: ppo.shielded_input(task, s, a, 1e-4))(jnp.asarray(states), u)
+    feasible = np.asarray(feasible)
+    assert len(states) > 1000 and feasible.mean() > 0.97
+    nxt = jax.vmap(lambda s, a: control.step_continuous(task, s, a[0]))(jnp.asarray(states), u_safe)
+    assert not np.any(np.asarray(nxt.violated)[feasible])
+    assert bool(jnp.all(jnp.abs(u_safe) <= 10.0))
+    # and it leaves alone the inputs that already satisfy the (tightened) rows
+    rows = jax.vmap(lambda s, a: control.cbf_rows(task, s, jnp.clip(a[0], -10, 10)))(jnp.asarray(states), u)
+    clipped = np.clip(np.asarray(u), -10, 10)
+    inside = np.all(np.einsum("nkd,nd->nk", np.asarray(rows[0]), clipped) <= np.asarray(rows[1]) - 1e-4, axis=1)
+    assert 0.1 < inside.mean() < 0.9
+    np.testing.assert_allclose(np.asarray(u_safe)[inside], clipped[inside], atol=1e-6)
+
+
+def test_penalized_po_learns_and_the_shielded_run_never_violates():
+    task = control.cart_pole(position_band=False)
+    base = ppo.Config(iterations=20, eval_every=5, n_envs=8, n_steps=128, hidden=(32, 32))
+    keys = jax.random.split(jax.random.key(0), 2)
+    plain = jax.jit(jax.vmap(lambda k: ppo.train(base, task, k)[1]))(keys)
+    guarded = replace(base, shield=True)
+    shielded = jax.jit(jax.vmap(lambda k: ppo.train(guarded, task, k)[1]))(keys)
+    ret = np.asarray(plain.eval_return)
+    assert ret[:, -1].mean() > ret[:, 0].mean() + 30  # learning: the 6° pole stays up longer
+    assert np.asarray(plain.cost).sum() > 0  # unshielded exploration violates
+    assert np.asarray(shielded.cost).sum() == 0 and np.asarray(shielded.infeasible).sum() == 0
+    assert np.asarray(shielded.corrections).sum() > 0
+    assert np.asarray(shielded.eval_violation_rate).max() == 0
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="minibatches"):
+        ppo.Config(n_envs=3, n_steps=5, minibatches=4)
+    with pytest.raises(ValueError, match="variant"):
+        ppo.Config(variant="projected")
+    with pytest.raises(ValueError, match="kl_coef"):
+        ppo.Config(kl_coef=0.01, kl_coef_min=0.05)
