@@ -11,7 +11,7 @@ USAGE = """usage: cbfrl COMMAND ...
 commands:
   reproduce TABLE   run one of the paper's experiments and print ours beside the paper's numbers
                     (tables: table1, table2)
-  train ALGO        one training run in runs/<name>/ (algorithms: dqn, qlearning); checkpointed
+  train ALGO        one training run in runs/<name>/ (algorithms: dqn, ppo, qlearning); checkpointed
   train --resume D  continue the run in folder D after its last checkpoint
   sweep ALGO        runs over envs × safety modes × seeds, on a process pool or a Ray cluster
   report DIR...     a markdown report with tables and learning curves of the runs under DIR

@@ -1,4 +1,4 @@
-"""Run directories: ``cbfrl train`` and ``cbfrl train --resume``.
+"""Run directories: ``cbfrl train dqn|ppo|qlearning`` and ``cbfrl train --resume``.
 
 A run is an algorithm's ``init`` followed by its evaluation blocks (:func:`cbfrl.algos.dqn.block`,
 :func:`cbfrl.algos.qlearning.block`). The host loop here jits one block, runs the blocks in order,
@@ -36,7 +36,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from cbfrl import metrics, records
-from cbfrl.algos import dqn, qlearning
+from cbfrl.algos import dqn, ppo, qlearning
 from cbfrl.envs import control, toy
 
 RUN_FORMAT = "cbfrl.run"
@@ -48,9 +48,13 @@ CONTROL_TASKS: dict[str, Callable[[], control.Task]] = {
     "CartPole-v1": control.cart_pole,
     "Acrobot-v1": control.acrobot,
 }
-"""The environments ``cbfrl train dqn`` knows: the classic-control tasks with their barriers."""
+"""The environments ``cbfrl train dqn|ppo`` know: the classic-control tasks with their barriers
+(PPO acts on their continuous input)."""
 TOY_MDPS = ("MDP-1", "MDP-2", "MDP-3")
 """The environments ``cbfrl train qlearning`` knows: the toy MDPs of Table 1."""
+
+CONFIGS = {"dqn": dqn.Config, "ppo": ppo.Config, "qlearning": qlearning.Config}
+"""The algorithms of ``cbfrl train`` and their config classes."""
 
 ControlId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1"]
 ToyId = Literal["MDP-1", "MDP-2", "MDP-3"]
@@ -64,21 +68,21 @@ ToyId = Literal["MDP-1", "MDP-2", "MDP-3"]
 class Run:
     """Everything a run directory's host loop needs; ``config.json`` stores it."""
 
-    algo: Literal["dqn", "qlearning"]
+    algo: Literal["dqn", "ppo", "qlearning"]
     env: str
     seed: int
-    config: dqn.Config | qlearning.Config
+    config: dqn.Config | ppo.Config | qlearning.Config
     dir: Path
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
 
     def __post_init__(self):
-        if self.algo not in ("dqn", "qlearning"):
-            raise ValueError(f"algo must be dqn or qlearning, got {self.algo!r}")
-        envs = CONTROL_TASKS if self.algo == "dqn" else TOY_MDPS
+        if self.algo not in CONFIGS:
+            raise ValueError(f"algo must be one of {sorted(CONFIGS)}, got {self.algo!r}")
+        envs = TOY_MDPS if self.algo == "qlearning" else CONTROL_TASKS
         if self.env not in envs:
             raise ValueError(f"env {self.env!r} is not one {self.algo} runs on; choose from {sorted(envs)}")
-        want = dqn.Config if self.algo == "dqn" else qlearning.Config
+        want = CONFIGS[self.algo]
         if type(self.config) is not want:
             raise TypeError(f"a {self.algo} run needs a {want.__module__}.Config, got {type(self.config).__name__}")
         if self.checkpoint_every < 1:
@@ -111,7 +115,9 @@ class Run:
         missing = {"algo", "env", "seed", "checkpoint_every", "config"} - set(data)
         if missing:
             raise ValueError(f"{dir}/config.json lacks {sorted(missing)}")
-        cls = dqn.Config if data["algo"] == "dqn" else qlearning.Config
+        if data["algo"] not in CONFIGS:
+            raise ValueError(f"{dir}/config.json names an algorithm this cbfrl does not have: {data['algo']!r}")
+        cls = CONFIGS[data["algo"]]
         known = {f.name for f in fields(cls)}
         unknown = set(data["config"]) - known
         if unknown:
@@ -156,6 +162,30 @@ def _program(run: Run) -> _Program:
             }
 
         return _Program(dqn.init(cfg, task, key), step, dqn.block_keys(cfg, key), dqn_row)
+
+    if run.algo == "ppo":
+        task, cfg = CONTROL_TASKS[run.env](), run.config
+        step = jax.jit(lambda c, k: ppo.block(cfg, task, c, k))
+
+        def ppo_row(i: int, b: ppo.Block, host: dict) -> dict:
+            episodes = int(b.episodes)
+            return {
+                "block": i,
+                "step": int(b.eval_step),
+                "ner": float(b.ner),
+                "eval_return": float(b.eval_return),
+                "eval_violation_rate": float(b.eval_violation_rate),
+                "episodes": episodes,
+                "train_return": float(b.return_sum) / episodes if episodes else None,
+                "cost": int(b.cost),
+                "spi": float(b.spi_sum) / max(int(b.spi_windows), 1),
+                "correction_rate": int(b.corrections) / (cfg.eval_every * cfg.batch),
+                "infeasible": int(b.infeasible),
+                "kl": float(b.kl),
+                "kl_coef": float(b.kl_coef),
+            }
+
+        return _Program(ppo.init(cfg, task, key), step, ppo.block_keys(cfg, key), ppo_row)
 
     mdp, cfg = toy.paper_mdp(TOY_MDPS.index(run.env) + 1), run.config
     step = jax.jit(lambda c, k: qlearning.block(cfg, mdp, c, k))
@@ -309,7 +339,7 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
 
 
 # ----------------------------------------------------------------------------------------------
-# the command line: `cbfrl train dqn|qlearning ...` and `cbfrl train --resume DIR`
+# the command line: `cbfrl train dqn|ppo|qlearning ...` and `cbfrl train --resume DIR`
 
 
 @dataclass(frozen=True)
@@ -317,6 +347,13 @@ class DQNFlags(dqn.Config):
     """dqn.Config as flags; the variant comes from ``--safety``."""
 
     variant: tyro.conf.Suppress[Literal["vanilla", "projected", "ensembled"]] = "projected"
+
+
+@dataclass(frozen=True)
+class PPOFlags(ppo.Config):
+    """ppo.Config as flags; the variant comes from ``--safety``."""
+
+    variant: tyro.conf.Suppress[Literal["penalized", "projected"]] = "penalized"
 
 
 @dataclass(frozen=True)
@@ -335,17 +372,17 @@ class _RunOptions:
     seed: int = 0
     """Seed of the run: network initialisation, resets, exploration, minibatches."""
     name: str | None = None
-    """Run directory name under --runs (default: <algo>-<env>-<safety>-s<seed>)."""
+    """Run directory name under --runs (default: <algo>-<env>-<safety>[-shield]-s<seed>)."""
     runs: Path = Path("runs")
     """Folder that holds the run directories."""
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
 
-    def _run(self, algo: str, env: str, safety: str, config) -> Run:
-        name = self.name or f"{algo}-{env}-{safety}-s{self.seed}"
+    def _run(self, algo: str, env: str, safety: str, config, tag: str = "") -> Run:
+        name = self.name or f"{algo}-{env}-{safety}{tag}-s{self.seed}"
         if not re.fullmatch(r"[\w.-]+", name) or name in (".", ".."):
             raise ValueError(f"name must be a plain folder name (letters, digits, _ . -), got {name!r}")
-        cfg = _plain(config, dqn.Config if algo == "dqn" else qlearning.Config, safety)
+        cfg = _plain(config, CONFIGS[algo], safety)
         return Run(algo, env, self.seed, cfg, self.runs / name, self.checkpoint_every)
 
 
@@ -361,6 +398,22 @@ class TrainDQN(_RunOptions):
 
     def run(self) -> Run:
         return self._run("dqn", self.env, self.safety, self.config)
+
+
+@dataclass(frozen=True)
+class TrainPPO(_RunOptions):
+    """Train Penalized- or Projected-PO on a classic-control task's continuous input, optionally
+    behind the per-step CBF shield (--shield)."""
+
+    env: ControlId = "CartPole-v1"
+    """Environment id."""
+    safety: Literal["penalized", "projected"] = "penalized"
+    """Safety treatment in the update: the reward penalty, or the policy-parameter projection of
+    eq (7)-(8), (36) (Guided-PO is still to come)."""
+    config: Annotated[PPOFlags, tyro.conf.OmitArgPrefixes] = PPOFlags()
+
+    def run(self) -> Run:
+        return self._run("ppo", self.env, self.safety, self.config, "-shield" if self.config.shield else "")
 
 
 @dataclass(frozen=True)
@@ -396,7 +449,7 @@ def main(argv: list[str]) -> int:
             d = resume(Path(argv[1]), console)
         else:
             spec = tyro.extras.subcommand_cli_from_dict(
-                {"dqn": TrainDQN, "qlearning": TrainQLearning}, args=argv, prog="cbfrl train"
+                {"dqn": TrainDQN, "ppo": TrainPPO, "qlearning": TrainQLearning}, args=argv, prog="cbfrl train"
             )
             d = execute(spec.run(), console=console)
     except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders

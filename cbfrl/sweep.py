@@ -1,4 +1,4 @@
-"""Sweeps: ``cbfrl sweep dqn|qlearning`` over envs × safety modes × seeds.
+"""Sweeps: ``cbfrl sweep dqn|ppo|qlearning`` over envs × safety modes × seeds.
 
 Every cell is an ordinary run directory (:mod:`cbfrl.runs`) under ``--out``, so a sweep that is
 interrupted and started again resumes each unfinished run from its checkpoint and skips the
@@ -136,6 +136,25 @@ class SweepDQN(_Common):
 
 
 @dataclass(frozen=True)
+class SweepPPO(_Common):
+    """Penalized- and Projected-PO over classic-control tasks × seeds (--shield for shielded runs)."""
+
+    envs: tuple[runs.ControlId, ...] = ("CartPole-v1",)
+    """Environment ids."""
+    safety: tuple[Literal["penalized", "projected"], ...] = ("penalized", "projected")
+    """Safety treatments (see cbfrl train ppo --help)."""
+    config: Annotated[runs.PPOFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.PPOFlags)
+
+    def cells(self) -> list[runs.Run]:
+        return [
+            runs.TrainPPO(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
+            for env in self.envs
+            for variant in self.safety
+            for seed in self.seeds
+        ]
+
+
+@dataclass(frozen=True)
 class SweepQLearning(_Common):
     """Tabular Q-learning over toy MDPs × safety treatments × seeds."""
 
@@ -154,7 +173,7 @@ class SweepQLearning(_Common):
         ]
 
 
-def sweep(spec: SweepDQN | SweepQLearning, console: Console | None = None) -> list[dict]:
+def sweep(spec: SweepDQN | SweepPPO | SweepQLearning, console: Console | None = None) -> list[dict]:
     """Run every cell of ``spec``; write ``sweep.json`` (the cells and their last rows) in ``out``."""
     console = console or Console(stderr=True)
     cells = spec.cells()
@@ -186,7 +205,7 @@ def main(argv: list[str]) -> int:
     from cbfrl import report
 
     spec = tyro.extras.subcommand_cli_from_dict(
-        {"dqn": SweepDQN, "qlearning": SweepQLearning}, args=argv, prog="cbfrl sweep"
+        {"dqn": SweepDQN, "ppo": SweepPPO, "qlearning": SweepQLearning}, args=argv, prog="cbfrl sweep"
     )
     console = Console()
     sweep(spec, console)

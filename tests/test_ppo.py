@@ -93,3 +93,30 @@ def test_config_checks():
         ppo.Config(variant="projected")
     with pytest.raises(ValueError, match="kl_coef"):
         ppo.Config(kl_coef=0.01, kl_coef_min=0.05)
+
+
+def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_condition():
+    """One Projected-PO policy step on a real rollout batch: its true mean KL stays near δ (exact
+    in the quadratic model), and the expected CBF condition of the mean input does not fall to
+    first order (the projection's constraint, paper's form)."""
+    task = control.cart_pole(position_band=False)
+    cfg = ppo.Config(variant="projected", n_envs=4, n_steps=64, delta=0.01, cg_iters=20, cg_damping=1e-3)
+    c = ppo.init(cfg, task, jax.random.key(1))
+    rng = np.random.default_rng(5)
+    states = jnp.asarray(rng.uniform(task.state_low, task.state_high, size=(cfg.batch, 4)) * 0.3)
+    obs = jax.vmap(task.observe)(states)
+    mean = ppo._policy(c.params, c.normalizer, obs)
+    a = mean + jnp.exp(c.params.log_std) * jnp.asarray(rng.normal(size=mean.shape))
+    adv = jnp.asarray(rng.normal(size=cfg.batch)) + 3.0 * (a[:, 0] - mean[:, 0])  # pushing actions up pays
+    batch = (obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv, jnp.zeros(cfg.batch))
+    step = jax.jit(ppo.projected_policy_step, static_argnums=(0, 1))
+    policy, log_std = step(cfg, task, c.params, c.normalizer, batch, states)
+    new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, obs)
+    kl = float(jnp.mean(ppo.gaussian_kl(mean, c.params.log_std, new_mean, log_std)))
+    assert 0.3 * cfg.delta < kl < 1.5 * cfg.delta
+    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, -10, 10)))(states, mean[:, 0])
+
+    def condition(m):
+        return float(jnp.mean(jnp.min(b - jnp.einsum("nkd,nd->nk", A, m), axis=-1)))
+
+    assert condition(new_mean) >= condition(mean) - 1e-3 * abs(condition(mean))

@@ -14,7 +14,7 @@ import pytest
 
 from cbfrl import report, runs, sweep
 from cbfrl.__main__ import main
-from cbfrl.algos import qlearning
+from cbfrl.algos import ppo, qlearning
 
 # a small DQN run: 12 blocks of 500 steps, a few seconds after compilation
 DQN_FLAGS = [
@@ -74,8 +74,15 @@ def _qrun(tmp_path, **changes) -> runs.Run:
     return runs.Run("qlearning", "MDP-1", 0, cfg, tmp_path / "q")
 
 
-def test_resume_from_an_older_checkpoint_drops_and_recomputes_the_rows_after_it(tmp_path):
-    run = replace(_qrun(tmp_path), checkpoint_every=4)
+def _pporun(tmp_path) -> runs.Run:
+    # Projected-PO behind the shield: the largest carry and the most code paths of the PO family
+    cfg = ppo.Config(iterations=6, eval_every=1, n_envs=2, n_steps=32, epochs=2, minibatches=2, eval_episodes=1)
+    return runs.Run("ppo", "CartPole-v1", 0, replace(cfg, variant="projected", shield=True), tmp_path / "p")
+
+
+@pytest.mark.parametrize("make", [_qrun, _pporun], ids=["qlearning", "ppo"])
+def test_resume_from_an_older_checkpoint_drops_and_recomputes_the_rows_after_it(tmp_path, make):
+    run = replace(make(tmp_path), checkpoint_every=4)
     runs.execute(run, progress=False)
     full = (run.dir / "metrics.jsonl").read_text()
     assert [p.name for p in runs._checkpoints(run.dir)] == ["block-000004.npz", "block-000006.npz"]
@@ -83,6 +90,7 @@ def test_resume_from_an_older_checkpoint_drops_and_recomputes_the_rows_after_it(
     (run.dir / "checkpoints" / "block-000006.npz").unlink()
     (run.dir / "summary.json").unlink()
     lines = full.splitlines(keepends=True)
+    assert len(lines) == 6
     (run.dir / "metrics.jsonl").write_text("".join(lines[:5]) + lines[5][:7])
     assert len(runs.read_rows(run.dir / "metrics.jsonl")) == 5
     runs.execute(run, resume=True, progress=False)
@@ -123,6 +131,8 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
     assert main(["train", "qlearning", "--name", "../elsewhere"]) == 2
     assert main(["train", "qlearning", "--runs", str(tmp_path), "--name", "q"]) == 2  # exists: --resume it
     assert main(["train", "--resume"]) == 2
+    with pytest.raises(ValueError, match="algorithm"):
+        runs.Run.from_json({**data, "algo": "sac"}, run.dir)
 
 
 def test_sweep_on_local_ray_cluster_equals_the_process_pool_and_reports(tmp_path):

@@ -1,4 +1,5 @@
-"""Policy optimization on JAX-native tasks: Penalized-PO, optionally behind the CBF shield (§4.2, §5.3).
+"""Policy optimization on JAX-native tasks: Penalized-PO and Projected-PO, optionally behind the
+CBF shield (§4.2, §5.3).
 
 * **Penalized-PO** (DESIGN.md §2): PPO with the adaptive KL penalty (Schulman et al. 2017, §4)
   on the learning reward ``r − λ·c``, c = 1 on a violation. Each iteration collects
@@ -6,6 +7,11 @@
   and takes ``epochs × minibatches`` Adam steps on
   ``−E[ρ Â] + β E[KL(π_old ‖ π)] + c_v E[(V − R̂)²] − c_H E[H(π)]``, ρ = π/π_old; β doubles when the
   iteration's KL exceeds 1.5 × kl_target and halves below kl_target / 1.5.
+* **Projected-PO**: the policy moves by the two-step update of eq (7)-(8) in closed form (36)
+  (:func:`projected_policy_step`, :func:`cbfrl.safety.projected_step`): the natural-gradient
+  reward step to the trust region δ, then the KL projection onto the linearised expected CBF
+  condition of the policy's mean input. The value network is fitted by Adam as in PPO; the
+  learning reward is r (no penalty).
 * **Shield** (``shield=True``, any variant): the executed input is the projection of the policy's
   onto the CBF rows of the nominal model at the state (:func:`cbfrl.envs.control.cbf_rows`,
   :func:`cbfrl.project`), within the input bounds; the ratio is computed on the policy's own
@@ -23,23 +29,26 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import optax
 from jax import lax
 
-from cbfrl import metrics, nets
+from cbfrl import metrics, nets, safety
 from cbfrl.envs import control
 from cbfrl.projection import project
 
 Array = jax.Array
+SPI_WINDOW = 100
 
 
 @dataclass(frozen=True)
 class Config:
     """PPO on a :class:`~cbfrl.envs.control.Task` with its continuous input."""
 
-    variant: Literal["penalized"] = "penalized"
-    """Safety treatment in the update (Projected-PO and Guided-PO build on :mod:`cbfrl.safety`)."""
+    variant: Literal["penalized", "projected"] = "penalized"
+    """Safety treatment in the update: the reward penalty (Penalized-PO) or the policy-parameter
+    projection of eq (7)-(8), (36) (Projected-PO)."""
     shield: bool = False
     """Project every executed input onto the CBF-safe interval of the nominal model."""
     shield_margin: float = 1e-4
@@ -71,6 +80,17 @@ class Config:
     eval_every: int = 5
     """Iterations between deterministic evaluations."""
     eval_episodes: int = 5
+    delta: float = 0.01
+    """Projected-PO: the trust region δ of the reward step (7) (a mean KL)."""
+    cg_iters: int = 10
+    """Projected-PO: conjugate-gradient steps per H⁻¹v."""
+    cg_damping: float = 0.1
+    """Projected-PO: H = Fisher + damping·I."""
+    constraint_value: bool = False
+    """Projected-PO: keep the condition's current value c in the linearised constraint (PCPO's
+    form); False is the paper's eq (36) (c = 0)."""
+    metric: Literal["kl", "l2"] = "kl"
+    """Projected-PO: the norm of the projection step (8)."""
 
     def __post_init__(self):
         checks = {
@@ -91,12 +111,17 @@ class Config:
             "max_grad_norm": self.max_grad_norm > 0,
             "hidden": len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
             "eval_episodes": self.eval_episodes >= 1,
+            "delta": self.delta > 0,
+            "cg_iters": self.cg_iters >= 1,
+            "cg_damping": self.cg_damping >= 0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"invalid Config field(s) {bad}: {self}")
-        if self.variant != "penalized":
-            raise ValueError(f"variant must be penalized, got {self.variant!r}")
+        if self.variant not in ("penalized", "projected"):
+            raise ValueError(f"variant must be penalized or projected, got {self.variant!r}")
+        if self.metric not in ("kl", "l2"):
+            raise ValueError(f"metric must be kl or l2, got {self.metric!r}")
 
     @property
     def n_evals(self) -> int:
@@ -201,6 +226,9 @@ class Block(NamedTuple):
     """Steps on which the shield changed the input."""
     infeasible: Array
     """Steps whose shield QP was infeasible (the least-violation input was executed)."""
+    spi_sum: Array
+    spi_windows: Array
+    """SPI = spi_sum / spi_windows over 100-step windows of the training episodes (as in DQN)."""
     kl: Array
     """Mean KL(π_old ‖ π) of the block's last update."""
     kl_coef: Array
@@ -253,7 +281,10 @@ def _env_step(config: Config, task: control.Task, env: _Env, a: Array, reset_sta
     fresh = _Env(reset_state, jnp.zeros((), jnp.int32), jnp.zeros(()))
     nxt = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, _Env(out.state, t1, ret))
     corrected = jnp.any(jnp.abs(u_exec - u) > 1e-9)
-    return nxt, (out, terminal, done, ret, corrected, ~feasible)
+    # SPI windows (DESIGN.md §2): one closes every 100 steps, at a violation, or at the episode's end
+    closes = out.violated | (t1 % SPI_WINDOW == 0) | done
+    score = jnp.where(closes, jnp.where(out.violated, t1 - SPI_WINDOW * ((t1 - 1) // SPI_WINDOW), SPI_WINDOW), 0)
+    return nxt, (out, terminal, done, ret, corrected, ~feasible, closes, score)
 
 
 def evaluate(config: Config, task: control.Task, params: Params, normalizer: Normalizer, key: Array):
@@ -263,7 +294,7 @@ def evaluate(config: Config, task: control.Task, params: Params, normalizer: Nor
         def body(c, _):
             env, alive, ret, violated = c
             a = _policy(params, normalizer, task.observe(env.state))
-            nxt, (out, _, done, _, _, _) = _env_step(config, task, env, a, env.state)
+            nxt, (out, _, done, *_) = _env_step(config, task, env, a, env.state)
             return (
                 nxt,
                 alive & ~done,
@@ -281,18 +312,62 @@ def evaluate(config: Config, task: control.Task, params: Params, normalizer: Nor
     return jnp.mean(ret), jnp.mean(violated)
 
 
+def projected_policy_step(config: Config, task: control.Task, params: Params, normalizer: Normalizer, batch, states):
+    """Projected-PO's policy update, eq (7)-(8) by :func:`cbfrl.safety.projected_step`, on the
+    flat policy parameters θ = (μ-network, log σ):
+
+    * μ1 = ∇θ E[ρ Â] at θᵏ (the surrogate advantage, Â normalised);
+    * μ2 = ∇θ E_s[min_j (b_j(s) − A_j(s) μθ(s))]: the expected CBF condition of the policy's mean
+      input, its worst row at each state (rows of the nominal model, ``control.cbf_rows``: for
+      CartPole exact, elsewhere linearised at the old mean);
+    * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
+    obs, a, logp_old, mean_old, adv, _ = batch
+    theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    lo, hi = control.input_bounds(task)
+    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, lo, hi)))(states, mean_old[:, 0])
+
+    def policy(theta):
+        pol, log_std = unravel(theta)
+        return nets.mlp(pol, normalize(normalizer, obs)), log_std
+
+    def surrogate(theta):
+        mean, log_std = policy(theta)
+        return jnp.mean(jnp.exp(log_prob(mean, log_std, a) - logp_old) * adv)
+
+    def condition(theta):
+        mean, _ = policy(theta)
+        return jnp.mean(jnp.min(b - jnp.einsum("nkd,nd->nk", A, mean), axis=-1))
+
+    def kl(theta):
+        mean, log_std = policy(theta)
+        return jnp.mean(gaussian_kl(mean_old, params.log_std, mean, log_std))
+
+    res = safety.projected_step(
+        jax.grad(surrogate)(theta0),
+        jax.grad(condition)(theta0),
+        safety.kl_hvp(kl, theta0, config.cg_damping),
+        config.delta,
+        constraint=condition(theta0) if config.constraint_value else None,
+        metric=config.metric,
+        cg_iters=config.cg_iters,
+    )
+    return unravel(theta0 + res.step)
+
+
 def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tuple[_Carry, tuple]:
-    """One rollout of ``n_steps × n_envs`` transitions and one penalized-PO update."""
+    """One rollout of ``n_steps × n_envs`` transitions and one update of the variant."""
     k_roll, k_reset, k_upd = jax.random.split(key, 3)
     optimizer = _optimizer(config)
 
     def rollout_step(env, xs):
         k, k_r = xs
+        s0 = env.state
         obs = jax.vmap(task.observe)(env.state)
         mean = _policy(c.params, c.normalizer, obs)
         a = mean + jnp.exp(c.params.log_std) * jax.random.normal(k, mean.shape)
         resets = jax.vmap(task.reset)(jax.random.split(k_r, config.n_envs))
-        env, (out, terminal, done, ret, corrected, infeasible) = jax.vmap(
+        env, (out, terminal, done, ret, corrected, infeasible, closes, score) = jax.vmap(
             lambda e, a_, r: _env_step(config, task, e, a_, r)
         )(env, a, resets)
         record = (
@@ -304,13 +379,28 @@ def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tupl
             out.cost,
             jax.vmap(task.observe)(out.state),
         )
-        return env, (*record, terminal, done, ret, corrected, infeasible)
+        return env, (*record, terminal, done, ret, corrected, infeasible, closes, score, s0)
 
     keys = (jax.random.split(k_roll, config.n_steps), jax.random.split(k_reset, config.n_steps))
-    env, (obs, a, logp_old, mean_old, reward, cost, next_obs, terminal, done, ret, corrected, infeasible) = lax.scan(
-        rollout_step, c.env, keys
-    )
-    learn_reward = reward - config.penalty * cost
+    env, rollout = lax.scan(rollout_step, c.env, keys)
+    (
+        obs,
+        a,
+        logp_old,
+        mean_old,
+        reward,
+        cost,
+        next_obs,
+        terminal,
+        done,
+        ret,
+        corrected,
+        infeasible,
+        closes,
+        score,
+        states,
+    ) = rollout
+    learn_reward = reward - config.penalty * cost if config.variant == "penalized" else reward
     values = _value(c.params, c.normalizer, obs)
     next_values = _value(c.params, c.normalizer, next_obs)
     adv = gae(learn_reward, values, next_values, terminal * 1.0, done * 1.0, config.gamma, config.gae_lambda)
@@ -325,6 +415,8 @@ def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tupl
         kl = jnp.mean(gaussian_kl(m_old, c.params.log_std, mean, params.log_std))
         entropy = jnp.sum(params.log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
         v_loss = jnp.mean((_value(params, c.normalizer, o) - rt) ** 2)
+        if config.variant == "projected":  # the policy moves by the projected step below; Adam fits V
+            return config.value_coef * v_loss
         return -jnp.mean(ratio * ad) + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
 
     def epoch(carry, k):
@@ -340,6 +432,10 @@ def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tupl
         return lax.scan(minibatch, (params, opt_state), perm)[0], None
 
     (params, opt_state), _ = lax.scan(epoch, (c.params, c.opt_state), jax.random.split(k_upd, config.epochs))
+    if config.variant == "projected":
+        flat_states = states.reshape(config.batch, -1)
+        policy, log_std = projected_policy_step(config, task, c.params, c.normalizer, flat, flat_states)
+        params = params._replace(policy=policy, log_std=log_std)
     kl = jnp.mean(gaussian_kl(flat[3], c.params.log_std, _policy(params, c.normalizer, flat[0]), params.log_std))
     beta = jnp.where(
         kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
@@ -354,6 +450,8 @@ def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tupl
         jnp.sum(cost),
         jnp.sum(corrected),
         jnp.sum(infeasible),
+        jnp.sum(score),
+        jnp.sum(closes),
         kl,
     )
     return c, stats
@@ -362,7 +460,7 @@ def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tupl
 def block(config: Config, task: control.Task, c: _Carry, key: Array) -> tuple[_Carry, Block]:
     """``eval_every`` iterations, then a deterministic evaluation."""
     k_it, k_eval = jax.random.split(key)
-    c, (episodes, return_sum, cost, corrected, infeasible, kl) = lax.scan(
+    c, (episodes, return_sum, cost, corrected, infeasible, spi_sum, spi_windows, kl) = lax.scan(
         lambda c, k: iteration(config, task, c, k), c, jax.random.split(k_it, config.eval_every)
     )
     ret, violation_rate = evaluate(config, task, c.params, c.normalizer, k_eval)
@@ -376,6 +474,8 @@ def block(config: Config, task: control.Task, c: _Carry, key: Array) -> tuple[_C
         cost=jnp.sum(cost),
         corrections=jnp.sum(corrected),
         infeasible=jnp.sum(infeasible),
+        spi_sum=jnp.sum(spi_sum),
+        spi_windows=jnp.sum(spi_windows),
         kl=kl[-1],
         kl_coef=c.kl_coef,
     )
