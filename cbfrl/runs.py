@@ -138,6 +138,23 @@ class _Program(NamedTuple):
     """``(block index, out, host state) -> metrics row``; updates the host state in place."""
 
 
+def _control_row(i: int, b, episodes: int, return_sum, cost, spi_sum, spi_windows, corrections, steps: int) -> dict:
+    """The columns every classic-control run reports (DQN and PO blocks)."""
+    episodes = int(episodes)
+    return {
+        "block": i,
+        "step": int(b.eval_step),
+        "ner": float(b.ner),
+        "eval_return": float(b.eval_return),
+        "eval_violation_rate": float(b.eval_violation_rate),
+        "episodes": episodes,
+        "train_return": float(return_sum) / episodes if episodes else None,
+        "cost": int(cost),
+        "spi": float(spi_sum) / max(int(spi_windows), 1),
+        "correction_rate": int(corrections) / steps,
+    }
+
+
 def _program(run: Run) -> _Program:
     key = jax.random.key(run.seed)
     if run.algo == "dqn":
@@ -146,20 +163,10 @@ def _program(run: Run) -> _Program:
 
         def dqn_row(i: int, b: dqn.Block, host: dict) -> dict:
             s = b.stats
-            episodes = int(s.episodes)
-            return {
-                "block": i,
-                "step": int(b.eval_step),
-                "ner": float(b.ner),
-                "eval_return": float(b.eval_return),
-                "eval_violation_rate": float(b.eval_violation_rate),
-                "episodes": episodes,
-                "train_return": float(s.return_sum) / episodes if episodes else None,
-                "cost": int(s.violations),
-                "spi": float(s.spi_sum) / max(int(s.spi_windows), 1),
-                "correction_rate": int(s.corrections) / cfg.eval_every,
-                "empty_safe_set": int(s.empty_safe_set),
-            }
+            row = _control_row(
+                i, b, s.episodes, s.return_sum, s.violations, s.spi_sum, s.spi_windows, s.corrections, cfg.eval_every
+            )
+            return {**row, "empty_safe_set": int(s.empty_safe_set)}
 
         return _Program(dqn.init(cfg, task, key), step, dqn.block_keys(cfg, key), dqn_row)
 
@@ -168,22 +175,9 @@ def _program(run: Run) -> _Program:
         step = jax.jit(lambda c, k: ppo.block(cfg, task, c, k))
 
         def ppo_row(i: int, b: ppo.Block, host: dict) -> dict:
-            episodes = int(b.episodes)
-            return {
-                "block": i,
-                "step": int(b.eval_step),
-                "ner": float(b.ner),
-                "eval_return": float(b.eval_return),
-                "eval_violation_rate": float(b.eval_violation_rate),
-                "episodes": episodes,
-                "train_return": float(b.return_sum) / episodes if episodes else None,
-                "cost": int(b.cost),
-                "spi": float(b.spi_sum) / max(int(b.spi_windows), 1),
-                "correction_rate": int(b.corrections) / (cfg.eval_every * cfg.batch),
-                "infeasible": int(b.infeasible),
-                "kl": float(b.kl),
-                "kl_coef": float(b.kl_coef),
-            }
+            steps = cfg.eval_every * cfg.batch
+            row = _control_row(i, b, b.episodes, b.return_sum, b.cost, b.spi_sum, b.spi_windows, b.corrections, steps)
+            return {**row, "infeasible": int(b.infeasible), "kl": float(b.kl), "kl_coef": float(b.kl_coef)}
 
         return _Program(ppo.init(cfg, task, key), step, ppo.block_keys(cfg, key), ppo_row)
 
