@@ -19,6 +19,7 @@ uninterrupted run's bit for bit (on the same machine and versions).
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -129,7 +130,8 @@ class Run:
 
 class _Program(NamedTuple):
     init: Any
-    """The carry before the first block."""
+    """The carry before the first block, as numpy arrays: like a loaded checkpoint, and without
+    JAX's weak types, so the first block and the later ones share one compiled program."""
     block: Callable
     """jitted ``(carry, key) -> (carry, out)``."""
     keys: np.ndarray
@@ -155,11 +157,27 @@ def _control_row(i: int, b, episodes: int, return_sum, cost, spi_sum, spi_window
     }
 
 
+@functools.cache
+def _jitted_block(algo: str, env: str, config) -> Callable:
+    """The algorithm's ``block`` for (env, config), jitted once per process: a resumed run (or the
+    next run of a sweep with the same settings) reuses the compiled program."""
+    if algo == "qlearning":
+        mdp = toy.paper_mdp(TOY_MDPS.index(env) + 1)
+        return jax.jit(lambda c, k: qlearning.block(config, mdp, c, k))
+    task = CONTROL_TASKS[env]()
+    module = dqn if algo == "dqn" else ppo
+    return jax.jit(lambda c, k: module.block(config, task, c, k))
+
+
+def _host(carry):
+    return jax.tree.map(np.asarray, carry)
+
+
 def _program(run: Run) -> _Program:
     key = jax.random.key(run.seed)
     if run.algo == "dqn":
         task, cfg = CONTROL_TASKS[run.env](), run.config
-        step = jax.jit(lambda c, k: dqn.block(cfg, task, c, k))
+        step = _jitted_block(run.algo, run.env, cfg)
 
         def dqn_row(i: int, b: dqn.Block, host: dict) -> dict:
             s = b.stats
@@ -168,21 +186,21 @@ def _program(run: Run) -> _Program:
             )
             return {**row, "empty_safe_set": int(s.empty_safe_set)}
 
-        return _Program(dqn.init(cfg, task, key), step, dqn.block_keys(cfg, key), dqn_row)
+        return _Program(_host(dqn.init(cfg, task, key)), step, dqn.block_keys(cfg, key), dqn_row)
 
     if run.algo == "ppo":
         task, cfg = CONTROL_TASKS[run.env](), run.config
-        step = jax.jit(lambda c, k: ppo.block(cfg, task, c, k))
+        step = _jitted_block(run.algo, run.env, cfg)
 
         def ppo_row(i: int, b: ppo.Block, host: dict) -> dict:
             steps = cfg.eval_every * cfg.batch
             row = _control_row(i, b, b.episodes, b.return_sum, b.cost, b.spi_sum, b.spi_windows, b.corrections, steps)
             return {**row, "infeasible": int(b.infeasible), "kl": float(b.kl), "kl_coef": float(b.kl_coef)}
 
-        return _Program(ppo.init(cfg, task, key), step, ppo.block_keys(cfg, key), ppo_row)
+        return _Program(_host(ppo.init(cfg, task, key)), step, ppo.block_keys(cfg, key), ppo_row)
 
     mdp, cfg = toy.paper_mdp(TOY_MDPS.index(run.env) + 1), run.config
-    step = jax.jit(lambda c, k: qlearning.block(cfg, mdp, c, k))
+    step = _jitted_block(run.algo, run.env, cfg)
 
     def q_row(i: int, b: qlearning.Block, host: dict) -> dict:
         steps = np.asarray(b.episode_steps)
@@ -199,7 +217,7 @@ def _program(run: Run) -> _Program:
             "correction_rate": int(np.sum(b.corrections)) / max(int(steps.sum()), 1),
         }
 
-    return _Program(qlearning.init(cfg, mdp), step, qlearning.block_keys(cfg, key), q_row)
+    return _Program(_host(qlearning.init(cfg, mdp)), step, qlearning.block_keys(cfg, key), q_row)
 
 
 # ----------------------------------------------------------------------------------------------

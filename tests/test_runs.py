@@ -75,9 +75,9 @@ def _qrun(tmp_path, **changes) -> runs.Run:
 
 
 def _pporun(tmp_path) -> runs.Run:
-    # Projected-PO behind the shield: the largest carry and the most code paths of the PO family
+    # Penalized-PO behind the shield (Projected-PO has the same carry; it costs twice the compile time)
     cfg = ppo.Config(iterations=6, eval_every=1, n_envs=2, n_steps=32, epochs=2, minibatches=2, eval_episodes=1)
-    return runs.Run("ppo", "CartPole-v1", 0, replace(cfg, variant="projected", shield=True), tmp_path / "p")
+    return runs.Run("ppo", "CartPole-v1", 0, replace(cfg, shield=True, hidden=(8,)), tmp_path / "p")
 
 
 @pytest.mark.parametrize("make", [_qrun, _pporun], ids=["qlearning", "ppo"])
