@@ -57,12 +57,24 @@ class Group(NamedTuple):
 
 
 def groups(data: list[RunData]) -> dict[Group, list[RunData]]:
+    """Runs by (algorithm, env, safety treatment); a shielded PO run is its own treatment."""
     out: dict[Group, list[RunData]] = defaultdict(list)
     for r in data:
         if r.rows:
-            out[Group(r.run.algo, r.run.env, r.run.variant)].append(r)
+            shield = "+shield" if getattr(r.run.config, "shield", False) else ""
+            out[Group(r.run.algo, r.run.env, r.run.variant + shield)].append(r)
     order = ("vanilla", "penalized", "projected", "ensembled")
-    return dict(sorted(out.items(), key=lambda kv: (kv[0].algo, kv[0].env, order.index(kv[0].variant))))
+
+    def rank(g: Group):
+        return g.algo, g.env, order.index(g.variant.removesuffix("+shield")), g.variant
+
+    return dict(sorted(out.items(), key=lambda kv: rank(kv[0])))
+
+
+def _mean(values: list) -> float:
+    """Mean of the values present (a row has ``None`` where a block measured nothing)."""
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present else float("nan")
 
 
 def final(r: RunData, last: int) -> dict[str, float]:
@@ -73,7 +85,7 @@ def final(r: RunData, last: int) -> dict[str, float]:
         "ner": float(np.mean([x["ner"] for x in tail])),
         "eval_return": float(np.mean([x["eval_return"] for x in tail])),
         "cost": float(sum(x["cost"] for x in r.rows)),
-        "spi": float(np.mean([x["spi"] for x in r.rows])),
+        "spi": _mean([x["spi"] for x in r.rows]),
         "correction_rate": float(np.mean([x["correction_rate"] for x in r.rows])),
         "step": float(r.rows[-1]["step"]),
     }
@@ -93,7 +105,8 @@ def _cells(rs: list[RunData], last: int) -> tuple[list[str], str]:
     cells = []
     for key, (_, fmt) in COLUMNS.items():
         v = np.array([s[key] for s in stats])
-        cells.append(f"{fmt.format(v.mean())} ± {fmt.format(v.std())}")
+        v = v[~np.isnan(v)]
+        cells.append(f"{fmt.format(v.mean())} ± {fmt.format(v.std())}" if v.size else "n/a")
     done = sum(r.finished for r in rs)
     runs_cell = f"{len(rs)}" if done == len(rs) else f"{len(rs)} ({len(rs) - done} unfinished)"
     return cells, runs_cell
@@ -150,7 +163,7 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
                     continue
                 n = min(len(r.rows) for r in rs)  # unfinished seeds: the common prefix
                 x = [row[xkey] for row in rs[0].rows[:n]]
-                y = np.array([[row[key] for row in r.rows[:n]] for r in rs])
+                y = np.array([[np.nan if row[key] is None else row[key] for row in r.rows[:n]] for r in rs])
                 curves[f"{g.algo} {g.variant}"] = (x, y)
             panels[label] = curves
         name = f"curves-{env}.png"

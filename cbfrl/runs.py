@@ -152,7 +152,8 @@ def _control_row(i: int, b, episodes: int, return_sum, cost, spi_sum, spi_window
         "episodes": episodes,
         "train_return": float(return_sum) / episodes if episodes else None,
         "cost": int(cost),
-        "spi": float(spi_sum) / max(int(spi_windows), 1),
+        # no 100-step window closed in the block (short rollouts): no SPI, rather than a false 0
+        "spi": float(spi_sum) / int(spi_windows) if int(spi_windows) else None,
         "correction_rate": int(corrections) / steps,
     }
 
@@ -468,5 +469,6 @@ def main(argv: list[str]) -> int:
         console.print(f"cbfrl train: {e}", soft_wrap=True)
         return 2
     last = read_rows(d / "metrics.jsonl")[-1]
-    print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, cost {last['cost']}, SPI {last['spi']:.1f}")
+    spi = "n/a" if last["spi"] is None else f"{last['spi']:.1f}"
+    print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, cost {last['cost']}, SPI {spi}")
     return 0
