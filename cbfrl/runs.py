@@ -231,9 +231,9 @@ def _leaves(tree) -> dict[str, Any]:
     return {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
-def save_checkpoint(path: Path, carry, keys, done: int, host: dict, rows: int) -> None:
+def save_checkpoint(path: Path, carry, keys, done: int, host: dict) -> None:
     """The carry after ``done`` blocks, the block keys and the host loop's state, atomically."""
-    header = {"format": CHECKPOINT_FORMAT, "version": VERSION, "blocks_done": done, "rows": rows, "host": host}
+    header = {"format": CHECKPOINT_FORMAT, "version": VERSION, "blocks_done": done, "host": host}
     arrays = {f"carry{name}": np.asarray(leaf) for name, leaf in _leaves(carry).items()}
     arrays["keys"] = np.asarray(jax.random.key_data(keys))
     arrays["header"] = np.array(json.dumps(header))
@@ -336,7 +336,7 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
             row = prog.row(i, jax.device_get(out), host)
             _append_row(metrics_path, row)
             if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys):
-                save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1, host, i + 1)
+                save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1, host)
                 for old in _checkpoints(d)[:-2]:
                     old.unlink(missing_ok=True)
             bar.update(task_bar, completed=i + 1, last=f"step {row['step']}  NER {row['ner']:.3f}")

@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import tyro
 from rich.console import Console
@@ -115,10 +115,22 @@ class _Common:
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints of each run."""
 
+    def cells(self) -> list[runs.Run]:
+        """One run per (env, safety treatment, seed), named as ``cbfrl train`` names it."""
+        make = self.train  # the subclass's `cbfrl train` command
+        return [
+            make(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
+            for env in self.envs
+            for variant in self.safety
+            for seed in self.seeds
+        ]
+
 
 @dataclass(frozen=True)
 class SweepDQN(_Common):
     """DQN over classic-control tasks × safety treatments × seeds."""
+
+    train: ClassVar = runs.TrainDQN
 
     envs: tuple[runs.ControlId, ...] = ("CartPole-v1",)
     """Environment ids."""
@@ -126,18 +138,12 @@ class SweepDQN(_Common):
     """Safety treatments (see cbfrl train dqn --help)."""
     config: Annotated[runs.DQNFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.DQNFlags)
 
-    def cells(self) -> list[runs.Run]:
-        return [
-            runs.TrainDQN(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
-            for env in self.envs
-            for variant in self.safety
-            for seed in self.seeds
-        ]
-
 
 @dataclass(frozen=True)
 class SweepPPO(_Common):
     """Penalized- and Projected-PO over classic-control tasks × seeds (--shield for shielded runs)."""
+
+    train: ClassVar = runs.TrainPPO
 
     envs: tuple[runs.ControlId, ...] = ("CartPole-v1",)
     """Environment ids."""
@@ -145,32 +151,18 @@ class SweepPPO(_Common):
     """Safety treatments (see cbfrl train ppo --help)."""
     config: Annotated[runs.PPOFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.PPOFlags)
 
-    def cells(self) -> list[runs.Run]:
-        return [
-            runs.TrainPPO(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
-            for env in self.envs
-            for variant in self.safety
-            for seed in self.seeds
-        ]
-
 
 @dataclass(frozen=True)
 class SweepQLearning(_Common):
     """Tabular Q-learning over toy MDPs × safety treatments × seeds."""
+
+    train: ClassVar = runs.TrainQLearning
 
     envs: tuple[runs.ToyId, ...] = ("MDP-1",)
     """Environment ids."""
     safety: tuple[Literal["vanilla", "penalized", "projected"], ...] = ("vanilla", "penalized", "projected")
     """Safety treatments (see cbfrl train qlearning --help)."""
     config: Annotated[runs.QLearningFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.QLearningFlags)
-
-    def cells(self) -> list[runs.Run]:
-        return [
-            runs.TrainQLearning(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
-            for env in self.envs
-            for variant in self.safety
-            for seed in self.seeds
-        ]
 
 
 def sweep(spec: SweepDQN | SweepPPO | SweepQLearning, console: Console | None = None) -> list[dict]:
