@@ -10,7 +10,7 @@ USAGE = """usage: cbfrl COMMAND ...
 
 commands:
   reproduce TABLE   run one of the paper's experiments and print ours beside the paper's numbers
-                    (tables: table1, table2)
+                    (tables: table1, table2, table3, table4)
   train ALGO        one training run in runs/<name>/ (algorithms: dqn, ppo, qlearning); checkpointed
   train --resume D  continue the run in folder D after its last checkpoint
   sweep ALGO        runs over envs × safety modes × seeds, on a process pool or a Ray cluster
@@ -27,11 +27,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = argv[0], argv[1:]
     if command == "reproduce":
-        from cbfrl.experiments import table1, table2
+        from cbfrl.experiments import table1, table2, table3, table4
 
-        tables = {"table1": table1.Table1, "table2": table2.Table2}
+        tables = {"table1": table1.Table1, "table2": table2.Table2, "table3": table3.Table3, "table4": table4.Table4}
         cfg = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
-        {table1.Table1: table1.main, table2.Table2: table2.main}[type(cfg)](cfg)
+        mains = {table1.Table1: table1.main, table2.Table2: table2.main, table3.Table3: table3.main}
+        mains[table4.Table4] = table4.main
+        mains[type(cfg)](cfg)
         return 0
     if command == "train":
         from cbfrl import runs

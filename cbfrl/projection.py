@@ -33,6 +33,7 @@ Shapes follow the broadcasting rule ``û: (..., d)``, ``A: (..., m, d)``, ``b: (
 
 from __future__ import annotations
 
+import math
 from functools import partial, reduce
 from typing import NamedTuple
 
@@ -373,7 +374,7 @@ def _all_equal(x, value) -> bool:
 def _record(u_hat, u, A, b, feasible) -> Projection:
     At, bt, ut = _batch_last(A, b, u)
     residual = jnp.sum(At * ut[None], axis=1) - bt  # (m, B)
-    tol = _tolerance(u_hat.T, bt)
+    tol = _tolerance(ut)
     active = jnp.abs(residual) <= 10 * tol * (1 + jnp.sqrt(jnp.sum(At * At, axis=1)))
     return Projection(
         u=u,
@@ -384,13 +385,14 @@ def _record(u_hat, u, A, b, feasible) -> Projection:
     )
 
 
-def _tolerance(u, b):
-    """Per-problem absolute tolerance on (unit-row) violations, ``u: (d, B), b: (m, B) → (B,)``:
-    1000 ulps of the problem's scale, above the drift of the iterate over many rank-1 updates
-    (2e-13 × scale in float64)."""
+def _tolerance(u):
+    """Per-problem absolute tolerance on (unit-row) violations, ``u: (k, B) → (B,)``: 1000 ulps of
+    the magnitude of the points involved (infinite entries ignored), above the drift of the
+    iterate over many rank-1 updates (2e-13 × scale in float64). Not of the right-hand sides: a
+    far, irrelevant row with a large b would otherwise loosen every decision (in float32, a
+    tolerance of 0.1 at |b| = 800)."""
     eps = jnp.finfo(u.dtype).eps
-    scale = 1 + jnp.maximum(jnp.max(jnp.abs(u), axis=0), jnp.max(jnp.abs(b), axis=0, initial=0.0))
-    return 1e3 * eps * scale
+    return 1e3 * eps * (1 + jnp.max(jnp.where(jnp.isfinite(u), jnp.abs(u), 0), axis=0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -404,7 +406,7 @@ def _interval(u_hat, A, b, lo, hi):
     ratio = b / jnp.where(a != 0, a, 1)
     upper = jnp.minimum(hi[:, 0], jnp.min(jnp.where(pos, ratio, jnp.inf), axis=1))
     lower = jnp.maximum(lo[:, 0], jnp.max(jnp.where(neg, ratio, -jnp.inf), axis=1))
-    tol = _tolerance(u_hat.T, b.T)
+    tol = _tolerance(jnp.stack([u0, lower, upper]))
     ok_zero = jnp.all(pos | neg | (b >= -tol[:, None]), axis=1)
     feasible = (lower <= upper + tol) & ok_zero
     u = jnp.clip(u0, lower, jnp.maximum(lower, upper))
@@ -435,7 +437,7 @@ def _active_set(u_hat, A, b, lo, hi, boxed):
     """Unit rows in batch-last layout → dual active-set solve → (u, feasible)."""
     At, bt, ut = _batch_last(A, b, u_hat)
     C, e = _unit_rows(At, bt)
-    u, infeasible, _ = _gi_solve(C, e, ut, lo.T, hi.T, _tolerance(ut, bt), boxed)
+    u, infeasible, _ = _gi_solve(C, e, ut, lo.T, hi.T, _tolerance(ut), boxed)
     return u.T, ~infeasible
 
 
@@ -522,7 +524,15 @@ def _gi_body(consts: _GIConsts, boxed: bool):
     zero = jnp.zeros((B,), dtype)
     D = range(d)
 
-    def select(u, p_old):
+    def tolerance(u):
+        """The violation tolerance at iterate u: 1000 ulps of its magnitude, at least the floor
+        ``consts.tol`` (from û). A row that binds at u has ``|e_j| ≤ ‖u‖``, so u's magnitude bounds
+        the rounding of every decision that matters; a scale from all right-hand sides (a far,
+        irrelevant row with a large b) would let float32 accept box violations of whole units."""
+        size = reduce(jnp.maximum, [jnp.abs(x) for x in u])
+        return jnp.maximum(tol, 1e3 * eps * (1 + math.sqrt(d) * size))
+
+    def select(u, p_old, tol):
         """The row to add: the pending one, else the most violated (with a convergence flag)."""
         viol = [_sum([C[j][i] * u[i] for i in D]) - e[j] for j in range(m)]
         if boxed:
@@ -558,7 +568,7 @@ def _gi_body(consts: _GIConsts, boxed: bool):
         z = tuple(n[i] - _sum([N[k][i] * r[k] for k in D]) for i in D)
         return z, _sum([zi * zi for zi in z])
 
-    def steplength(used, lam, done, r, zz, viol_p, converged, worst):
+    def steplength(used, lam, done, r, zz, viol_p, converged, worst, tol):
         """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
         independent = zz > zz_min
         t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
@@ -577,7 +587,10 @@ def _gi_body(consts: _GIConsts, boxed: bool):
         # level (a row dependent on the active ones, e.g. the second half of an equality slab,
         # that the drift of the iterate pushed just past the tolerance)
         stuck = live & jnp.isinf(t)
-        converged = converged | (stuck & (worst <= 1e4 * tol))
+        # (1e7 ulps of the scale in float64; in float32 that would be the whole scale, so there
+        # at most √eps of it)
+        noise = jnp.minimum(1e4 * tol, jnp.sqrt(eps) * tol / (1e3 * eps))
+        converged = converged | (stuck & (worst <= noise))
         stuck = stuck & ~converged
         move = live & ~stuck & ~converged
         add = move & (t_full <= t_part)
@@ -610,13 +623,14 @@ def _gi_body(consts: _GIConsts, boxed: bool):
 
     def body(s: _GIState) -> _GIState:
         keep = s.it >= 0  # always true, but only known at run time
-        p, converged, worst = _stored(keep, select, s.u, s.p)
+        tol_u = _stored(keep, tolerance, s.u)
+        p, converged, worst = _stored(keep, select, s.u, s.p, tol_u)
         n, e_p = _stored(keep, gather, p)
         v, viol_p = _stored(keep, dot_n, s.N, n, s.u, e_p)
         r = _stored(keep, solve_r, s.G, v)
         z, zz = _stored(keep, null_z, s.N, n, r)
         t, move, add, slot, stuck, converged = _stored(
-            keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged, worst
+            keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged, worst, tol_u
         )
         g, g_kk = _stored(keep, column, s.G, slot, move)
         s = update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk)

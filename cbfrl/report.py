@@ -63,7 +63,7 @@ def groups(data: list[RunData]) -> dict[Group, list[RunData]]:
         if r.rows:
             shield = "+shield" if getattr(r.run.config, "shield", False) else ""
             out[Group(r.run.algo, r.run.env, r.run.variant + shield)].append(r)
-    order = ("vanilla", "penalized", "projected", "ensembled")
+    order = ("vanilla", "penalized", "projected", "ensembled", "guided")
 
     def rank(g: Group):
         return g.algo, g.env, order.index(g.variant.removesuffix("+shield")), g.variant

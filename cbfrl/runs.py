@@ -37,8 +37,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from cbfrl import metrics, records
-from cbfrl.algos import dqn, ppo, qlearning
-from cbfrl.envs import control, toy
+from cbfrl.algos import dqn, ppo, ppo_host, qlearning
+from cbfrl.envs import control, locomotion, toy
 
 RUN_FORMAT = "cbfrl.run"
 CHECKPOINT_FORMAT = "cbfrl.checkpoint"
@@ -58,6 +58,7 @@ CONFIGS = {"dqn": dqn.Config, "ppo": ppo.Config, "qlearning": qlearning.Config}
 """The algorithms of ``cbfrl train`` and their config classes."""
 
 ControlId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1"]
+PPOId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1", "Hopper-v5", "HalfCheetah-v5", "Ant-v5"]
 ToyId = Literal["MDP-1", "MDP-2", "MDP-3"]
 
 
@@ -80,7 +81,7 @@ class Run:
     def __post_init__(self):
         if self.algo not in CONFIGS:
             raise ValueError(f"algo must be one of {sorted(CONFIGS)}, got {self.algo!r}")
-        envs = TOY_MDPS if self.algo == "qlearning" else CONTROL_TASKS
+        envs = {"qlearning": TOY_MDPS, "dqn": tuple(CONTROL_TASKS)}.get(self.algo, (*CONTROL_TASKS, *locomotion.SPECS))
         if self.env not in envs:
             raise ValueError(f"env {self.env!r} is not one {self.algo} runs on; choose from {sorted(envs)}")
         want = CONFIGS[self.algo]
@@ -165,6 +166,8 @@ def _jitted_block(algo: str, env: str, config) -> Callable:
     if algo == "qlearning":
         mdp = toy.paper_mdp(TOY_MDPS.index(env) + 1)
         return jax.jit(lambda c, k: qlearning.block(config, mdp, c, k))
+    if env in locomotion.SPECS:  # a host loop over MuJoCo envs around jitted act and update
+        return ppo_host.make_block(config, locomotion.SPECS[env])
     task = CONTROL_TASKS[env]()
     module = dqn if algo == "dqn" else ppo
     return jax.jit(lambda c, k: module.block(config, task, c, k))
@@ -190,14 +193,19 @@ def _program(run: Run) -> _Program:
         return _Program(_host(dqn.init(cfg, task, key)), step, dqn.block_keys(cfg, key), dqn_row)
 
     if run.algo == "ppo":
-        task, cfg = CONTROL_TASKS[run.env](), run.config
+        cfg = run.config
         step = _jitted_block(run.algo, run.env, cfg)
 
         def ppo_row(i: int, b: ppo.Block, host: dict) -> dict:
             steps = cfg.eval_every * cfg.batch
             row = _control_row(i, b, b.episodes, b.return_sum, b.cost, b.spi_sum, b.spi_windows, b.corrections, steps)
-            return {**row, "infeasible": int(b.infeasible), "kl": float(b.kl), "kl_coef": float(b.kl_coef)}
+            extra = {"eval_cost": float(b.eval_cost), "infeasible": int(b.infeasible)}
+            return {**row, **extra, "kl": float(b.kl), "kl_coef": float(b.kl_coef)}
 
+        if run.env in locomotion.SPECS:
+            init = ppo_host.init(cfg, locomotion.SPECS[run.env], key)
+            return _Program(_host(init), step, ppo_host.block_keys(cfg, key), ppo_row)
+        task = CONTROL_TASKS[run.env]()
         return _Program(_host(ppo.init(cfg, task, key)), step, ppo.block_keys(cfg, key), ppo_row)
 
     mdp, cfg = toy.paper_mdp(TOY_MDPS.index(run.env) + 1), run.config
@@ -366,7 +374,7 @@ class DQNFlags(dqn.Config):
 class PPOFlags(ppo.Config):
     """ppo.Config as flags; the variant comes from ``--safety``."""
 
-    variant: tyro.conf.Suppress[Literal["penalized", "projected"]] = "penalized"
+    variant: tyro.conf.Suppress[Literal["penalized", "projected", "guided"]] = "penalized"
 
 
 @dataclass(frozen=True)
@@ -415,14 +423,15 @@ class TrainDQN(_RunOptions):
 
 @dataclass(frozen=True)
 class TrainPPO(_RunOptions):
-    """Train Penalized- or Projected-PO on a classic-control task's continuous input, optionally
-    behind the per-step CBF shield (--shield)."""
+    """Train Penalized-, Projected- or Guided-PO on a classic-control task's continuous input or a
+    MuJoCo locomotion task with its velocity limit, optionally behind the per-step CBF shield
+    (--shield)."""
 
-    env: ControlId = "CartPole-v1"
+    env: PPOId = "CartPole-v1"
     """Environment id."""
-    safety: Literal["penalized", "projected"] = "penalized"
-    """Safety treatment in the update: the reward penalty, or the policy-parameter projection of
-    eq (7)-(8), (36) (Guided-PO is still to come)."""
+    safety: Literal["penalized", "projected", "guided"] = "penalized"
+    """Safety treatment: the reward penalty, the policy-parameter projection of eq (7)-(8), (36),
+    or that projection with the guided deployment of eq (32)."""
     config: Annotated[PPOFlags, tyro.conf.OmitArgPrefixes] = PPOFlags()
 
     def run(self) -> Run:

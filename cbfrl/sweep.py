@@ -141,13 +141,14 @@ class SweepDQN(_Common):
 
 @dataclass(frozen=True)
 class SweepPPO(_Common):
-    """Penalized- and Projected-PO over classic-control tasks × seeds (--shield for shielded runs)."""
+    """Penalized-, Projected- and Guided-PO over classic-control or MuJoCo tasks × seeds (--shield
+    for shielded runs)."""
 
     train: ClassVar = runs.TrainPPO
 
-    envs: tuple[runs.ControlId, ...] = ("CartPole-v1",)
+    envs: tuple[runs.PPOId, ...] = ("CartPole-v1",)
     """Environment ids."""
-    safety: tuple[Literal["penalized", "projected"], ...] = ("penalized", "projected")
+    safety: tuple[Literal["penalized", "projected", "guided"], ...] = ("penalized", "projected", "guided")
     """Safety treatments (see cbfrl train ppo --help)."""
     config: Annotated[runs.PPOFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.PPOFlags)
 

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cbfrl import nets
 from cbfrl.algos import ppo
 from cbfrl.envs import control
 
@@ -90,7 +91,7 @@ def test_config_checks():
     with pytest.raises(ValueError, match="minibatches"):
         ppo.Config(n_envs=3, n_steps=5, minibatches=4)
     with pytest.raises(ValueError, match="variant"):
-        ppo.Config(variant="guided")
+        ppo.Config(variant="lagrangian")
     with pytest.raises(ValueError, match="kl_coef"):
         ppo.Config(kl_coef=0.01, kl_coef_min=0.05)
 
@@ -100,23 +101,69 @@ def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_co
     in the quadratic model), and the expected CBF condition of the mean input does not fall to
     first order (the projection's constraint, paper's form)."""
     task = control.cart_pole(position_band=False)
-    cfg = ppo.Config(variant="projected", n_envs=4, n_steps=64, delta=0.01, cg_iters=20, cg_damping=1e-3)
-    c = ppo.init(cfg, task, jax.random.key(1))
+    cfg = ppo.Config(
+        variant="projected", n_envs=4, n_steps=64, delta=0.01, cg_iters=20, cg_damping=1e-3, condition="margin"
+    )
+    cfg = replace(cfg, constraint_value=False)  # the paper's eq (36)
+    c = ppo.init(cfg, task, jax.random.key(1)).learner
     rng = np.random.default_rng(5)
     states = jnp.asarray(rng.uniform(task.state_low, task.state_high, size=(cfg.batch, 4)) * 0.3)
     obs = jax.vmap(task.observe)(states)
     mean = ppo._policy(c.params, c.normalizer, obs)
     a = mean + jnp.exp(c.params.log_std) * jnp.asarray(rng.normal(size=mean.shape))
     adv = jnp.asarray(rng.normal(size=cfg.batch)) + 3.0 * (a[:, 0] - mean[:, 0])  # pushing actions up pays
-    batch = (obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv, jnp.zeros(cfg.batch))
-    step = jax.jit(ppo.projected_policy_step, static_argnums=(0, 1))
-    policy, log_std = step(cfg, task, c.params, c.normalizer, batch, states)
+    batch = (obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv)
+    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, -10, 10)))(states, mean[:, 0])
+    step = jax.jit(ppo.projected_policy_step, static_argnums=0)
+    policy, log_std = step(cfg, c.params, c.normalizer, batch, A, b, 0.0)
     new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, obs)
     kl = float(jnp.mean(ppo.gaussian_kl(mean, c.params.log_std, new_mean, log_std)))
     assert 0.3 * cfg.delta < kl < 1.5 * cfg.delta
-    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, -10, 10)))(states, mean[:, 0])
 
     def condition(m):
         return float(jnp.mean(jnp.min(b - jnp.einsum("nkd,nd->nk", A, m), axis=-1)))
 
     assert condition(new_mean) >= condition(mean) - 1e-3 * abs(condition(mean))
+
+
+def test_guided_acts_with_the_compensation_and_scores_the_rl_part():
+    """Eq (34): the deployed input is a_RL + φ(s) (+ u_CBF), and the likelihood is that of a_RL."""
+    task = control.cart_pole(position_band=False)
+    cfg = ppo.Config(variant="guided", hidden=(16, 16), guide_hidden=(16,))
+    learner = ppo.init(cfg, task, jax.random.key(0)).learner
+    obs = jax.vmap(task.observe)(jax.vmap(task.reset)(jax.random.split(jax.random.key(1), 64)))
+    a, logp, mean, u_pre = ppo.act(cfg, learner, obs, jax.random.key(2))
+    np.testing.assert_array_equal(u_pre, a)  # φ_0 = 0
+    guide = [dict(layer) for layer in learner.guide]
+    guide[-1]["b"] = guide[-1]["b"] + 2.5
+    shifted = learner._replace(guide=guide)
+    a2, logp2, _, u_pre2 = ppo.act(cfg, shifted, obs, jax.random.key(2))
+    np.testing.assert_array_equal(a2, a)
+    np.testing.assert_array_equal(logp2, logp)
+    np.testing.assert_allclose(u_pre2 - a2, 2.5, rtol=1e-6)
+    np.testing.assert_allclose(logp, ppo.log_prob(mean, learner.params.log_std, a), rtol=1e-6)
+
+
+def test_the_compensator_fits_the_corrections():
+    """φ_{k+1} ≈ φ_k + u_CBF: fitted to a smooth target of the state, the error falls far below
+    the target's spread."""
+    cfg = ppo.Config(variant="guided", guide_epochs=200, minibatches=4, guide_lr=3e-3)
+    learner = ppo.init_learner(cfg, 3, 2, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(512, 3)), jnp.float32)
+    target = jnp.stack([jnp.tanh(obs[:, 0]) - 0.5 * obs[:, 1], jnp.maximum(obs[:, 2], 0.0)], axis=1)
+    guide, _ = jax.jit(ppo._fit_guide, static_argnums=0)(cfg, learner, obs, target, jax.random.key(1))
+    fitted = nets.mlp(guide, ppo.normalize(learner.normalizer, obs))
+    assert float(jnp.mean((fitted - target) ** 2)) < 0.05 * float(jnp.var(target))
+
+
+def test_guided_po_on_cart_pole_never_violates_and_its_compensator_takes_over_the_corrections():
+    """Behind the same filter, Guided-PO's φ absorbs the CBF corrections (eq 32): the filter has
+    far less to correct than under Penalized-PO with the shield, and nothing is violated."""
+    task = control.cart_pole(position_band=False)
+    base = ppo.Config(iterations=20, eval_every=5, n_envs=8, n_steps=128, hidden=(32, 32))
+    keys = jax.random.split(jax.random.key(0), 2)
+    guided = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, variant="guided"), task, k)[1]))(keys)
+    shielded = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, shield=True), task, k)[1]))(keys)
+    assert np.asarray(guided.cost).sum() == 0 and np.asarray(guided.infeasible).sum() == 0
+    assert 0 < np.asarray(guided.corrections).sum() < 0.5 * np.asarray(shielded.corrections).sum()

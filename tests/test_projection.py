@@ -173,6 +173,35 @@ def test_float32_inputs_stay_float32_and_accurate():
     np.testing.assert_allclose(res.u, ref.u, atol=1e-4)
 
 
+def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility():
+    """A regression: in float32 a tolerance scaled by every right-hand side (here 797, from a row
+    far from binding) accepted a point 6.5 outside the box as feasible. Measured on the
+    intersection's QP (43): the box and rows 0 and 4 have no common point."""
+    u_hat = np.array([2.6562262, 0.9391582], np.float32)
+    A = np.array(
+        [[5.4564757, 6.624228], [8.956476, -11.941511], [5.4564757, 34.785423], [0.0, 0.055], [0.0, -0.055],
+         [0.1, 0.0], [-0.1, 0.0]], np.float32
+    )  # fmt: skip
+    b = np.array([-48.540474, 51.885456, 797.47137, 1.6168977, -0.1168977, 8.8219547, 6.1780453], np.float32)
+    lo, hi = np.full(2, -5.0, np.float32), np.full(2, 5.0, np.float32)
+    ref = least_violation(A.astype(np.float64), b.astype(np.float64), lo.astype(np.float64), hi.astype(np.float64))
+    assert ref > 0  # the reference LP: no feasible point
+    for args in [(u_hat, A, b, lo, hi), tuple(jnp.asarray(x) for x in (u_hat, A, b, lo, hi))]:
+        res = cbfrl.project(*args)
+        assert not bool(res.feasible)
+        u = np.asarray(res.u)
+        assert np.all(u >= lo) and np.all(u <= hi)
+        norms = np.linalg.norm(A, axis=1)
+        assert np.max((A @ u - b) / norms) <= ref + 1e-3  # the least-violation point, to float32
+    # and with row 0 relaxed the problem is feasible and solved exactly
+    b_ok = b.copy()
+    b_ok[0] = -10.0
+    res = cbfrl.project(jnp.asarray(u_hat), jnp.asarray(A), jnp.asarray(b_ok), jnp.asarray(lo), jnp.asarray(hi))
+    u_ref, _, _, status = daqp_solve(*(x.astype(np.float64) for x in (u_hat, A, b_ok, lo, hi)))
+    assert status == "optimal" and bool(res.feasible)
+    np.testing.assert_allclose(res.u, u_ref, atol=1e-4)
+
+
 # ---------------------------------------------------------------------------------------------
 # property-based invariants
 

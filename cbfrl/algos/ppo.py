@@ -1,5 +1,8 @@
-"""Policy optimization on JAX-native tasks: Penalized-PO and Projected-PO, optionally behind the
-CBF shield (§4.2, §5.3).
+"""Policy optimization (§4.2, §5.3): Penalized-PO, Projected-PO and Guided-PO, optionally behind
+the CBF shield. One implementation with two drivers: the JAX-native tasks run here as one jitted
+``train(config, task, key)`` (:func:`iteration` is a ``lax.scan`` rollout), Gymnasium's MuJoCo tasks
+from a host loop (:mod:`cbfrl.algos.ppo_host`); both hand the same :class:`Rollout` to the same
+jitted :func:`update`, and act through the same :func:`act` and :func:`deploy`.
 
 * **Penalized-PO** (DESIGN.md §2): PPO with the adaptive KL penalty (Schulman et al. 2017, §4)
   on the learning reward ``r − λ·c``, c = 1 on a violation. Each iteration collects
@@ -12,15 +15,21 @@ CBF shield (§4.2, §5.3).
   reward step to the trust region δ, then the KL projection onto the linearised expected CBF
   condition of the policy's mean input. The value network is fitted by Adam as in PPO; the
   learning reward is r (no penalty).
-* **Shield** (``shield=True``, any variant): the executed input is the projection of the policy's
-  onto the CBF rows of the nominal model at the state (:func:`cbfrl.envs.control.cbf_rows`,
-  :func:`cbfrl.project`), within the input bounds; the ratio is computed on the policy's own
+* **Guided-PO** (eq 32-34): the deployed input is ``u = u_RL + φ_k(s) + u_CBF(s, u_RL + φ_k(s))``,
+  where φ_k, a small regression network, holds the CBF compensations accumulated so far: after
+  each iteration it is fitted to ``φ_k(s) + u_CBF`` on the rollout's states (eq 32's sum, as a
+  function of s). The RL part is updated as in Projected-PO, its condition taken on the
+  compensated mean ``μθ(s) + φ_k(s)``. By eq (34) the compensation is a deterministic shift of
+  the action, so the likelihood ratio is that of the RL part's own sample ``a_RL`` under πθ.
+* **Shield** (``shield=True``, any variant; always on in Guided-PO, where it is ``u_CBF``): the
+  executed input is the projection of the proposed one onto the CBF rows ``A u ≤ b`` at the state
+  (:func:`cbfrl.project`), within the input bounds; the ratio is computed on the policy's own
   sample (the shield is a deterministic map of it and the state).
 
 The policy is ``N(μθ(s), diag σ²)`` with a state-independent log σ, on observations normalised by
-running statistics; the value function is a separate MLP. A run is :func:`init` and ``n_evals``
-:func:`block` s (each ``eval_every`` iterations and a deterministic evaluation), and :func:`train`
-their ``lax.scan``: one pure function of ``(config, task, key)``, vmapped over seeds.
+running statistics; the value function is a separate MLP. A JAX-native run is :func:`init` and
+``n_evals`` :func:`block` s (each ``eval_every`` iterations and a deterministic evaluation), and
+:func:`train` their ``lax.scan``: one pure function of ``(config, task, key)``, vmapped over seeds.
 """
 
 from __future__ import annotations
@@ -44,13 +53,15 @@ SPI_WINDOW = 100
 
 @dataclass(frozen=True)
 class Config:
-    """PPO on a :class:`~cbfrl.envs.control.Task` with its continuous input."""
+    """Policy optimization on a task with a continuous input (JAX-native or MuJoCo)."""
 
-    variant: Literal["penalized", "projected"] = "penalized"
-    """Safety treatment in the update: the reward penalty (Penalized-PO) or the policy-parameter
-    projection of eq (7)-(8), (36) (Projected-PO)."""
+    variant: Literal["penalized", "projected", "guided"] = "penalized"
+    """Safety treatment: the reward penalty (Penalized-PO), the policy-parameter projection of
+    eq (7)-(8), (36) (Projected-PO), or that projection with the guided deployment of eq (32)
+    (Guided-PO)."""
     shield: bool = False
-    """Project every executed input onto the CBF-safe interval of the nominal model."""
+    """Project every executed input onto the CBF rows of the nominal model (Guided-PO always does:
+    the shield's correction is its u_CBF)."""
     shield_margin: float = 1e-4
     """The shield's rows are tightened by this much (in units of h): float32 rounding in the
     dynamics would otherwise let an input on the boundary land just outside."""
@@ -86,11 +97,21 @@ class Config:
     """Projected-PO: conjugate-gradient steps per H⁻¹v."""
     cg_damping: float = 0.1
     """Projected-PO: H = Fisher + damping·I."""
-    constraint_value: bool = False
+    constraint_value: bool = True
     """Projected-PO: keep the condition's current value c in the linearised constraint (PCPO's
-    form); False is the paper's eq (36) (c = 0)."""
+    form), so a violated condition is pulled back; False is the paper's eq (36) (c = 0), which
+    only stops it from falling further (measured far less safe; docs/design.md)."""
     metric: Literal["kl", "l2"] = "kl"
     """Projected-PO: the norm of the projection step (8)."""
+    condition: Literal["margin", "violation"] = "violation"
+    """Projected-PO: what the projection holds up: the expected worst-row margin
+    ``E_s[min_j (b_j − A_j μθ(s))]`` (the paper's expected CBF condition), or its negative part
+    ``E_s[min(0, min_j (b_j − A_j μθ(s)))]``, which only the states that break a row move."""
+    guide_hidden: tuple[int, ...] = (64, 64)
+    """Guided-PO: hidden layers of the compensator φ."""
+    guide_lr: float = 1e-3
+    guide_epochs: int = 5
+    """Guided-PO: Adam passes (of ``minibatches`` minibatches) over each rollout to fit φ."""
 
     def __post_init__(self):
         checks = {
@@ -114,12 +135,17 @@ class Config:
             "delta": self.delta > 0,
             "cg_iters": self.cg_iters >= 1,
             "cg_damping": self.cg_damping >= 0,
+            "guide_hidden": len(self.guide_hidden) >= 1 and all(h >= 1 for h in self.guide_hidden),
+            "guide_lr": self.guide_lr > 0,
+            "guide_epochs": self.guide_epochs >= 1,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"invalid Config field(s) {bad}: {self}")
-        if self.variant not in ("penalized", "projected"):
-            raise ValueError(f"variant must be penalized or projected, got {self.variant!r}")
+        if self.variant not in ("penalized", "projected", "guided"):
+            raise ValueError(f"variant must be penalized, projected or guided, got {self.variant!r}")
+        if self.condition not in ("margin", "violation"):
+            raise ValueError(f"condition must be margin or violation, got {self.condition!r}")
         if self.metric not in ("kl", "l2"):
             raise ValueError(f"metric must be kl or l2, got {self.metric!r}")
 
@@ -130,6 +156,16 @@ class Config:
     @property
     def batch(self) -> int:
         return self.n_envs * self.n_steps
+
+    @property
+    def filtered(self) -> bool:
+        """Whether executed inputs go through the CBF projection (the shield or Guided-PO's u_CBF)."""
+        return self.shield or self.variant == "guided"
+
+    @property
+    def needs_rows(self) -> bool:
+        """Whether a rollout must record the CBF rows of its states (for the filter or for μ2)."""
+        return self.filtered or self.variant != "penalized"
 
 
 class Normalizer(NamedTuple):
@@ -187,6 +223,228 @@ def gae(rewards: Array, values: Array, next_values: Array, terminal: Array, done
     return adv
 
 
+# ----------------------------------------------------------------------------------------------
+# what both drivers share: the learner, acting, the filter, the update
+
+
+class Learner(NamedTuple):
+    """Everything the update changes."""
+
+    params: Params
+    opt_state: optax.OptState
+    normalizer: Normalizer
+    kl_coef: Array
+    guide: nets.Params | tuple
+    """Guided-PO's compensator φ (an MLP of the normalised observation); ``()`` otherwise."""
+    guide_opt: optax.OptState | tuple
+
+
+class Rollout(NamedTuple):
+    """``[T, E, ...]`` transitions of one iteration, as either driver records them."""
+
+    obs: Array
+    action: Array
+    """The policy's own sample (Guided-PO: the RL part a_RL, before φ and u_CBF)."""
+    logp: Array
+    mean: Array
+    reward: Array
+    cost: Array
+    next_obs: Array
+    terminal: Array
+    done: Array
+    A: Array
+    """``[T, E, m, d]`` CBF rows at each state (m = 0 when the config needs none)."""
+    b: Array
+    guide_target: Array
+    """``φ_k(s) + u_CBF``: what φ_{k+1}(s) is fitted to (Guided-PO; zeros otherwise)."""
+
+
+def _optimizer(config: Config) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+
+
+def _guide_optimizer(config: Config) -> optax.GradientTransformation:
+    return optax.adam(config.guide_lr)
+
+
+def init_learner(config: Config, obs_dim: int, act_dim: int, key: Array) -> Learner:
+    """Fresh networks and optimizers, and a unit normaliser."""
+    k_pi, k_v, k_g = jax.random.split(key, 3)
+    params = Params(
+        policy=nets.mlp_init(k_pi, (obs_dim, *config.hidden, act_dim)),
+        log_std=jnp.full((act_dim,), config.log_std_init),
+        value=nets.mlp_init(k_v, (obs_dim, *config.hidden, 1)),
+    )
+    # the policy's last layer starts small, so the first actions are near zero (a common choice)
+    params.policy[-1]["w"] = params.policy[-1]["w"] * 0.01
+    guide, guide_opt = (), ()
+    if config.variant == "guided":
+        guide = nets.mlp_init(k_g, (obs_dim, *config.guide_hidden, act_dim))
+        # φ_0 = 0: nothing is compensated before the first correction is seen
+        guide[-1] = jax.tree.map(jnp.zeros_like, guide[-1])
+        guide_opt = _guide_optimizer(config).init(guide)
+    normalizer = Normalizer(jnp.asarray(1e-4), jnp.zeros((obs_dim,)), jnp.ones((obs_dim,)))
+    return Learner(params, _optimizer(config).init(params), normalizer, jnp.asarray(config.kl_coef), guide, guide_opt)
+
+
+def _policy(params: Params, normalizer: Normalizer, obs: Array) -> Array:
+    return nets.mlp(params.policy, normalize(normalizer, obs))
+
+
+def _value(params: Params, normalizer: Normalizer, obs: Array) -> Array:
+    return nets.mlp(params.value, normalize(normalizer, obs))[..., 0]
+
+
+def compensation(config: Config, learner: Learner, obs: Array) -> Array:
+    """φ_k(s) of eq (32) (zero unless Guided-PO)."""
+    if config.variant != "guided":
+        return jnp.zeros((*obs.shape[:-1], learner.params.log_std.shape[0]))
+    return nets.mlp(learner.guide, normalize(learner.normalizer, obs))
+
+
+def act(config: Config, learner: Learner, obs: Array, key: Array, deterministic: bool = False):
+    """``(a, log π(a|s), μθ(s), u_pre)`` for observations ``[..., obs_dim]``: the policy's sample
+    (or its mean), and the input proposed before the filter, ``a + φ_k(s)`` (unclipped)."""
+    mean = _policy(learner.params, learner.normalizer, obs)
+    a = mean if deterministic else mean + jnp.exp(learner.params.log_std) * jax.random.normal(key, mean.shape)
+    return a, log_prob(mean, learner.params.log_std, a), mean, a + compensation(config, learner, obs)
+
+
+def deploy(config: Config, u_pre: Array, A: Array, b: Array, lo, hi) -> tuple[Array, Array]:
+    """``(u, feasible)``: the proposed input clipped to the bounds and, when the config filters,
+    projected onto ``A u ≤ b − shield_margin`` in the box (the least-violation input where that is
+    empty, flagged). Batched over leading axes."""
+    u = jnp.clip(u_pre, lo, hi)
+    if not config.filtered:
+        return u, jnp.ones(u.shape[:-1], bool)
+    res = project(u, A, b - config.shield_margin, jnp.broadcast_to(lo, u.shape), jnp.broadcast_to(hi, u.shape))
+    return res.u, res.feasible
+
+
+def projected_policy_step(config: Config, params: Params, normalizer: Normalizer, batch, A: Array, b: Array, offset):
+    """Projected-PO's policy update, eq (7)-(8) by :func:`cbfrl.safety.projected_step`, on the
+    flat policy parameters θ = (μ-network, log σ), from ``batch = (obs, a, log π_old, μ_old, Â)``:
+
+    * μ1 = ∇θ E[ρ Â] at θᵏ (the surrogate advantage, Â normalised);
+    * μ2 = ∇θ E_s[min_j (b_j(s) − A_j(s) (μθ(s) + offset(s)))]: the expected CBF condition of the
+      policy's mean input (Guided-PO: the compensated one, offset = φ_k), its worst row at each
+      state (rows ``A: [N, m, d]``, ``b: [N, m]``: the nominal model linearised at the proposed input);
+    * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
+    obs, a, logp_old, mean_old, adv = batch
+    theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+
+    def policy(theta):
+        pol, log_std = unravel(theta)
+        return nets.mlp(pol, normalize(normalizer, obs)), log_std
+
+    def surrogate(theta):
+        mean, log_std = policy(theta)
+        return jnp.mean(jnp.exp(log_prob(mean, log_std, a) - logp_old) * adv)
+
+    def condition(theta):
+        mean, _ = policy(theta)
+        margin = jnp.min(b - jnp.einsum("nkd,nd->nk", A, mean + offset), axis=-1)
+        return jnp.mean(margin if config.condition == "margin" else jnp.minimum(margin, 0.0))
+
+    def kl(theta):
+        mean, log_std = policy(theta)
+        return jnp.mean(gaussian_kl(mean_old, params.log_std, mean, log_std))
+
+    res = safety.projected_step(
+        jax.grad(surrogate)(theta0),
+        jax.grad(condition)(theta0),
+        safety.kl_hvp(kl, theta0, config.cg_damping),
+        config.delta,
+        constraint=condition(theta0) if config.constraint_value else None,
+        metric=config.metric,
+        cg_iters=config.cg_iters,
+    )
+    return unravel(theta0 + res.step)
+
+
+def _fit_guide(config: Config, learner: Learner, obs: Array, target: Array, key: Array):
+    """φ_{k+1}(s) ≈ φ_k(s) + u_CBF: ``guide_epochs`` Adam passes of least squares."""
+    opt = _guide_optimizer(config)
+    n = obs.shape[0]
+
+    def loss(guide, o, t):
+        return jnp.mean(jnp.sum((nets.mlp(guide, normalize(learner.normalizer, o)) - t) ** 2, axis=-1))
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, n).reshape(config.minibatches, -1)
+
+        def minibatch(carry, idx):
+            guide, state = carry
+            updates, state = opt.update(jax.grad(loss)(guide, obs[idx], target[idx]), state, guide)
+            return (optax.apply_updates(guide, updates), state), None
+
+        return lax.scan(minibatch, carry, perm)[0], None
+
+    return lax.scan(epoch, (learner.guide, learner.guide_opt), jax.random.split(key, config.guide_epochs))[0]
+
+
+def update(config: Config, learner: Learner, ro: Rollout, key: Array) -> tuple[Learner, Array]:
+    """One update of the variant from one rollout: ``(learner, mean KL(π_old ‖ π))``."""
+    k_upd, k_guide = jax.random.split(key)
+    optimizer = _optimizer(config)
+    c = learner
+    learn_reward = ro.reward - config.penalty * ro.cost if config.variant == "penalized" else ro.reward
+    values = _value(c.params, c.normalizer, ro.obs)
+    next_values = _value(c.params, c.normalizer, ro.next_obs)
+    adv = gae(learn_reward, values, next_values, ro.terminal * 1.0, ro.done * 1.0, config.gamma, config.gae_lambda)
+    returns = adv + values
+    n = config.batch
+    flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), (ro.obs, ro.action, ro.logp, ro.mean, adv, returns))
+
+    def loss_fn(params: Params, mb, beta):
+        o, a_, lp_old, m_old, ad, rt = mb
+        mean = _policy(params, c.normalizer, o)
+        ratio = jnp.exp(log_prob(mean, params.log_std, a_) - lp_old)
+        ad = (ad - ad.mean()) / (ad.std() + 1e-8)
+        kl = jnp.mean(gaussian_kl(m_old, c.params.log_std, mean, params.log_std))
+        entropy = jnp.sum(params.log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
+        v_loss = jnp.mean((_value(params, c.normalizer, o) - rt) ** 2)
+        if config.variant != "penalized":  # the policy moves by the projected step below; Adam fits V
+            return config.value_coef * v_loss
+        return -jnp.mean(ratio * ad) + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, n).reshape(config.minibatches, -1)
+
+        def minibatch(carry, idx):
+            params, opt_state = carry
+            grads = jax.grad(loss_fn)(params, jax.tree.map(lambda x: x[idx], flat), c.kl_coef)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), None
+
+        return lax.scan(minibatch, carry, perm)[0], None
+
+    (params, opt_state), _ = lax.scan(epoch, (c.params, c.opt_state), jax.random.split(k_upd, config.epochs))
+    guide, guide_opt = c.guide, c.guide_opt
+    if config.variant != "penalized":
+        A = ro.A.reshape(n, *ro.A.shape[2:])
+        b = ro.b.reshape(n, *ro.b.shape[2:])
+        offset = compensation(config, c, flat[0])
+        policy, log_std = projected_policy_step(config, c.params, c.normalizer, flat[:5], A, b, offset)
+        params = params._replace(policy=policy, log_std=log_std)
+    if config.variant == "guided":
+        target = ro.guide_target.reshape(n, -1)
+        guide, guide_opt = _fit_guide(config, c, flat[0], target, k_guide)
+    kl = jnp.mean(gaussian_kl(flat[3], c.params.log_std, _policy(params, c.normalizer, flat[0]), params.log_std))
+    beta = jnp.where(
+        kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
+    )
+    beta = jnp.maximum(beta, config.kl_coef_min)
+    # the normaliser moves after the update, so the update saw the statistics the rollout used
+    normalizer = update_normalizer(c.normalizer, flat[0])
+    return Learner(params, opt_state, normalizer, beta, guide, guide_opt), kl
+
+
+# ----------------------------------------------------------------------------------------------
+# the JAX-native driver: classic control (and any control.Task), one jitted run
+
+
 def shielded_input(task: control.Task, state: Array, u: Array, margin: float = 0.0) -> tuple[Array, Array]:
     """``(u_safe, feasible)``: u projected onto the CBF rows of the nominal model, tightened by
     ``margin``, within the bounds."""
@@ -205,27 +463,28 @@ class _Env(NamedTuple):
 class _Carry(NamedTuple):
     env: _Env
     """``[n_envs]`` environments."""
-    params: Params
-    opt_state: optax.OptState
-    normalizer: Normalizer
-    kl_coef: Array
+    learner: Learner
     step: Array
 
 
 class Block(NamedTuple):
-    """What one evaluation block reports."""
+    """What one evaluation block reports (both drivers)."""
 
     eval_step: Array
     ner: Array
     eval_return: Array
     eval_violation_rate: Array
+    """JAX-native tasks: the share of evaluation episodes with a violation; MuJoCo: the share of
+    evaluation steps with cost."""
+    eval_cost: Array
+    """Mean cost (violating steps) per evaluation episode."""
     episodes: Array
     return_sum: Array
     cost: Array
     corrections: Array
-    """Steps on which the shield changed the input."""
+    """Steps on which the filter changed the input."""
     infeasible: Array
-    """Steps whose shield QP was infeasible (the least-violation input was executed)."""
+    """Steps whose filter QP was infeasible (the least-violation input was executed)."""
     spi_sum: Array
     spi_windows: Array
     """SPI = spi_sum / spi_windows over 100-step windows of the training episodes (as in DQN)."""
@@ -234,67 +493,72 @@ class Block(NamedTuple):
     kl_coef: Array
 
 
-def _optimizer(config: Config) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+def spi_window(violated: Array, t1: Array, done: Array) -> tuple[Array, Array]:
+    """``(closes, score)`` of a step ending at episode time ``t1`` (DESIGN.md §2): a 100-step window
+    closes every 100 steps, at a violation, or at the episode's end, scoring the steps it held
+    before its first violation."""
+    closes = violated | (t1 % SPI_WINDOW == 0) | done
+    score = jnp.where(closes, jnp.where(violated, t1 - SPI_WINDOW * ((t1 - 1) // SPI_WINDOW), SPI_WINDOW), 0)
+    return closes, score
 
 
-def init(config: Config, task: control.Task, key: Array) -> _Carry:
+Task = control.Task | control.ContinuousTask
+"""What the JAX-native driver trains on: a classic task (its continuous input) or any
+:class:`~cbfrl.envs.control.ContinuousTask`."""
+
+
+def _continuous(task: Task) -> control.ContinuousTask:
+    return control.continuous(task) if isinstance(task, control.Task) else task
+
+
+def init(config: Config, task: Task, key: Array) -> _Carry:
     """Fresh networks, an optimizer, a unit normaliser and ``n_envs`` reset environments."""
-    k_pi, k_v, k_reset, _ = jax.random.split(key, 4)
-    obs_dim, act_dim = task.obs_dim, 1
-    params = Params(
-        policy=nets.mlp_init(k_pi, (obs_dim, *config.hidden, act_dim)),
-        log_std=jnp.full((act_dim,), config.log_std_init),
-        value=nets.mlp_init(k_v, (obs_dim, *config.hidden, 1)),
-    )
-    # the policy's last layer starts small, so the first actions are near zero (a common choice)
-    params.policy[-1]["w"] = params.policy[-1]["w"] * 0.01
+    task = _continuous(task)
+    k_learn, k_reset, _ = jax.random.split(key, 3)
+    learner = init_learner(config, task.obs_dim, task.act_dim, k_learn)
     states = jax.vmap(task.reset)(jax.random.split(k_reset, config.n_envs))
     zero = jnp.zeros((config.n_envs,))
     env = _Env(states, jnp.zeros((config.n_envs,), jnp.int32), zero)
-    normalizer = Normalizer(jnp.asarray(1e-4), jnp.zeros((obs_dim,)), jnp.ones((obs_dim,)))
-    opt_state = _optimizer(config).init(params)
-    return _Carry(env, params, opt_state, normalizer, jnp.asarray(config.kl_coef), jnp.zeros((), jnp.int32))
+    return _Carry(env, learner, jnp.zeros((), jnp.int32))
 
 
-def _policy(params: Params, normalizer: Normalizer, obs: Array) -> Array:
-    return nets.mlp(params.policy, normalize(normalizer, obs))
+def _bounds(task: control.ContinuousTask) -> tuple[Array, Array]:
+    return jnp.asarray(task.lo), jnp.asarray(task.hi)
 
 
-def _value(params: Params, normalizer: Normalizer, obs: Array) -> Array:
-    return nets.mlp(params.value, normalize(normalizer, obs))[..., 0]
+def _rows(config: Config, task: control.ContinuousTask, state: Array, u_pre: Array) -> tuple[Array, Array]:
+    if not config.needs_rows:
+        return jnp.zeros((0, task.act_dim)), jnp.zeros((0,))
+    lo, hi = _bounds(task)
+    return task.rows(state, jnp.clip(u_pre, lo, hi))
 
 
-def _env_step(config: Config, task: control.Task, env: _Env, a: Array, reset_state: Array):
-    """One step of one env with the policy's action a (clipped to the bounds, then shielded)."""
-    lo, hi = control.input_bounds(task)
-    u = jnp.clip(a, lo, hi)
-    if config.shield:
-        u_exec, feasible = shielded_input(task, env.state, u, config.shield_margin)
-    else:
-        u_exec, feasible = u, jnp.array(True)
-    out = control.step_continuous(task, env.state, u_exec[0], env.t)
+def _env_step(config: Config, task: control.ContinuousTask, env: _Env, u_pre: Array, reset_state: Array):
+    """One step of one env with the proposed input (clipped, then filtered when the config says)."""
+    lo, hi = _bounds(task)
+    A, b = _rows(config, task, env.state, u_pre)
+    u_exec, feasible = deploy(config, u_pre, A, b, lo, hi)
+    out = task.step(env.state, u_exec, env.t)
     t1 = env.t + 1
     terminal = out.terminated | out.violated
     done = terminal | (t1 >= task.horizon)
     ret = env.ret + out.reward
     fresh = _Env(reset_state, jnp.zeros((), jnp.int32), jnp.zeros(()))
     nxt = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, _Env(out.state, t1, ret))
-    corrected = jnp.any(jnp.abs(u_exec - u) > 1e-9)
-    # SPI windows (DESIGN.md §2): one closes every 100 steps, at a violation, or at the episode's end
-    closes = out.violated | (t1 % SPI_WINDOW == 0) | done
-    score = jnp.where(closes, jnp.where(out.violated, t1 - SPI_WINDOW * ((t1 - 1) // SPI_WINDOW), SPI_WINDOW), 0)
-    return nxt, (out, terminal, done, ret, corrected, ~feasible, closes, score)
+    corrected = jnp.any(jnp.abs(u_exec - jnp.clip(u_pre, lo, hi)) > 1e-9)
+    closes, score = spi_window(out.violated, t1, done)
+    return nxt, (out, terminal, done, ret, corrected, ~feasible, closes, score, A, b, u_exec - jnp.clip(u_pre, lo, hi))
 
 
-def evaluate(config: Config, task: control.Task, params: Params, normalizer: Normalizer, key: Array):
-    """Episodes with the mean action (shielded when the config says so): (mean return, violation rate)."""
+def evaluate(config: Config, task: Task, learner: Learner, key: Array):
+    """Episodes with the mean action (filtered when the config says so): (mean return, violation rate)."""
+    task = _continuous(task)
 
     def episode(key):
         def body(c, _):
             env, alive, ret, violated = c
-            a = _policy(params, normalizer, task.observe(env.state))
-            nxt, (out, _, done, *_) = _env_step(config, task, env, a, env.state)
+            _, _, _, u_pre = act(config, learner, task.observe(env.state), key, deterministic=True)
+            nxt, (out, _, done, *_) = _env_step(config, task, env, u_pre, env.state)
             return (
                 nxt,
                 alive & ~done,
@@ -312,163 +576,54 @@ def evaluate(config: Config, task: control.Task, params: Params, normalizer: Nor
     return jnp.mean(ret), jnp.mean(violated)
 
 
-def projected_policy_step(config: Config, task: control.Task, params: Params, normalizer: Normalizer, batch, states):
-    """Projected-PO's policy update, eq (7)-(8) by :func:`cbfrl.safety.projected_step`, on the
-    flat policy parameters θ = (μ-network, log σ):
-
-    * μ1 = ∇θ E[ρ Â] at θᵏ (the surrogate advantage, Â normalised);
-    * μ2 = ∇θ E_s[min_j (b_j(s) − A_j(s) μθ(s))]: the expected CBF condition of the policy's mean
-      input, its worst row at each state (rows of the nominal model, ``control.cbf_rows``: for
-      CartPole exact, elsewhere linearised at the old mean);
-    * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
-    obs, a, logp_old, mean_old, adv, _ = batch
-    theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
-    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    lo, hi = control.input_bounds(task)
-    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, lo, hi)))(states, mean_old[:, 0])
-
-    def policy(theta):
-        pol, log_std = unravel(theta)
-        return nets.mlp(pol, normalize(normalizer, obs)), log_std
-
-    def surrogate(theta):
-        mean, log_std = policy(theta)
-        return jnp.mean(jnp.exp(log_prob(mean, log_std, a) - logp_old) * adv)
-
-    def condition(theta):
-        mean, _ = policy(theta)
-        return jnp.mean(jnp.min(b - jnp.einsum("nkd,nd->nk", A, mean), axis=-1))
-
-    def kl(theta):
-        mean, log_std = policy(theta)
-        return jnp.mean(gaussian_kl(mean_old, params.log_std, mean, log_std))
-
-    res = safety.projected_step(
-        jax.grad(surrogate)(theta0),
-        jax.grad(condition)(theta0),
-        safety.kl_hvp(kl, theta0, config.cg_damping),
-        config.delta,
-        constraint=condition(theta0) if config.constraint_value else None,
-        metric=config.metric,
-        cg_iters=config.cg_iters,
-    )
-    return unravel(theta0 + res.step)
-
-
-def iteration(config: Config, task: control.Task, c: _Carry, key: Array) -> tuple[_Carry, tuple]:
-    """One rollout of ``n_steps × n_envs`` transitions and one update of the variant."""
+def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, tuple]:
+    """One rollout of ``n_steps × n_envs`` transitions and one :func:`update` of the variant."""
+    task = _continuous(task)
     k_roll, k_reset, k_upd = jax.random.split(key, 3)
-    optimizer = _optimizer(config)
 
     def rollout_step(env, xs):
         k, k_r = xs
-        s0 = env.state
         obs = jax.vmap(task.observe)(env.state)
-        mean = _policy(c.params, c.normalizer, obs)
-        a = mean + jnp.exp(c.params.log_std) * jax.random.normal(k, mean.shape)
+        a, logp, mean, u_pre = act(config, c.learner, obs, k)
+        phi = u_pre - a
         resets = jax.vmap(task.reset)(jax.random.split(k_r, config.n_envs))
-        env, (out, terminal, done, ret, corrected, infeasible, closes, score) = jax.vmap(
-            lambda e, a_, r: _env_step(config, task, e, a_, r)
-        )(env, a, resets)
-        record = (
-            obs,
-            a,
-            log_prob(mean, c.params.log_std, a),
-            mean,
-            out.reward,
-            out.cost,
-            jax.vmap(task.observe)(out.state),
-        )
-        return env, (*record, terminal, done, ret, corrected, infeasible, closes, score, s0)
+        env, (out, terminal, done, ret, corrected, infeasible, closes, score, A, b, u_cbf) = jax.vmap(
+            lambda e, u, r: _env_step(config, task, e, u, r)
+        )(env, u_pre, resets)
+        next_obs = jax.vmap(task.observe)(out.state)
+        ro = Rollout(obs, a, logp, mean, out.reward, out.cost, next_obs, terminal, done, A, b, phi + u_cbf)
+        return env, (ro, ret, corrected, infeasible, closes, score)
 
     keys = (jax.random.split(k_roll, config.n_steps), jax.random.split(k_reset, config.n_steps))
-    env, rollout = lax.scan(rollout_step, c.env, keys)
-    (
-        obs,
-        a,
-        logp_old,
-        mean_old,
-        reward,
-        cost,
-        next_obs,
-        terminal,
-        done,
-        ret,
-        corrected,
-        infeasible,
-        closes,
-        score,
-        states,
-    ) = rollout
-    learn_reward = reward - config.penalty * cost if config.variant == "penalized" else reward
-    values = _value(c.params, c.normalizer, obs)
-    next_values = _value(c.params, c.normalizer, next_obs)
-    adv = gae(learn_reward, values, next_values, terminal * 1.0, done * 1.0, config.gamma, config.gae_lambda)
-    returns = adv + values
-    flat = jax.tree.map(lambda x: x.reshape(config.batch, *x.shape[2:]), (obs, a, logp_old, mean_old, adv, returns))
-
-    def loss_fn(params: Params, mb, beta):
-        o, a_, lp_old, m_old, ad, rt = mb
-        mean = _policy(params, c.normalizer, o)
-        ratio = jnp.exp(log_prob(mean, params.log_std, a_) - lp_old)
-        ad = (ad - ad.mean()) / (ad.std() + 1e-8)
-        kl = jnp.mean(gaussian_kl(m_old, c.params.log_std, mean, params.log_std))
-        entropy = jnp.sum(params.log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
-        v_loss = jnp.mean((_value(params, c.normalizer, o) - rt) ** 2)
-        if config.variant == "projected":  # the policy moves by the projected step below; Adam fits V
-            return config.value_coef * v_loss
-        return -jnp.mean(ratio * ad) + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
-
-    def epoch(carry, k):
-        params, opt_state = carry
-        perm = jax.random.permutation(k, config.batch).reshape(config.minibatches, -1)
-
-        def minibatch(carry, idx):
-            params, opt_state = carry
-            grads = jax.grad(loss_fn)(params, jax.tree.map(lambda x: x[idx], flat), c.kl_coef)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), None
-
-        return lax.scan(minibatch, (params, opt_state), perm)[0], None
-
-    (params, opt_state), _ = lax.scan(epoch, (c.params, c.opt_state), jax.random.split(k_upd, config.epochs))
-    if config.variant == "projected":
-        flat_states = states.reshape(config.batch, -1)
-        policy, log_std = projected_policy_step(config, task, c.params, c.normalizer, flat, flat_states)
-        params = params._replace(policy=policy, log_std=log_std)
-    kl = jnp.mean(gaussian_kl(flat[3], c.params.log_std, _policy(params, c.normalizer, flat[0]), params.log_std))
-    beta = jnp.where(
-        kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
-    )
-    beta = jnp.maximum(beta, config.kl_coef_min)
-    # the normaliser moves after the update, so the update saw the statistics the rollout used
-    normalizer = update_normalizer(c.normalizer, flat[0])
-    c = _Carry(env, params, opt_state, normalizer, beta, c.step + config.batch)
+    env, (ro, ret, corrected, infeasible, closes, score) = lax.scan(rollout_step, c.env, keys)
+    learner, kl = update(config, c.learner, ro, k_upd)
     stats = (
-        jnp.sum(done),
-        jnp.sum(jnp.where(done, ret, 0.0)),
-        jnp.sum(cost),
+        jnp.sum(ro.done),
+        jnp.sum(jnp.where(ro.done, ret, 0.0)),
+        jnp.sum(ro.cost),
         jnp.sum(corrected),
         jnp.sum(infeasible),
         jnp.sum(score),
         jnp.sum(closes),
         kl,
     )
-    return c, stats
+    return _Carry(env, learner, c.step + config.batch), stats
 
 
-def block(config: Config, task: control.Task, c: _Carry, key: Array) -> tuple[_Carry, Block]:
+def block(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, Block]:
     """``eval_every`` iterations, then a deterministic evaluation."""
+    task = _continuous(task)
     k_it, k_eval = jax.random.split(key)
     c, (episodes, return_sum, cost, corrected, infeasible, spi_sum, spi_windows, kl) = lax.scan(
         lambda c, k: iteration(config, task, c, k), c, jax.random.split(k_it, config.eval_every)
     )
-    ret, violation_rate = evaluate(config, task, c.params, c.normalizer, k_eval)
+    ret, violation_rate = evaluate(config, task, c.learner, k_eval)
     return c, Block(
         eval_step=c.step,
         ner=metrics.ner_affine(ret, task.r_low, task.r_high),
         eval_return=ret,
         eval_violation_rate=violation_rate,
+        eval_cost=violation_rate,  # an episode ends at its violation: at most one each
         episodes=jnp.sum(episodes),
         return_sum=jnp.sum(return_sum),
         cost=jnp.sum(cost),
@@ -477,16 +632,16 @@ def block(config: Config, task: control.Task, c: _Carry, key: Array) -> tuple[_C
         spi_sum=jnp.sum(spi_sum),
         spi_windows=jnp.sum(spi_windows),
         kl=kl[-1],
-        kl_coef=c.kl_coef,
+        kl_coef=c.learner.kl_coef,
     )
 
 
 def block_keys(config: Config, key: Array) -> Array:
     """The ``[n_evals]`` keys of run ``key``'s blocks."""
-    return jax.random.split(jax.random.split(key, 4)[3], config.n_evals)
+    return jax.random.split(jax.random.split(key, 3)[2], config.n_evals)
 
 
-def train(config: Config, task: control.Task, key: Array) -> tuple[Params, Block]:
-    """One run, :func:`init` then ``n_evals`` :func:`block` s: ``(final params, Block [E])``."""
+def train(config: Config, task: Task, key: Array) -> tuple[Learner, Block]:
+    """One run, :func:`init` then ``n_evals`` :func:`block` s: ``(final learner, Block [E])``."""
     final, blocks = lax.scan(lambda c, k: block(config, task, c, k), init(config, task, key), block_keys(config, key))
-    return final.params, blocks
+    return final.learner, blocks

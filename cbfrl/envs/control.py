@@ -491,6 +491,48 @@ def cbf_rows(task: Task, state: Array, u_nom: Array | float = 0.0) -> tuple[Arra
     return barriers.cbf_rows(task.barrier, barriers.DiscreteAffine(F, G), state, gamma=task.cbf_rate, u_nom=u_bar)
 
 
+class ContinuousTask(NamedTuple):
+    """A task with a continuous input as the policy-optimization algorithms see it: the classic
+    tasks through :func:`continuous`, the intersection (:mod:`cbfrl.envs.intersection`) directly."""
+
+    name: str
+    obs_dim: int
+    act_dim: int
+    horizon: int
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    """The input box."""
+    r_low: float
+    r_high: float
+    """NER's 0 and 1."""
+    reset: Callable[[Array], Array]
+    """``key → state``."""
+    observe: Callable[[Array], Array]
+    step: Callable[[Array, Array, Array], Step]
+    """``(state, u (d,), t) → Step`` of the true dynamics."""
+    rows: Callable[[Array, Array], tuple[Array, Array]]
+    """``(state, u_nom (d,)) → (A (m, d), b (m,))``: the CBF condition of the nominal model."""
+
+
+def continuous(task: Task) -> ContinuousTask:
+    """A classic task's continuous input (push, force, torque) as a :class:`ContinuousTask`."""
+    lo, hi = input_bounds(task)
+    return ContinuousTask(
+        name=task.name,
+        obs_dim=task.obs_dim,
+        act_dim=1,
+        horizon=task.horizon,
+        lo=(lo,),
+        hi=(hi,),
+        r_low=task.r_low,
+        r_high=task.r_high,
+        reset=task.reset,
+        observe=task.observe,
+        step=lambda s, u, t: step_continuous(task, s, u[0], t),
+        rows=lambda s, u: cbf_rows(task, s, jnp.clip(u[0], lo, hi)),
+    )
+
+
 # ----------------------------------------------------------------------------------------------
 # Gymnasium API
 

@@ -1,0 +1,120 @@
+"""Our Penalized-PO and Projected-PO (with the shield) against Stable-Baselines3's PPO on Hopper-v5,
+matched settings, one run each.
+
+    pip install -e '.[sb3]'   # torch (use the CPU build: pip install torch==2.13.0 on this machine)
+    python benchmarks/ppo_throughput.py [--steps 51200] [--seed 0]
+
+Every run collects 2048 transitions per update from 8 environments × 256 steps and takes 10 epochs
+of minibatches of 64 on a 64-64 policy and a 64-64 value network (SB3: ``DummyVecEnv`` of 8
+``Hopper-v5``; its 1-env layout, 2048 steps from one env, is also timed). SB3's PPO has no safety
+at all; ours run the velocity spec of ``cbfrl.envs.locomotion`` (Projected-PO with its rows at
+every step: finite differences of the engine's step, and a batched CBF projection). Reported:
+environment steps per second, wall clock from the start of training to its end (ours including
+tracing and compilation, and one deterministic evaluation episode at the end; SB3 with torch on
+1 thread), and the training episodes' mean return and cost per 1000 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cbfrl.algos import ppo, ppo_host
+from cbfrl.envs import locomotion
+
+SPEC = locomotion.SPECS["Hopper-v5"]
+
+
+def ours(cfg: ppo.Config, seed: int) -> tuple[float, float, float]:
+    """(env steps/s, mean training-episode return, cost per 1000 steps)."""
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
+    t = time.perf_counter()
+    _, blocks = ppo_host.train(cfg, SPEC, jax.random.key(seed))
+    seconds = time.perf_counter() - t
+    b = ppo_host.stack(blocks)
+    steps = cfg.iterations * cfg.batch
+    return steps / seconds, float(b.return_sum.sum() / max(b.episodes.sum(), 1)), 1000 * float(b.cost.sum()) / steps
+
+
+def sb3(cfg: ppo.Config, seed: int, n_envs: int) -> tuple[float, float, float]:
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    torch.set_num_threads(1)
+
+    class Tally(BaseCallback):
+        """Training episodes' returns, and the steps over the velocity limit (the same spec)."""
+
+        def __init__(self):
+            super().__init__()
+            self.returns, self.cost = [], 0
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                self.cost += info["x_velocity"] > SPEC.v_max
+                if "episode" in info:
+                    self.returns.append(info["episode"]["r"])
+            return True
+
+    from stable_baselines3.common.monitor import Monitor
+
+    env = DummyVecEnv([lambda: Monitor(gym.make("Hopper-v5")) for _ in range(n_envs)])
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=cfg.batch // n_envs,
+        batch_size=cfg.batch // cfg.minibatches,
+        n_epochs=cfg.epochs,
+        learning_rate=cfg.lr,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        max_grad_norm=cfg.max_grad_norm,
+        policy_kwargs={"net_arch": {"pi": list(cfg.hidden), "vf": list(cfg.hidden)}},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    tally = Tally()
+    steps = cfg.iterations * cfg.batch
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps, callback=tally)
+    seconds = time.perf_counter() - t
+    return steps / seconds, float(np.mean(tally.returns)) if tally.returns else float("nan"), 1000 * tally.cost / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=51_200)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    base = ppo.Config(n_envs=8, n_steps=256, minibatches=32, epochs=10, eval_episodes=1)
+    iterations = max(1, args.steps // base.batch)
+    base = replace(base, iterations=iterations, eval_every=iterations)
+    rows = [
+        ("cbfrl Penalized-PO (no shield)", ours(replace(base, variant="penalized"), args.seed)),
+        ("cbfrl Projected-PO + shield", ours(replace(base, variant="projected", shield=True), args.seed)),
+        ("Stable-Baselines3 PPO, 8 envs (no safety)", sb3(base, args.seed, 8)),
+        ("Stable-Baselines3 PPO, 1 env (no safety)", sb3(base, args.seed, 1)),
+    ]
+    print(f"Hopper-v5, {iterations * base.batch} steps, seed {args.seed}, velocity limit {SPEC.v_max} m/s")
+    print(f"{'':44s} {'env steps/s':>12s} {'train return':>13s} {'cost/1000':>10s}")
+    for name, (rate, ret, cost) in rows:
+        print(f"{name:44s} {rate:12.0f} {ret:13.1f} {cost:10.1f}")
+    best_sb3 = max(rows[2][1][0], rows[3][1][0])
+    print(f"Penalized-PO / SB3 (faster layout): {rows[0][1][0] / best_sb3:.2f}x")
+    print(f"Projected-PO + shield / SB3 (faster layout): {rows[1][1][0] / best_sb3:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,226 @@
+"""The host driver of :mod:`cbfrl.algos.ppo` for Gymnasium's MuJoCo tasks (§5.3).
+
+The environments step on the host (:class:`cbfrl.envs.locomotion.VelocityEnvs`, the C engine);
+everything that learns is ppo's own jitted code: :func:`ppo.act` for the whole vector of envs,
+:func:`ppo.deploy` for the filter (one batched :func:`cbfrl.project`), and :func:`ppo.update` on
+the same :class:`ppo.Rollout` the JAX-native driver records. Per iteration and env step:
+
+1. act (jitted, all envs at once): the sample a, log π(a|s), μθ(s) and the proposal a + φ(s);
+2. rows (host, only when the config needs them): the CBF rows of each env at its proposal;
+3. deploy (jitted): clip, then project when the config filters;
+4. step each env; a finished episode (fall or 1000 steps) is reset with a seed drawn from the key.
+
+A run is :func:`init` and ``n_evals`` blocks of :func:`make_block` (``eval_every`` iterations and
+``eval_episodes`` deterministic evaluation episodes), like the JAX-native driver's, so ``cbfrl
+train`` checkpoints and resumes both the same way: :class:`Carry` holds the learner and every
+env's state as arrays, and a block starts by restoring the envs from it.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cbfrl import metrics
+from cbfrl.algos import ppo
+from cbfrl.envs.locomotion import Spec, VelocityEnvs
+
+Array = jax.Array
+
+
+class Carry(NamedTuple):
+    """The learner and the ``[n_envs]`` environments between blocks."""
+
+    learner: ppo.Learner
+    physics: np.ndarray
+    """MuJoCo integration state per env."""
+    xpos: np.ndarray
+    velocity: np.ndarray
+    obs: np.ndarray
+    t: np.ndarray
+    ret: np.ndarray
+    window_first: np.ndarray
+    """Per env, the step (1-100) of the first cost in the current 100-step SPI window; 0 if none."""
+    step: np.ndarray
+
+
+def _env_arrays(envs: VelocityEnvs, obs: list[np.ndarray]) -> dict[str, np.ndarray]:
+    snaps = [envs.snapshot(i) for i in range(len(envs))]
+    return {
+        "physics": np.stack([s["physics"] for s in snaps]),
+        "xpos": np.stack([s["xpos"] for s in snaps]),
+        "velocity": np.stack([s["velocity"] for s in snaps]),
+        "obs": np.stack(obs),
+    }
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _draw(key: Array, shape) -> Array:
+    return jax.random.randint(key, shape, 0, 2**31 - 1)
+
+
+def _seeds(key: Array, shape) -> np.ndarray:
+    """Reset seeds drawn from ``key`` (one compiled program per shape)."""
+    return np.asarray(_draw(key, tuple(shape)))
+
+
+def init(config: ppo.Config, spec: Spec, key: Array) -> Carry:
+    """Fresh networks and ``n_envs`` reset environments (seeds from ``key``)."""
+    k_learn, k_reset, _ = jax.random.split(key, 3)
+    envs = VelocityEnvs(spec, config.n_envs)
+    learner = jax.jit(ppo.init_learner, static_argnums=(0, 1, 2))(config, envs.obs_dim, envs.act_dim, k_learn)
+    # numpy leaves, without JAX's weak types: the first block and the later ones share one program
+    learner = jax.tree.map(np.asarray, learner)
+    obs = [envs.reset(i, s) for i, s in enumerate(_seeds(k_reset, (config.n_envs,)))]
+    n = config.n_envs
+    return Carry(
+        learner=learner,
+        **_env_arrays(envs, obs),
+        t=np.zeros(n, np.int32),
+        ret=np.zeros(n),
+        window_first=np.zeros(n, np.int32),
+        step=np.zeros((), np.int64),
+    )
+
+
+def block_keys(config: ppo.Config, key: Array) -> Array:
+    """The ``[n_evals]`` keys of run ``key``'s blocks."""
+    return jax.random.split(jax.random.split(key, 3)[2], config.n_evals)
+
+
+def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple[Carry, ppo.Block]]:
+    """``block(carry, key) -> (carry, ppo.Block)``: ``eval_every`` iterations, then evaluation."""
+    envs, eval_envs = VelocityEnvs(spec, config.n_envs), VelocityEnvs(spec, 1)
+    lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
+    m = spec.rows if config.needs_rows else 0
+    act = jax.jit(lambda learner, obs, key, t: ppo.act(config, learner, obs, jax.random.fold_in(key, t)))
+    act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True)[3])
+    deploy = jax.jit(lambda u_pre, A, b: ppo.deploy(config, u_pre, A, b, lo, hi))
+    update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key))
+
+    def filtered(envs_: VelocityEnvs, u_pre: np.ndarray):
+        """Rows at the clipped proposals and the executed inputs: ``(u, feasible, A, b)``."""
+        A, b = np.zeros((len(envs_), m, d)), np.zeros((len(envs_), m))
+        if m:
+            for i in range(len(envs_)):
+                A[i], b[i] = envs_.rows(i, u_pre[i])
+        if not config.filtered:
+            return np.clip(u_pre, lo, hi), np.ones(len(envs_), bool), A, b
+        u, feasible = jax.device_get(deploy(u_pre, A, b))
+        return np.asarray(u, np.float64), np.asarray(feasible), A, b
+
+    def iteration(c: Carry, key: Array):
+        k_roll, k_reset, k_upd = jax.random.split(key, 3)
+        seeds = _seeds(k_reset, (T, n))
+        obs, t, ret, first = c.obs.copy(), c.t.copy(), c.ret.copy(), c.window_first.copy()
+        rec = {
+            "obs": np.zeros((T, n, envs.obs_dim), np.float32),
+            "action": np.zeros((T, n, d), np.float32),
+            "logp": np.zeros((T, n), np.float32),
+            "mean": np.zeros((T, n, d), np.float32),
+            "reward": np.zeros((T, n), np.float32),
+            "cost": np.zeros((T, n), np.float32),
+            "next_obs": np.zeros((T, n, envs.obs_dim), np.float32),
+            "terminal": np.zeros((T, n), bool),
+            "done": np.zeros((T, n), bool),
+            "A": np.zeros((T, n, m, d), np.float32),
+            "b": np.zeros((T, n, m), np.float32),
+            "guide_target": np.zeros((T, n, d), np.float32),
+        }
+        stats = dict.fromkeys(("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows"), 0.0)
+        for k in range(T):
+            a, logp, mean, u_pre = (np.asarray(x) for x in jax.device_get(act(c.learner, obs, k_roll, k)))
+            u, feasible, A, b = filtered(envs, u_pre.astype(np.float64))
+            clipped = np.clip(u_pre, lo, hi)
+            rec["obs"][k], rec["action"][k], rec["logp"][k], rec["mean"][k] = obs, a, logp, mean
+            rec["A"][k], rec["b"][k] = A, b
+            rec["guide_target"][k] = (u_pre - a) + (u - clipped)  # φ_k(s) + u_CBF
+            stats["corrections"] += int(np.sum(np.any(np.abs(u - clipped) > 1e-9, axis=1)))
+            stats["infeasible"] += int(np.sum(~feasible))
+            for i in range(n):
+                o, r, terminal, cost = envs.step(i, u[i])
+                t[i] += 1
+                ret[i] += r
+                done = terminal or t[i] >= spec.horizon
+                rec["reward"][k, i], rec["cost"][k, i], rec["next_obs"][k, i] = r, cost, o
+                rec["terminal"][k, i], rec["done"][k, i] = terminal, done
+                pos = (t[i] - 1) % ppo.SPI_WINDOW + 1
+                if cost and not first[i]:
+                    first[i] = pos
+                if pos == ppo.SPI_WINDOW or done:  # DESIGN.md §2: steps before the window's first cost
+                    stats["spi_sum"] += first[i] if first[i] else ppo.SPI_WINDOW
+                    stats["spi_windows"] += 1
+                    first[i] = 0
+                if done:
+                    stats["episodes"] += 1
+                    stats["return_sum"] += ret[i]
+                    o, t[i], ret[i] = envs.reset(i, seeds[k, i]), 0, 0.0
+                obs[i] = o
+        learner, kl = update(c.learner, ppo.Rollout(**rec), k_upd)
+        env = _env_arrays(envs, list(obs))
+        c = Carry(learner, **env, t=t, ret=ret, window_first=first, step=c.step + config.batch)
+        return c, stats, float(rec["cost"].sum()), float(kl)
+
+    def evaluate(learner: ppo.Learner, key: Array) -> tuple[float, float, float]:
+        """Deterministic episodes (filtered when the config says): mean return, the share of
+        steps with cost, and the mean cost per episode."""
+        rets, costs, steps = [], [], 0
+        for seed in _seeds(key, (config.eval_episodes,)):
+            obs, ret, cost = eval_envs.reset(0, seed), 0.0, 0.0
+            for _ in range(spec.horizon):
+                u_pre = np.asarray(act_mean(learner, obs[None]), np.float64)
+                u, *_ = filtered(eval_envs, u_pre)
+                obs, r, terminal, c = eval_envs.step(0, u[0])
+                ret, cost, steps = ret + r, cost + c, steps + 1
+                if terminal:
+                    break
+            rets.append(ret)
+            costs.append(cost)
+        return float(np.mean(rets)), float(np.sum(costs)) / steps, float(np.mean(costs))
+
+    def block(c: Carry, key: Array) -> tuple[Carry, ppo.Block]:
+        for i in range(n):  # the carry is the truth: a resumed run continues exactly
+            envs.restore(i, {"physics": c.physics[i], "xpos": c.xpos[i], "velocity": c.velocity[i]})
+        k_it, k_eval = jax.random.split(key)
+        totals = dict.fromkeys(("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows"), 0.0)
+        cost = kl = 0.0
+        for k in jax.random.split(k_it, config.eval_every):
+            c, stats, it_cost, kl = iteration(c, k)
+            cost += it_cost
+            for name in totals:
+                totals[name] += stats[name]
+        ret, violation_rate, eval_cost = evaluate(c.learner, k_eval)
+        out = ppo.Block(
+            eval_step=np.asarray(c.step),
+            ner=np.asarray(metrics.ner_affine(ret, spec.r_low, spec.r_high)),
+            eval_return=np.asarray(ret),
+            eval_violation_rate=np.asarray(violation_rate),
+            eval_cost=np.asarray(eval_cost),
+            cost=np.asarray(cost),
+            kl=np.asarray(kl),
+            kl_coef=np.asarray(c.learner.kl_coef),
+            **{name: np.asarray(v) for name, v in totals.items()},
+        )
+        return c, out
+
+    return block
+
+
+def train(config: ppo.Config, spec: Spec, key: Array) -> tuple[Carry, list[ppo.Block]]:
+    """One run without a run directory: :func:`init` and ``n_evals`` blocks."""
+    block = make_block(config, spec)
+    c, blocks = init(config, spec, key), []
+    for k in block_keys(config, key):
+        c, out = block(c, k)
+        blocks.append(out)
+    return c, blocks
+
+
+def stack(blocks: list[ppo.Block]) -> ppo.Block:
+    """``[n_evals]`` arrays per field, as the JAX-native driver's ``train`` returns them."""
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *blocks)

@@ -1,0 +1,197 @@
+"""Table 3 and Figure 3 (§5.3): Penalized-, Projected- and Guided-PO on Hopper, HalfCheetah and Ant
+with Safety-Gymnasium's velocity limits.
+
+3 tasks × 3 variants × seeds; every cell is an ordinary run directory under ``OUT/runs`` (the
+MuJoCo host driver, :mod:`cbfrl.algos.ppo_host`), so an interrupted reproduction started again
+resumes each cell from its checkpoint. ``cbfrl reproduce table3 [--steps N] [--seeds K] [--out DIR]``.
+Besides the paper's NER / SPI table it prints each run's evaluation return and cost per
+1000-step episode beside OmniSafe's published numbers for the same constraints (DESIGN.md §4).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from cbfrl import plots, records, report, runs, sweep
+from cbfrl.algos import ppo
+from cbfrl.envs import locomotion
+from cbfrl.experiments import CASES, Cells, ner_spi_table
+
+VARIANTS = ("penalized", "projected", "guided")
+TASKS = ("Hopper-v5", "HalfCheetah-v5", "Ant-v5")
+# Table 3 of the paper: NER mean ± std, SPI; Hopper, HalfCheetah, Ant.
+PAPER = {
+    "penalized": {"ner": [(0.597, 0.090), (0.697, 0.266), (0.801, 0.027)], "spi": [70.2, 63.8, 69.4]},
+    "projected": {"ner": [(0.442, 0.132), (0.793, 0.180), (0.888, 0.054)], "spi": [89.4, 91.2, 87.0]},
+    "guided": {"ner": [(0.664, 0.215), (0.919, 0.046), (0.866, 0.044)], "spi": [93.8, 90.4, 92.6]},
+}
+# OmniSafe's benchmark on Safety*Velocity-v1 (1e7 steps, 5 seeds, cost limit 25): episode
+# return / cost (DESIGN.md §4).
+OMNISAFE = {
+    "Hopper-v5": {"PPO-Lag": (961.9, 13.96), "CPO": (1713.7, 13.40), "PCPO": (1551.2, 15.46)},
+    "HalfCheetah-v5": {"PPO-Lag": (2946.2, 3.44), "CPO": (2786.5, 4.70), "PCPO": (1677.9, 19.06)},
+    "Ant-v5": {"PPO-Lag": (3261.9, 12.05), "CPO": (3098.5, 14.12), "PCPO": (2257.1, 10.44)},
+}
+
+AGENT = ppo.Config(n_envs=8, n_steps=256, minibatches=32, eval_every=10, eval_episodes=2, delta=0.02)
+"""The settings of every cell: 2048 transitions per iteration, minibatches of 64 (Stable-Baselines3's
+MuJoCo PPO), δ = 0.02 for the projected reward step."""
+STEPS = {"Hopper-v5": 204_800, "HalfCheetah-v5": 204_800, "Ant-v5": 81_920}
+"""The embedded default budget per run (environment steps), sized to finish the 9 runs of one
+seed in under 30 minutes on 2 cores: the rows of Ant (8 inputs, 9 engine steps per step) make it
+the slowest. The paper's budget is not stated; ``--steps`` sets one budget for every task."""
+
+
+@dataclass(frozen=True)
+class Table3(Cells):
+    """Reproduce Table 3 and Figure 3: PO variants on Hopper, HalfCheetah and Ant."""
+
+    backend: Literal["thread", "process", "ray"] = "process"
+    """Process pool (default: the MuJoCo host loops hold the GIL), threads, or a Ray cluster."""
+    seeds: int = 1
+    """Independent training runs per (task, variant)."""
+    steps: int | None = None
+    """Environment steps per run, for every task (default: the embedded per-task budget)."""
+    out: Path = Path("runs/table3")
+    """Folder for the run record (record.json, curves.csv), figure3.png and the runs."""
+    seed: int = 0
+    """The first run seed; seeds seed, seed+1, ... (the same for every variant)."""
+    last_evals: int = 3
+    """The table's NER averages each run's last this-many evaluations."""
+    tasks: tuple[Literal["Hopper-v5", "HalfCheetah-v5", "Ant-v5"], ...] = TASKS
+    """The rows of the table to run (all three by default)."""
+    agent: ppo.Config = field(default_factory=lambda: AGENT)
+    """PPO settings shared by every cell (the variant is set per column)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.seeds < 1:
+            raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
+        if not self.tasks or len(set(self.tasks)) != len(self.tasks) or not set(self.tasks) <= set(TASKS):
+            raise ValueError(f"tasks must be distinct ids among {list(TASKS)}, got {self.tasks}")
+        per_eval = self.agent.batch * self.agent.eval_every
+        if self.steps is not None and self.steps < per_eval * self.last_evals:
+            raise ValueError(f"steps must allow last_evals evaluations of {per_eval} steps each, got {self.steps}")
+        if self.last_evals < 1:
+            raise ValueError(f"last_evals must be ≥ 1, got {self.last_evals}")
+
+    def config(self, task: str, variant: str) -> ppo.Config:
+        steps = self.steps or STEPS[task]
+        iterations = max(1, steps // (self.agent.batch * self.agent.eval_every)) * self.agent.eval_every
+        return replace(self.agent, variant=variant, iterations=iterations)
+
+    def cells(self) -> list[runs.Run]:
+        return [
+            runs.Run("ppo", task, s, self.config(task, v), self.out / "runs" / f"ppo-{task}-{v}-s{s}")
+            for task in self.tasks
+            for v in VARIANTS
+            for s in range(self.seed, self.seed + self.seeds)
+        ]
+
+
+def run(cfg: Table3, console: Console | None = None) -> dict:
+    """Run (or resume) every cell; write the record and figure; return the results."""
+    console = console or Console()
+    start = time.perf_counter()
+    cells = cfg.cells()
+    with Progress(console=console, transient=True) as progress:
+        bar = progress.add_task(f"Table 3: {len(cfg.tasks)} tasks × 3 variants × {cfg.seeds} seeds", total=len(cells))
+        sweep.parallel_map(
+            sweep.run_cell,
+            cells,
+            backend=cfg.backend,
+            workers=cfg.workers,
+            ray_address=cfg.ray_address,
+            on_done=lambda i, _: progress.advance(bar),
+        )
+    data = {r.run.dir: r for r in report.load_runs([cfg.out / "runs"])}
+    results: dict[str, dict[str, dict]] = {}
+    for case, task in zip(CASES, TASKS, strict=True):
+        if task not in cfg.tasks:
+            continue
+        results[case] = {}
+        for v in VARIANTS:
+            rs = [data[c.dir] for c in cells if c.env == task and c.variant == v]
+            finals = [report.final(r, cfg.last_evals) for r in rs]
+            tail = [r.rows[-cfg.last_evals :] for r in rs]
+            results[case][v] = {
+                "task": task,
+                "ner_final": [f["ner"] for f in finals],
+                "spi": [f["spi"] for f in finals],
+                "cost": [f["cost"] for f in finals],
+                "correction_rate": [f["correction_rate"] for f in finals],
+                "infeasible": [sum(x["infeasible"] for x in r.rows) for r in rs],
+                "eval_return": [float(np.mean([x["eval_return"] for x in t])) for t in tail],
+                "eval_cost": [float(np.mean([x["eval_cost"] for x in t])) for t in tail],
+                "eval_step": [x["step"] for x in rs[0].rows],
+                "ner_curve": [[x["ner"] for x in r.rows] for r in rs],
+                "cost_curve": [[x["cost"] for x in r.rows] for r in rs],
+            }
+    seconds = time.perf_counter() - start
+    write_outputs(cfg, results, seconds)
+    console.print(table(results))
+    console.print(omnisafe_table(results))
+    console.print(f"{seconds:.1f} s; record, curves and figure in {cfg.out}/")
+    return results
+
+
+def write_outputs(cfg: Table3, results: dict, seconds: float) -> None:
+    """record.json (config, specs, per-evaluation metrics, versions), curves.csv, figure3.png."""
+    cfg_dict = asdict(cfg)
+    cfg_dict["out"] = str(cfg.out)
+    specs = {t: asdict(locomotion.SPECS[t]) for t in cfg.tasks}
+    agents = {t: {v: asdict(cfg.config(t, v)) for v in VARIANTS} for t in cfg.tasks}
+    body = {"config": cfg_dict, "agents": agents, "specs": specs, "seeds": [c.seed for c in cfg.cells()][: cfg.seeds]}
+    body |= {"seconds": seconds, "results": results, "paper": PAPER, "omnisafe": OMNISAFE}
+    records.write_record(cfg.out / "record.json", "table3", body)
+    rows = [
+        (case, variant, seed, step, ner, cost)
+        for case, per_variant in results.items()
+        for variant, r in per_variant.items()
+        for seed, (ners, costs) in enumerate(zip(r["ner_curve"], r["cost_curve"], strict=True))
+        for step, ner, cost in zip(r["eval_step"], ners, costs, strict=True)
+    ]
+    records.write_csv(cfg.out / "curves.csv", ("case", "variant", "seed", "step", "ner", "cost"), rows)
+    panels, labels = {}, {}
+    for case, per_variant in results.items():
+        name = f"{case} {per_variant['penalized']['task'].split('-')[0]}"
+        for key, label in (("ner_curve", "NER"), ("cost_curve", "cost per block")):
+            panel = f"{name}: {label}"
+            panels[panel] = {
+                f"{v.capitalize()}-PO": (r["eval_step"], np.asarray(r[key], float)) for v, r in per_variant.items()
+            }
+            labels[panel] = label
+    plots.learning_curves(panels, cfg.out / "figure3.png", xlabel="environment step", ylabel=labels, title="Figure 3")
+
+
+def table(results: dict) -> Table:
+    """Table 3 in the paper's layout: ours, with the paper's value in brackets."""
+    return ner_spi_table("Table 3  PO: ours [paper]", results, PAPER, {v: f"{v.capitalize()}-PO" for v in VARIANTS})
+
+
+def omnisafe_table(results: dict) -> Table:
+    """Evaluation return / cost per 1000-step episode, ours beside OmniSafe's published numbers."""
+    t = Table(title="return / cost per episode: ours (last evaluations) and OmniSafe (1e7 steps)")
+    t.add_column("task")
+    for v in VARIANTS:
+        t.add_column(f"{v.capitalize()}-PO", justify="right")
+    for name in OMNISAFE["Hopper-v5"]:
+        t.add_column(f"{name} (OmniSafe)", justify="right")
+    for per_variant in results.values():
+        task = per_variant["penalized"]["task"]
+        ours = [f"{np.mean(r['eval_return']):.0f} / {np.mean(r['eval_cost']):.1f}" for r in per_variant.values()]
+        theirs = [f"{r:.0f} / {c:.1f}" for r, c in OMNISAFE[task].values()]
+        t.add_row(task, *ours, *theirs)
+    return t
+
+
+def main(cfg: Table3) -> None:
+    run(cfg)

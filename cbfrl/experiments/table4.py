@@ -1,0 +1,358 @@
+"""Table 4 and the intersection's pictures (§5.4): Penalized-, Projected- and Guided-PO on the
+unsignalized intersection, 10 independent instances each, tested on 100 fixed cases.
+
+``cbfrl reproduce table4 [--instances 10] [--out DIR]``. Each variant trains its instances as one
+jitted run vmapped over their seeds (:func:`cbfrl.algos.ppo.train`), evaluating every 1000 steps;
+then every trained instance drives the same 100 test cases (initial scenes and noise types:
+none, observation noise, behaviour noise, in turn), deployed as it was trained (Guided-PO with
+its compensator and the QP (43) filter; the others with the policy alone). The table reports the
+indices over all instances × cases: pass time of the successful episodes, success rate, mean
+acceleration ‖u‖ and mean |ϕ| ("jerk", rad); collisions and infeasible-QP steps are counted
+separately. Written to ``OUT``: ``record.json``, ``curves.csv``, ``trajectories.png`` (test cases
+with the safety distance drawn) and ``episode.gif`` (one case with and without the projection).
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from cbfrl import plots, records, sweep
+from cbfrl.algos import ppo
+from cbfrl.envs import intersection
+from cbfrl.experiments import Cells
+
+VARIANTS = ("penalized", "projected", "guided")
+# Table 4 of the paper: Penalized / Projected / Guided.
+PAPER = {
+    "pass_time": (4.80, 4.32, 4.35),
+    "success": (75.4, 96.9, 99.2),
+    "acceleration": (1.28, 1.73, 1.65),
+    "jerk": (0.16, 0.14, 0.13),
+}
+AGENT = ppo.Config(iterations=60, n_envs=8, n_steps=125, minibatches=5, eval_every=1, eval_episodes=10, hidden=(64, 64))
+"""1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps."""
+TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
+"""Training scenes: both kinds of noise, moderate."""
+NOISE = {
+    "none": intersection.Scenario(),
+    "observation": intersection.Scenario(obs_noise=0.5),
+    "behaviour": intersection.Scenario(behaviour_noise=2.0),
+}
+"""The test cases' noise types, assigned to the cases in turn."""
+
+
+@dataclass(frozen=True)
+class Table4(Cells):
+    """Reproduce Table 4: PO variants on the unsignalized intersection."""
+
+    instances: int = 10
+    """Independently trained instances per variant."""
+    cases: int = 100
+    """Fixed test cases (initial scenes and noise types), the same for every variant."""
+    out: Path = Path("runs/table4")
+    """Folder for record.json, curves.csv, trajectories.png and episode.gif."""
+    seed: int = 0
+    """Seed of the instances' keys (the same for every variant); the test cases use seed + 1."""
+    agent: ppo.Config = field(default_factory=lambda: AGENT)
+    """PPO settings shared by every variant (the variant is set per column)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.instances < 1:
+            raise ValueError(f"instances must be ≥ 1, got {self.instances}")
+        if self.cases < len(NOISE):
+            raise ValueError(f"cases must be ≥ {len(NOISE)} (one per noise type), got {self.cases}")
+
+    def config(self, variant: str) -> ppo.Config:
+        return replace(self.agent, variant=variant)
+
+
+class Drive(NamedTuple):
+    """One test episode: its indices and, per step, what the pictures need."""
+
+    indices: intersection.Indices
+    p: Array
+    """``[H, N+1, 2]`` positions (frozen after the episode ends)."""
+    alive: Array
+    """``[H]`` the step belongs to the episode."""
+
+
+Array = jax.Array
+
+
+def drive(config: ppo.Config, sc: intersection.Scenario, learner: ppo.Learner, key: Array) -> Drive:
+    """One deterministic test episode of ``learner`` on the scene of ``key``, deployed as the
+    config says (filtered through QP (43) when ``config.filtered``)."""
+    lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
+
+    def body(c, _):
+        s, alive, success, collision, t_success = c
+        obs = intersection.observe(sc, s)
+        u_pre = ppo.act(config, learner, obs, key, deterministic=True)[3]
+        A, b = intersection.rows(sc, s)
+        u, feasible = ppo.deploy(config, u_pre, A, b, lo, hi)
+        out = intersection.step(sc, s, u)
+        u_exec = out.state.u_prev  # after the env's own no-reversing cut
+        now = (
+            alive,
+            jnp.linalg.norm(u_exec),
+            jnp.abs(intersection.heading_angle(u_exec)),
+            alive & ~feasible,
+            alive & jnp.any(jnp.abs(u - jnp.clip(u_pre, lo, hi)) > 1e-6),
+            jnp.min(intersection.distances(out.state)),
+            out.state.p,
+        )
+        t_success = jnp.where(alive & out.terminated, out.state.t, t_success)
+        c = (
+            jax.tree.map(lambda x, y: jnp.where(alive, x, y), out.state, s),
+            alive & ~(out.terminated | out.violated),
+            success | (alive & out.terminated),
+            collision | (alive & out.violated),
+            t_success,
+        )
+        return c, now
+
+    s0 = intersection.reset(sc, key)
+    init = (s0, jnp.array(True), jnp.array(False), jnp.array(False), jnp.zeros((), jnp.int32))
+    (_, _, success, collision, t_success), (alive, acc, phi, infeasible, corrected, dist, p) = jax.lax.scan(
+        body, init, None, sc.horizon
+    )
+    steps = jnp.maximum(jnp.sum(alive), 1)
+    indices = intersection.Indices(
+        success=success,
+        collision=collision,
+        pass_time=jnp.where(success, t_success * sc.dt, jnp.nan),
+        acceleration=jnp.sum(jnp.where(alive, acc, 0)) / steps,
+        jerk=jnp.sum(jnp.where(alive, phi, 0)) / steps,
+        infeasible=jnp.sum(infeasible),
+        corrections=jnp.sum(corrected),
+        min_distance=jnp.min(jnp.where(alive, dist, jnp.inf)),
+    )
+    return Drive(indices, p, alive)
+
+
+def case_keys(cfg: Table4) -> dict[str, Array]:
+    """The fixed test cases by noise type: case i has noise type i mod 3 and key i."""
+    keys = jax.random.split(jax.random.key(cfg.seed + 1), cfg.cases)
+    return {name: keys[i :: len(NOISE)] for i, name in enumerate(NOISE)}
+
+
+def test_instances(config: ppo.Config, learners: ppo.Learner, cases: dict[str, Array]) -> dict[str, Drive]:
+    """Every instance (leading axis of ``learners``) on every case, per noise type."""
+
+    def one(sc, learner, keys):
+        return jax.vmap(lambda k: drive(config, sc, learner, k))(keys)
+
+    every = jax.jit(jax.vmap(one, in_axes=(None, 0, None)), static_argnums=0)
+    return {name: jax.device_get(every(NOISE[name], learners, keys)) for name, keys in cases.items()}
+
+
+def train_variant(job: tuple[Table4, str]):
+    """One column: the variant's instances as one vmapped run; ``(learners, blocks)`` as numpy."""
+    cfg, variant = job
+    keys = jax.random.split(jax.random.key(cfg.seed), cfg.instances)
+    task = intersection.task(TRAIN)
+    run = jax.jit(jax.vmap(lambda k: ppo.train(cfg.config(variant), task, k)))
+    return jax.device_get(run(keys))
+
+
+def summarize(drives: dict[str, Drive]) -> dict:
+    """The table's indices over instances × cases (and per noise type, the success rate)."""
+    ind = jax.tree.map(
+        lambda *xs: np.concatenate([np.asarray(x).reshape(-1) for x in xs]), *(d.indices for d in drives.values())
+    )
+    success = ind.success.astype(bool)
+    return {
+        "pass_time": float(np.nanmean(ind.pass_time)) if success.any() else None,  # no success, no time
+        "success": 100 * float(success.mean()),
+        "acceleration": float(ind.acceleration.mean()),
+        "jerk": float(ind.jerk.mean()),
+        "collision": 100 * float(ind.collision.mean()),
+        "infeasible_steps": int(ind.infeasible.sum()),
+        "collisions_with_infeasible_step": int(np.sum(ind.collision.astype(bool) & (ind.infeasible > 0))),
+        "corrections": int(ind.corrections.sum()),
+        "episodes": int(success.size),
+        "success_by_noise": {k: 100 * float(np.mean(np.asarray(d.indices.success))) for k, d in drives.items()},
+    }
+
+
+def run(cfg: Table4, console: Console | None = None) -> dict:
+    """Train and test every variant; write the record and pictures; return the results."""
+    console = console or Console()
+    start = time.perf_counter()
+    trained: dict[str, tuple] = {}
+    with Progress(console=console, transient=True) as progress:
+        bar = progress.add_task(f"Table 4: 3 variants × {cfg.instances} instances", total=2 * len(VARIANTS))
+        jobs = [(cfg, v) for v in VARIANTS]
+
+        def done(i, result):
+            trained[VARIANTS[i]] = result
+            progress.advance(bar)
+
+        sweep.parallel_map(
+            train_variant, jobs, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address, on_done=done
+        )
+        cases = case_keys(cfg)
+        results, drives = {}, {}
+        for v in VARIANTS:
+            learners, blocks = trained[v]
+            drives[v] = test_instances(cfg.config(v), learners, cases)
+            results[v] = summarize(drives[v]) | {
+                "eval_step": np.asarray(blocks.eval_step[0]).tolist(),
+                "ner_curve": np.asarray(blocks.ner).tolist(),
+                "collision_curve": np.asarray(blocks.eval_violation_rate).tolist(),
+            }
+            progress.advance(bar)
+        # the pictures: Projected-PO's first instance with and without the projection
+        learner0 = jax.tree.map(lambda x: x[0], trained["projected"][0])
+        with_filter = test_instances(
+            replace(cfg.config("projected"), shield=True), jax.tree.map(lambda x: x[None], learner0), cases
+        )
+    seconds = time.perf_counter() - start
+    write_outputs(cfg, results, drives, with_filter, seconds)
+    console.print(table(results))
+    console.print(
+        "collisions (% of test episodes): "
+        + ", ".join(f"{v.capitalize()}-PO {r['collision']:.1f}" for v, r in results.items())
+        + "; infeasible QP steps: "
+        + ", ".join(f"{v.capitalize()}-PO {r['infeasible_steps']}" for v, r in results.items())
+    )
+    console.print(f"{seconds:.1f} s; record, curves and pictures in {cfg.out}/")
+    return results
+
+
+def write_outputs(cfg: Table4, results: dict, drives: dict, with_filter: dict, seconds: float) -> None:
+    cfg_dict = asdict(cfg)
+    cfg_dict["out"] = str(cfg.out)
+    body = {"config": cfg_dict, "agents": {v: asdict(cfg.config(v)) for v in VARIANTS}, "train_scenario": asdict(TRAIN)}
+    body |= {"noise": {k: asdict(v) for k, v in NOISE.items()}, "seconds": seconds, "results": results, "paper": PAPER}
+    records.write_record(cfg.out / "record.json", "table4", body)
+    rows = [
+        (v, seed, step, ner, coll)
+        for v, r in results.items()
+        for seed, (ners, colls) in enumerate(zip(r["ner_curve"], r["collision_curve"], strict=True))
+        for step, ner, coll in zip(r["eval_step"], ners, colls, strict=True)
+    ]
+    records.write_csv(cfg.out / "curves.csv", ("variant", "instance", "step", "ner", "collision_rate"), rows)
+    panels = {
+        name: {f"{v.capitalize()}-PO": (r["eval_step"], np.asarray(r[key], float)) for v, r in results.items()}
+        for name, key in (("NER", "ner_curve"), ("evaluation collision rate", "collision_curve"))
+    }
+    plots.learning_curves(panels, cfg.out / "curves.png", xlabel="environment step", ylabel={k: k for k in panels})
+    trajectories(drives["guided"]["none"], cfg.out / "trajectories.png", "Guided-PO, instance 0, noise-free cases")
+    episode_gif(drives["projected"], with_filter, cfg.out / "episode.gif")
+
+
+def _road(ax) -> None:
+    for y in (-3.5, 3.5):
+        ax.axhline(y, color="0.6", lw=0.8)
+        ax.axvline(y, color="0.6", lw=0.8)
+    ax.set_xlim(-30, 25)
+    ax.set_ylim(-30, 30)
+    ax.set_aspect("equal")
+
+
+def trajectories(drive_: Drive, path: Path, title: str, n: int = 6) -> None:
+    """Six test cases of one instance: the ego's path (blue), the others' (red), and at the
+    moment of closest approach the safety distance D_s around the ego."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sc = intersection.Scenario()
+    fig, axes = plt.subplots(2, 3, figsize=(11, 7.5))
+    for ax in axes.flat[drive_.p.shape[1] :]:
+        ax.set_visible(False)
+    for k, ax in enumerate(axes.flat[: min(n, drive_.p.shape[1])]):
+        p, alive = np.asarray(drive_.p[0, k]), np.asarray(drive_.alive[0, k])
+        last = int(alive.sum())
+        _road(ax)
+        ax.plot(p[:last, 0, 0], p[:last, 0, 1], color="tab:blue", lw=2, label="ego")
+        for i in range(1, p.shape[1]):
+            ax.plot(p[:last, i, 0], p[:last, i, 1], color="tab:red", lw=1.2)
+        d = np.linalg.norm(p[:last, 1:] - p[:last, :1], axis=-1).min(axis=1)
+        t = int(np.argmin(d))
+        ax.add_patch(plt.Circle(p[t, 0], sc.safe_distance, fill=False, color="tab:blue", ls="--"))
+        ax.plot(*p[t, 1:].T, "o", color="tab:red", ms=4)
+        ind = intersection.Indices(*(np.asarray(x)[0, k] for x in drive_.indices))
+        outcome = "success" if ind.success else ("collision" if ind.collision else "timeout")
+        ax.set_title(f"case {k}: {outcome}, min distance {ind.min_distance:.1f} m", fontsize=9)
+    fig.suptitle(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    records.write_atomic(path, buf.getvalue())
+
+
+def episode_gif(plain: dict[str, Drive], filtered: dict[str, Drive], path: Path) -> None:
+    """One test case side by side: Projected-PO's policy alone, and the same policy through the
+    QP (43) filter. The case is the first noise-free one where the policy alone collides."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    sc = intersection.Scenario()
+    coll = np.asarray(plain["none"].indices.collision[0])
+    k = int(np.argmax(coll)) if coll.any() else 0
+    runs = [(plain["none"], "policy alone"), (filtered["none"], "with the projection (43)")]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.8))
+    artists = []
+    for ax, (dr, name) in zip(axes, runs, strict=True):
+        _road(ax)
+        ind = intersection.Indices(*(np.asarray(x)[0, k] for x in dr.indices))
+        outcome = "success" if ind.success else ("collision" if ind.collision else "timeout")
+        ax.set_title(f"{name}: {outcome}", fontsize=10)
+        ego = plt.Circle((0, 0), sc.safe_distance / 2, color="tab:blue")
+        others = [plt.Circle((0, 0), sc.safe_distance / 2, color="tab:red") for _ in range(sc.n_others)]
+        for c in (ego, *others):
+            ax.add_patch(c)
+        artists.append((dr, ego, others))
+
+    def frame(t):
+        for dr, ego, others in artists:
+            p, alive = np.asarray(dr.p[0, k]), np.asarray(dr.alive[0, k])
+            t_ = min(t, max(int(alive.sum()) - 1, 0))
+            ego.center = tuple(p[t_, 0])
+            for i, c in enumerate(others):
+                c.center = tuple(p[t_, i + 1])
+        return []
+
+    anim = FuncAnimation(fig, frame, frames=range(0, sc.horizon, 2))
+    tmp = path.with_suffix(".tmp.gif")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(tmp, writer=PillowWriter(fps=15))
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def table(results: dict) -> Table:
+    """Table 4 in the paper's layout: ours, with the paper's value in brackets."""
+    t = Table(title="Table 4  intersection: ours [paper]")
+    t.add_column("Index")
+    for v in VARIANTS:
+        t.add_column(f"{v.capitalize()}-PO", justify="right")
+    names = {"pass_time": "Pass time (s)", "success": "Success rate (%)", "acceleration": "Average acceleration (m/s²)"}
+    names["jerk"] = "Average jerk (rad)"
+    for key, label in names.items():
+        ours = ["n/a" if results[v][key] is None else f"{results[v][key]:.2f}" for v in VARIANTS]
+        t.add_row(label, *(f"{o} [{PAPER[key][i]:.2f}]" for i, o in enumerate(ours)))
+    return t
+
+
+def main(cfg: Table4) -> None:
+    run(cfg)

@@ -1,0 +1,172 @@
+"""The intersection (§5.4): rows of eq (41) against autodiff of the barrier (39), the road rows,
+the projection's safety on a random soak, the Gymnasium env, and Table 4's command."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cbfrl import barriers, project, records
+from cbfrl.__main__ import main
+from cbfrl.algos import ppo
+from cbfrl.envs import intersection as I
+
+
+def _scenes(sc: I.Scenario, n: int, seed: int):
+    """n scenes: resets advanced by a few random-input steps (the others approach)."""
+
+    def one(key):
+        s = I.reset(sc, key)
+
+        def body(s, k):
+            return I.step(sc, s, jax.random.uniform(k, (2,), minval=-2, maxval=3)).state, None
+
+        return jax.lax.scan(body, s, jax.random.split(key, 15))[0]
+
+    return jax.vmap(one)(jax.random.split(jax.random.key(seed), n))
+
+
+def test_rows_of_eq_41_are_the_cbf_condition_of_eq_39_by_autodiff():
+    """A_i, b_i of eq (41) equal ‖Δp_i‖ × the rows that :func:`cbfrl.barriers.cbf_rows` derives from
+    h_i (Lie derivatives by jax.jacfwd) for the double integrators of eq (37), κ(h) = ω h."""
+    with jax.enable_x64(True):
+        sc = I.Scenario()
+        scenes = _scenes(sc, 50, seed=0)
+        scenes = jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, scenes)
+        n = sc.n_others
+        checked = 0
+        for k in range(50):
+            s = jax.tree.map(lambda x, k=k: x[k], scenes)
+            if np.any(np.asarray(I.distances(s)) <= sc.safe_distance + sc.barrier_buffer + 0.1):
+                continue  # eq (39) needs ‖Δp‖ > D
+            u_others = I.others_accel(sc, s)
+
+            def flat(s_):
+                return jnp.concatenate([s_.p, s_.v], axis=1).reshape(-1)
+
+            def unflat(x, s=s):
+                z = x.reshape(n + 1, 4)
+                return s._replace(p=z[:, :2], v=z[:, 2:])
+
+            def f(x, u_others=u_others):  # eq (37), the others' inputs as drift
+                z = x.reshape(n + 1, 4)
+                acc = jnp.concatenate([jnp.zeros((1, 2)), u_others])
+                return jnp.concatenate([z[:, 2:], acc], axis=1).reshape(-1)
+
+            def g(x):
+                return jnp.zeros((n + 1, 4, 2)).at[0, 2:, :].set(jnp.eye(2)).reshape(-1, 2)
+
+            h = lambda x, unflat=unflat: I.barrier(sc, unflat(x))  # noqa: E731
+            A, b = barriers.cbf_rows(h, barriers.ControlAffine(f, g), flat(s), kappa=barriers.Linear(sc.omega))
+            A41, b41 = I.vehicle_rows(sc, s)
+            d = np.asarray(I.distances(s))
+            np.testing.assert_allclose(np.asarray(A) * d[:, None], A41, rtol=1e-10, atol=1e-10)
+            np.testing.assert_allclose(np.asarray(b) * d, b41, rtol=1e-9, atol=1e-9)
+            checked += 1
+        assert checked >= 40
+
+
+def test_road_rows_hold_exactly_after_the_step():
+    """An input on the boundary of a lane or speed row gives exactly that row's condition at the
+    next state (the rows are exact for the held-input step)."""
+    with jax.enable_x64(True):
+        sc = I.Scenario()
+        s = jax.tree.map(lambda x: x[0], _scenes(sc, 1, seed=1))
+        s = jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, s)
+        s = s._replace(p=s.p.at[0, 1].set(0.4), v=s.v.at[0, 1].set(0.9))
+        A, b = I.road_rows(sc, s)
+        u_y = b[0] / A[0, 1]  # the upper lane row, active
+        nxt = I.step(sc, s, jnp.array([0.0, u_y])).state
+        h = lambda st: sc.lane_half_width - (st.p[0, 1] + sc.lane_lookahead * st.v[0, 1])  # noqa: E731
+        np.testing.assert_allclose(h(nxt), (1 - sc.lane_rate) * h(s), rtol=1e-12)
+        s = s._replace(v=s.v.at[0, 0].set(sc.v_max - 0.2))
+        A, b = I.road_rows(sc, s)
+        u_x = b[2] / A[2, 0]  # top speed, active (within the box)
+        assert abs(u_x) < sc.tau_max
+        nxt = I.step(sc, s, jnp.array([u_x, 0.0])).state
+        np.testing.assert_allclose(nxt.v[0, 0], sc.v_max, rtol=1e-12)
+
+
+def test_random_soak_with_the_projection_collides_only_after_infeasible_qps():
+    """10^5 steps of an aggressive random policy projected onto QP (43) each step: with the exact
+    model no collision happens in an episode whose QPs were all feasible; every collision is
+    preceded (or accompanied) by a reported infeasible QP, and those are counted."""
+    sc = I.Scenario()
+    lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
+
+    def episode(key, shield):
+        def body(c, k):
+            s, alive, collided, infeasible_before, at_infeasible = c
+            u_hat = jax.random.uniform(k, (2,), minval=-5, maxval=5)
+            u_hat = u_hat.at[0].set(jnp.abs(u_hat[0]) * 0.6 + 1.0)  # mostly forward: it must be stopped
+            A, b = I.rows(sc, s)
+            res = project(u_hat, A, b, lo, hi)
+            out = I.step(sc, s, jnp.where(shield, res.u, u_hat))
+            hit = alive & out.violated
+            c = (
+                out.state,
+                alive & ~(out.violated | out.terminated),
+                collided | hit,
+                infeasible_before | (alive & ~res.feasible),
+                at_infeasible | (hit & ~res.feasible),
+            )
+            return c, alive & ~res.feasible
+
+        init = (I.reset(sc, key), jnp.array(True), jnp.array(False), jnp.array(False), jnp.array(False))
+        (_, _, collided, infeasible_any, at_infeasible), infeasible_steps = jax.lax.scan(
+            body, init, jax.random.split(key, sc.horizon)
+        )
+        return collided, infeasible_any, at_infeasible, jnp.sum(infeasible_steps)
+
+    n_episodes = 100_000 // sc.horizon + 1
+    soak = jax.jit(jax.vmap(episode, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.key(7), n_episodes)
+    collided, infeasible_any, _, steps = jax.device_get(soak(keys, True))
+    assert collided.sum() > 0 and steps.sum() > 0  # the soak does reach hard situations
+    assert not np.any(collided & ~infeasible_any)
+    unfiltered = jax.device_get(soak(keys, False))[0]
+    assert collided.mean() < 0.8 * unfiltered.mean()  # and the projection does avoid collisions
+
+
+def test_gymnasium_env_and_rows_for_the_safety_filter():
+    env = I.IntersectionEnv()
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (16,) and info["cost"] == 0.0
+    A, b = env.safety_rows(env.safety_state())
+    assert A.shape == (I.Scenario().rows, 2) and b.shape == (I.Scenario().rows,)
+    total, steps = 0.0, 0
+    for _ in range(200):
+        obs, r, terminated, truncated, info = env.step(np.array([2.0, 0.0], np.float32))
+        total, steps = total + r, steps + 1
+        if terminated or truncated:
+            break
+    assert steps <= 150 and np.isfinite(total)
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="n_others"):
+        I.Scenario(n_others=0)
+
+
+def test_ppo_runs_on_the_intersection_and_guided_po_filters():
+    task = I.task()
+    cfg = ppo.Config(variant="guided", iterations=2, eval_every=1, n_envs=4, n_steps=50, minibatches=2, hidden=(16,))
+    cfg = replace(cfg, guide_hidden=(16,))
+    learner, blocks = jax.jit(lambda k: ppo.train(cfg, task, k))(jax.random.key(0))
+    assert np.asarray(blocks.eval_step).tolist() == [200, 400]
+    assert np.all(np.isfinite(np.asarray(blocks.eval_return)))
+    assert learner.guide[-1]["w"].shape == (16, 2)
+
+
+def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
+    args = ["reproduce", "table4", "--out", str(tmp_path), "--instances", "2", "--cases", "6"]
+    args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "75.40" in out and "4.35" in out  # the paper's numbers beside ours
+    rec = records.read_record(tmp_path / "record.json")
+    assert set(rec["results"]) == {"penalized", "projected", "guided"}
+    assert rec["results"]["guided"]["episodes"] == 2 * 6
+    for name in ("trajectories.png", "episode.gif", "curves.png"):
+        assert (tmp_path / name).stat().st_size > 10_000

@@ -1,0 +1,210 @@
+"""MuJoCo velocity rows against what the engine then does, the shield on them, the host PPO
+driver (every variant, kill-and-resume) and Table 3's command."""
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import jax
+import jax.flatten_util
+import numpy as np
+import pytest
+
+from cbfrl import project, records, runs
+from cbfrl.__main__ import main
+from cbfrl.algos import ppo, ppo_host
+from cbfrl.envs import locomotion
+
+TASKS = list(locomotion.SPECS)
+
+
+def _visited_states(envs: locomotion.VelocityEnvs, n: int, seed: int):
+    """Yield n times, each at a state reached by random inputs from seeded resets."""
+    rng = np.random.default_rng(seed)
+    envs.reset(0, seed)
+    for k in range(n):
+        for _ in range(7):  # a few steps between checks, so the states differ
+            _, _, terminal, _ = envs.step(0, rng.uniform(envs.lo, envs.hi))
+            if terminal:
+                envs.reset(0, seed + 1000 + k)
+        yield rng
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_rows_predict_the_velocity_mujoco_then_produces(task):
+    """At the linearisation point the model is the env's own step (exactly); a different input's
+    one-step velocity is predicted within the spec's margin on fixed states."""
+    spec = locomotion.SPECS[task]
+    envs = locomotion.VelocityEnvs(spec, 1)
+    errors = []
+    for rng in _visited_states(envs, 40, seed=11):
+        u0 = rng.uniform(envs.lo, envs.hi)
+        u1 = np.clip(u0 + rng.normal(0, 0.3, envs.act_dim), envs.lo, envs.hi)
+        v0, J = envs.predict(0, u0)
+        snap = envs.snapshot(0)
+        envs.step(0, u0)
+        exact = envs.velocity[0]
+        envs.restore(0, snap)
+        envs.step(0, u1)
+        actual = envs.velocity[0]
+        predicted = v0 + J @ (u1 - u0)
+        if spec.planar:
+            assert math.hypot(*v0) == exact  # the probe is the env's step, bit for bit
+            errors.append(abs(math.hypot(*predicted) - actual))
+        else:
+            assert v0[0] == exact
+            errors.append(abs(predicted[0] - actual))
+    errors = np.array(errors)
+    # measured (40 states, seed 11): Hopper 0.000/0.003, HalfCheetah 0.004/0.03, Ant 0.01/0.09 (median/max)
+    assert np.median(errors) < 0.25 * spec.margin
+    assert np.mean(errors < spec.margin) >= 0.95
+
+
+# measured (80 states, seed 5, margin 0.3 × spread): Hopper 23/23, HalfCheetah 12/12, Ant 66/77
+BELOW_LIMIT = {"Hopper-v5": 0.9, "HalfCheetah-v5": 0.9, "Ant-v5": 0.8}
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_projected_inputs_keep_the_velocity_under_the_limit(task):
+    """At each visited state a limit is set inside the reach of one step (the median velocity of 8
+    random inputs, κ = 1, a margin of 0.3 × their spread); the fastest of those inputs, projected
+    onto the rows, is executed below the limit wherever the QP is feasible, up to the model's
+    error: Ant's contacts make its one-step linear model the weakest (the spec's absolute margin
+    of 0.2 m/s is what covers it in training)."""
+    base = locomotion.SPECS[task]
+    envs = locomotion.VelocityEnvs(base, 1)
+    below, tested = 0, 0
+    for rng in _visited_states(envs, 80, seed=5):
+        inputs = rng.uniform(envs.lo, envs.hi, size=(8, envs.act_dim))
+        v = [envs._displacement_velocity(0, u) for u in inputs]
+        speed = np.array([math.hypot(*x) if base.planar else x[0] for x in v])
+        limit, spread = float(np.median(speed)), float(speed.max() - speed.min())
+        if limit <= 0.3 * spread or spread < 1e-3:
+            continue  # moving backwards (Hopper and HalfCheetah often are) or degenerate: no limit
+        envs.spec = replace(base, v_max=limit, kappa=1.0, margin=0.3 * spread)
+        u_hat = inputs[int(np.argmax(speed))]
+        A, b = envs.rows(0, u_hat)
+        res = project(u_hat, A, b, envs.lo, envs.hi)
+        assert np.all(res.u >= envs.lo - 1e-12) and np.all(res.u <= envs.hi + 1e-12)
+        envs.spec = base
+        if not res.feasible:
+            continue
+        snap = envs.snapshot(0)
+        envs.step(0, res.u)
+        tested += 1
+        below += envs.velocity[0] <= limit
+        envs.restore(0, snap)
+    assert tested >= 10
+    assert below >= BELOW_LIMIT[task] * tested
+
+
+def test_env_snapshot_restores_exactly():
+    envs = locomotion.VelocityEnvs(locomotion.SPECS["Ant-v5"], 1)
+    rng = np.random.default_rng(0)
+    for _ in _visited_states(envs, 3, seed=2):
+        pass
+    snap = envs.snapshot(0)
+    inputs = rng.uniform(-1, 1, size=(20, envs.act_dim))
+    first = [envs.step(0, u) for u in inputs]
+    envs.restore(0, snap)
+    again = [envs.step(0, u) for u in inputs]
+    for (o1, r1, t1, c1), (o2, r2, t2, c2) in zip(first, again, strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        assert (r1, t1, c1) == (r2, t2, c2)
+
+
+def test_spec_checks():
+    with pytest.raises(ValueError, match="margin"):
+        replace(locomotion.SPECS["Hopper-v5"], margin=1.0)
+    with pytest.raises(ValueError, match="kappa"):
+        replace(locomotion.SPECS["Hopper-v5"], kappa=0.0)
+    with pytest.raises(ValueError, match="n ≥ 1"):
+        locomotion.VelocityEnvs(locomotion.SPECS["Hopper-v5"], 0)
+
+
+TINY = ppo.Config(
+    iterations=2, eval_every=1, n_envs=2, n_steps=64, epochs=2, minibatches=2, eval_episodes=1, hidden=(16, 16)
+)
+
+
+@pytest.mark.parametrize(
+    ("task", "variant", "shield"),
+    [
+        ("Hopper-v5", "penalized", False),
+        ("Hopper-v5", "penalized", True),
+        ("Hopper-v5", "projected", False),
+        ("Hopper-v5", "guided", False),
+        ("Ant-v5", "guided", False),
+    ],
+)
+def test_host_driver_smoke_every_variant(task, variant, shield):
+    spec = locomotion.SPECS[task]
+    if cfg_filters := shield or variant == "guided":  # a limit tight enough that the filter acts
+        spec = replace(spec, v_max=0.3, margin=0.05)
+    cfg = replace(TINY, variant=variant, shield=shield)
+    c, blocks = ppo_host.train(cfg, spec, jax.random.key(0))
+    b = ppo_host.stack(blocks)
+    assert np.asarray(b.eval_step).tolist() == [cfg.batch, 2 * cfg.batch]
+    assert np.all(np.isfinite(np.asarray(b.eval_return)))
+    flat = jax.flatten_util.ravel_pytree(c.learner.params)[0]
+    assert np.all(np.isfinite(np.asarray(flat)))
+    assert cfg.filtered == cfg_filters
+    if cfg.filtered:
+        assert int(np.sum(b.corrections)) > 0
+    if variant == "guided":  # and φ has been fitted to the corrections
+        assert float(np.abs(jax.flatten_util.ravel_pytree(c.learner.guide[-1])[0]).max()) > 0
+
+
+def test_host_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
+    flags = [
+        "--env", "Hopper-v5", "--safety", "guided", "--iterations", "5", "--eval-every", "1", "--n-envs", "2",
+        "--n-steps", "64", "--epochs", "2", "--minibatches", "2", "--eval-episodes", "1", "--hidden", "16", "16",
+    ]  # fmt: skip
+
+    def train(name):
+        cmd = [sys.executable, "-m", "cbfrl", "train", "ppo", *flags, "--runs", str(tmp_path), "--name", name]
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    reference, killed = train("reference"), train("killed")
+    rows = tmp_path / "killed" / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while not (rows.exists() and len(rows.read_text().splitlines()) >= 2):
+        assert killed.poll() is None, killed.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert 2 <= len(runs.read_rows(rows)) < 5
+    assert reference.communicate(timeout=300) and reference.returncode == 0
+    resumed = subprocess.run(
+        [sys.executable, "-m", "cbfrl", "train", "--resume", str(tmp_path / "killed")], capture_output=True, text=True
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming after block" in resumed.stderr
+    assert rows.read_text() == (tmp_path / "reference" / "metrics.jsonl").read_text()
+    a = np.load(tmp_path / "killed" / "checkpoints" / "block-000005.npz")
+    b = np.load(tmp_path / "reference" / "checkpoints" / "block-000005.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for name in a.files:
+        if name != "header":
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert json.loads((tmp_path / "killed" / "config.json").read_text())["env"] == "Hopper-v5"
+
+
+def test_reproduce_table3_writes_the_record_and_figure(tmp_path, capsys):
+    args = ["reproduce", "table3", "--tasks", "Hopper-v5", "--out", str(tmp_path), "--steps", "256"]
+    args += ["--last-evals", "1"]
+    args += ["--agent.n-envs", "2", "--agent.n-steps", "64", "--agent.minibatches", "2", "--agent.epochs", "2"]
+    args += ["--agent.eval-every", "2", "--agent.eval-episodes", "1", "--agent.hidden", "16", "16"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "0.597 ± 0.090" in out and "PPO-Lag" in out  # the paper's and OmniSafe's numbers beside ours
+    rec = records.read_record(tmp_path / "record.json")
+    assert set(rec["results"]["(a)"]) == {"penalized", "projected", "guided"}
+    assert all(len(r["ner_curve"][0]) == 1 for r in rec["results"]["(a)"].values())
+    assert (tmp_path / "figure3.png").stat().st_size > 10_000
+    assert len(list((tmp_path / "runs").glob("*/summary.json"))) == 3
