@@ -27,9 +27,40 @@ jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cbfrl  # noqa: E402
-from tests.qp_instances import generate  # noqa: E402
+from cbfrl.envs import intersection  # noqa: E402
+from tests.qp_instances import Instances, generate  # noqa: E402
 
 FAMILIES = [(1, 1), (2, 4), (2, 16), (6, 8), (8, 20)]
+
+
+def intersection_instances(n: int, seed: int = 0) -> Instances:
+    """QP (43) of the intersection at n visited scenes (d = 2, m = 3 vehicles + 4 road rows), the
+    feasible ones: each scene is a reset advanced by 0-40 random-input steps, û a random input."""
+    sc = intersection.Scenario()
+
+    def one(key):
+        k_steps, k_len, k_u = jax.random.split(key, 3)
+        s = intersection.reset(sc, key)
+        length = jax.random.randint(k_len, (), 0, 40)
+
+        def body(s, x):
+            k, i = x
+            nxt = intersection.step(sc, s, jax.random.uniform(k, (2,), minval=-1, maxval=2)).state
+            return jax.tree.map(lambda a, b: jax.numpy.where(i < length, a, b), nxt, s), None
+
+        s = jax.lax.scan(body, s, (jax.random.split(k_steps, 40), jax.numpy.arange(40)))[0]
+        A, b = intersection.rows(sc, s)
+        return jax.random.uniform(k_u, (2,), minval=-sc.tau_max, maxval=sc.tau_max), A, b
+
+    pool = 4 * n
+    u_hat, A, b = (np.asarray(x) for x in jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(seed), pool)))
+    box = np.full((pool, 2), sc.tau_max)
+    # feasible ones only, so that every reference solves the same problem (random driving makes
+    # about half of the scenes infeasible)
+    keep = np.flatnonzero(np.asarray(cbfrl.project(u_hat, A, b, -box, box).feasible))[:n]
+    if len(keep) < n:
+        raise RuntimeError(f"only {len(keep)} of {pool} intersection scenes are feasible; need {n}")
+    return Instances(u_hat[keep], A[keep], b[keep], -box[keep], box[keep], np.zeros(len(keep), int))
 
 
 def ref_daqp(inst, idx):
@@ -132,7 +163,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096, 65536])
     parser.add_argument("--ref-problems", type=int, default=2000, help="problems each reference solves per cell")
-    parser.add_argument("--families", type=str, nargs="+", default=[f"{d},{m}" for d, m in FAMILIES])
+    parser.add_argument(
+        "--families",
+        type=str,
+        nargs="+",
+        default=[*(f"{d},{m}" for d, m in FAMILIES), "intersection"],
+        help="d,m of random instances, or 'intersection' (QP 43 at visited scenes of the case study)",
+    )
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'on-device':>9} {'ours /s':>10}"
@@ -141,9 +178,12 @@ def main() -> None:
     print(header)
     rows = []
     for fam in args.families:
-        d, m = map(int, fam.split(","))
+        d, m = (2, intersection.Scenario().rows) if fam == "intersection" else map(int, fam.split(","))
         for batch in args.batches:
-            inst = generate(rng, batch, d, m, kinds=("random",))
+            if fam == "intersection":
+                inst = intersection_instances(batch)
+            else:
+                inst = generate(rng, batch, d, m, kinds=("random",))
             repeats = 200 if batch == 1 else (20 if batch <= 4096 else 5)
             host_args = (inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
             if batch == 1:  # one problem as a user passes it, (d,), (m, d), (m,): the host path
@@ -163,7 +203,8 @@ def main() -> None:
                     ref_u = x
             fastest = min(per.values())
             err = float(np.abs(u[idx] - ref_u).max())
-            line = f"{f'({d}, {m})':>8} {batch:>6} {ours * 1e6:>9.3f} {ours_dev * 1e6:>9.3f} {1 / ours:>10.3g}"
+            label = "intersect" if fam == "intersection" else f"({d}, {m})"
+            line = f"{label:>8} {batch:>6} {ours * 1e6:>9.3f} {ours_dev * 1e6:>9.3f} {1 / ours:>10.3g}"
             line += "".join(f" {per[name] * 1e6:>12.2f}" for name in REFERENCES)
             line += f" {fastest / ours:>8.1f}x {fastest / ours_dev:>8.1f}x {err:>9.1e}"
             print(line, flush=True)

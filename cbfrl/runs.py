@@ -38,7 +38,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 
 from cbfrl import metrics, records
 from cbfrl.algos import dqn, ppo, ppo_host, qlearning
-from cbfrl.envs import control, locomotion, toy
+from cbfrl.envs import control, intersection, locomotion, toy
 
 RUN_FORMAT = "cbfrl.run"
 CHECKPOINT_FORMAT = "cbfrl.checkpoint"
@@ -58,7 +58,12 @@ CONFIGS = {"dqn": dqn.Config, "ppo": ppo.Config, "qlearning": qlearning.Config}
 """The algorithms of ``cbfrl train`` and their config classes."""
 
 ControlId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1"]
-PPOId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1", "Hopper-v5", "HalfCheetah-v5", "Ant-v5"]
+PPOId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1", "Intersection", "Hopper-v5", "HalfCheetah-v5", "Ant-v5"]
+PPO_TASKS: dict[str, Callable[[], control.Task | control.ContinuousTask]] = {
+    **CONTROL_TASKS,
+    "Intersection": intersection.task,
+}
+"""The JAX-native tasks ``cbfrl train ppo`` knows (the MuJoCo ones are in ``locomotion.SPECS``)."""
 ToyId = Literal["MDP-1", "MDP-2", "MDP-3"]
 
 
@@ -81,7 +86,7 @@ class Run:
     def __post_init__(self):
         if self.algo not in CONFIGS:
             raise ValueError(f"algo must be one of {sorted(CONFIGS)}, got {self.algo!r}")
-        envs = {"qlearning": TOY_MDPS, "dqn": tuple(CONTROL_TASKS)}.get(self.algo, (*CONTROL_TASKS, *locomotion.SPECS))
+        envs = {"qlearning": TOY_MDPS, "dqn": tuple(CONTROL_TASKS)}.get(self.algo, (*PPO_TASKS, *locomotion.SPECS))
         if self.env not in envs:
             raise ValueError(f"env {self.env!r} is not one {self.algo} runs on; choose from {sorted(envs)}")
         want = CONFIGS[self.algo]
@@ -168,7 +173,7 @@ def _jitted_block(algo: str, env: str, config) -> Callable:
         return jax.jit(lambda c, k: qlearning.block(config, mdp, c, k))
     if env in locomotion.SPECS:  # a host loop over MuJoCo envs around jitted act and update
         return ppo_host.make_block(config, locomotion.SPECS[env])
-    task = CONTROL_TASKS[env]()
+    task = (CONTROL_TASKS if algo == "dqn" else PPO_TASKS)[env]()
     module = dqn if algo == "dqn" else ppo
     return jax.jit(lambda c, k: module.block(config, task, c, k))
 
@@ -205,7 +210,7 @@ def _program(run: Run) -> _Program:
         if run.env in locomotion.SPECS:
             init = ppo_host.init(cfg, locomotion.SPECS[run.env], key)
             return _Program(_host(init), step, ppo_host.block_keys(cfg, key), ppo_row)
-        task = CONTROL_TASKS[run.env]()
+        task = PPO_TASKS[run.env]()
         return _Program(_host(ppo.init(cfg, task, key)), step, ppo.block_keys(cfg, key), ppo_row)
 
     mdp, cfg = toy.paper_mdp(TOY_MDPS.index(run.env) + 1), run.config

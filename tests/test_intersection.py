@@ -1,6 +1,7 @@
 """The intersection (§5.4): rows of eq (41) against autodiff of the barrier (39), the road rows,
 the projection's safety on a random soak, the Gymnasium env, and Table 4's command."""
 
+import json
 from dataclasses import replace
 
 import jax
@@ -159,6 +160,7 @@ def test_ppo_runs_on_the_intersection_and_guided_po_filters():
     assert learner.guide[-1]["w"].shape == (16, 2)
 
 
+@pytest.mark.slow  # about 3 minutes here: twelve programs to compile (3 trainings, 9 test drives)
 def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
     args = ["reproduce", "table4", "--out", str(tmp_path), "--instances", "2", "--cases", "6"]
     args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16"]
@@ -170,3 +172,12 @@ def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
     assert rec["results"]["guided"]["episodes"] == 2 * 6
     for name in ("trajectories.png", "episode.gif", "curves.png"):
         assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_cbfrl_train_ppo_on_the_intersection_writes_a_run(tmp_path):
+    flags = ["train", "ppo", "--env", "Intersection", "--safety", "projected", "--iterations", "2", "--eval-every", "1"]
+    flags += ["--n-envs", "2", "--n-steps", "50", "--minibatches", "2", "--hidden", "16", "--runs", str(tmp_path)]
+    assert main(flags) == 0
+    rows = [json.loads(line) for line in (tmp_path / "ppo-Intersection-projected-s0" / "metrics.jsonl").open()]
+    assert [r["step"] for r in rows] == [100, 200]
+    assert all(np.isfinite(r["eval_return"]) for r in rows)

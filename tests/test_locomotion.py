@@ -3,10 +3,8 @@ driver (every variant, kill-and-resume) and Table 3's command."""
 
 import json
 import math
-import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
 
 import jax
@@ -18,6 +16,7 @@ from cbfrl import project, records, runs
 from cbfrl.__main__ import main
 from cbfrl.algos import ppo, ppo_host
 from cbfrl.envs import locomotion
+from tests.processes import kill_after_rows
 
 TASKS = list(locomotion.SPECS)
 
@@ -171,13 +170,7 @@ def test_host_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
 
     reference, killed = train("reference"), train("killed")
     rows = tmp_path / "killed" / "metrics.jsonl"
-    deadline = time.monotonic() + 300
-    while not (rows.exists() and len(rows.read_text().splitlines()) >= 2):
-        assert killed.poll() is None, killed.communicate()
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
-    killed.send_signal(signal.SIGKILL)
-    killed.wait()
+    kill_after_rows(killed, rows, 2)
     assert 2 <= len(runs.read_rows(rows)) < 5
     assert reference.communicate(timeout=300) and reference.returncode == 0
     resumed = subprocess.run(

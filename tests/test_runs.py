@@ -2,10 +2,8 @@
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +13,7 @@ import pytest
 from cbfrl import report, runs, sweep
 from cbfrl.__main__ import main
 from cbfrl.algos import ppo, qlearning
+from tests.processes import kill_after_rows
 
 # a small DQN run: 12 blocks of 500 steps, a few seconds after compilation
 DQN_FLAGS = [
@@ -37,14 +36,7 @@ def test_sigkill_mid_run_then_resume_equals_an_uninterrupted_run(tmp_path):
     reference = _train(tmp_path, "reference")
     killed = _train(tmp_path, "killed")
     rows = tmp_path / "killed" / "metrics.jsonl"
-    deadline = time.monotonic() + 300
-    while not (rows.exists() and len(rows.read_text().splitlines()) >= 2):
-        assert killed.poll() is None, killed.communicate()
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
-    killed.send_signal(signal.SIGKILL)
-    killed.wait()
-    assert killed.returncode == -signal.SIGKILL
+    kill_after_rows(killed, rows, 2)
     assert not (tmp_path / "killed" / "summary.json").exists()
     assert 2 <= len(runs.read_rows(rows)) < 12  # it was stopped mid-way
     _, err = reference.communicate(timeout=300)

@@ -40,7 +40,7 @@ PAPER = {
     "acceleration": (1.28, 1.73, 1.65),
     "jerk": (0.16, 0.14, 0.13),
 }
-AGENT = ppo.Config(iterations=60, n_envs=8, n_steps=125, minibatches=5, eval_every=1, eval_episodes=10, hidden=(64, 64))
+AGENT = ppo.Config(iterations=100, n_envs=8, n_steps=125, minibatches=5, eval_every=1, eval_episodes=10)
 """1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""

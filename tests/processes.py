@@ -1,0 +1,18 @@
+"""Helpers for the tests that kill a training process mid-run."""
+
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+
+def kill_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float = 300) -> None:
+    """SIGKILL ``proc`` once ``rows`` (a metrics.jsonl) has ``n`` lines; fail if it ends first."""
+    deadline = time.monotonic() + timeout
+    while not (rows.exists() and len(rows.read_text().splitlines()) >= n):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
