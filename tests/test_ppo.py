@@ -167,3 +167,6 @@ def test_guided_po_on_cart_pole_never_violates_and_its_compensator_takes_over_th
     shielded = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, shield=True), task, k)[1]))(keys)
     assert np.asarray(guided.cost).sum() == 0 and np.asarray(guided.infeasible).sum() == 0
     assert 0 < np.asarray(guided.corrections).sum() < 0.5 * np.asarray(shielded.corrections).sum()
+    # β is Penalized-PO's alone: the projected steps (KL ≈ δ) must not keep doubling it
+    np.testing.assert_array_equal(np.asarray(guided.kl_coef), base.kl_coef)
+    assert np.all(np.asarray(shielded.kl_coef) <= ppo.KL_COEF_MAX)

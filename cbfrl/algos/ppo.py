@@ -13,8 +13,9 @@ jitted :func:`update`, and act through the same :func:`act` and :func:`deploy`.
 * **Projected-PO**: the policy moves by the two-step update of eq (7)-(8) in closed form (36)
   (:func:`projected_policy_step`, :func:`cbfrl.safety.projected_step`): the natural-gradient
   reward step to the trust region δ, then the KL projection onto the linearised expected CBF
-  condition of the policy's mean input. The value network is fitted by Adam as in PPO; the
-  learning reward is r (no penalty).
+  condition of the policy's mean input (by default PCPO's form on its violation, which pulls a
+  violated condition back; the paper's c = 0 form is an option, see :class:`Config`). The value
+  network is fitted by Adam as in PPO; the learning reward is r (no penalty).
 * **Guided-PO** (eq 32-34): the deployed input is ``u = u_RL + φ_k(s) + u_CBF(s, u_RL + φ_k(s))``,
   where φ_k, a small regression network, holds the CBF compensations accumulated so far: after
   each iteration it is fitted to ``φ_k(s) + u_CBF`` on the rollout's states (eq 32's sum, as a
@@ -49,6 +50,8 @@ from cbfrl.projection import project
 
 Array = jax.Array
 SPI_WINDOW = 100
+KL_COEF_MAX = 1e6
+"""β of the adaptive KL penalty never grows beyond this (a float32-safe bound)."""
 
 
 @dataclass(frozen=True)
@@ -326,7 +329,8 @@ def projected_policy_step(config: Config, params: Params, normalizer: Normalizer
     flat policy parameters θ = (μ-network, log σ), from ``batch = (obs, a, log π_old, μ_old, Â)``:
 
     * μ1 = ∇θ E[ρ Â] at θᵏ (the surrogate advantage, Â normalised);
-    * μ2 = ∇θ E_s[min_j (b_j(s) − A_j(s) (μθ(s) + offset(s)))]: the expected CBF condition of the
+    * μ2 = ∇θ E_s[min_j (b_j(s) − A_j(s) (μθ(s) + offset(s)))] (``condition="margin"``; with
+      "violation", of its negative part): the expected CBF condition of the
       policy's mean input (Guided-PO: the compensated one, offset = φ_k), its worst row at each
       state (rows ``A: [N, m, d]``, ``b: [N, m]``: the nominal model linearised at the proposed input);
     * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
@@ -435,7 +439,9 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array) -> tuple[L
     beta = jnp.where(
         kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
     )
-    beta = jnp.maximum(beta, config.kl_coef_min)
+    # only Penalized-PO uses β; the projected variants' steps of KL ≈ δ > 1.5 × kl_target would
+    # double it every iteration, to infinity (measured: 2.7e36 after 140 iterations)
+    beta = jnp.clip(beta, config.kl_coef_min, KL_COEF_MAX) if config.variant == "penalized" else c.kl_coef
     # the normaliser moves after the update, so the update saw the statistics the rollout used
     normalizer = update_normalizer(c.normalizer, flat[0])
     return Learner(params, opt_state, normalizer, beta, guide, guide_opt), kl
