@@ -134,12 +134,10 @@ TINY = ppo.Config(
     ("task", "variant", "shield"),
     [
         ("Hopper-v5", "penalized", False),
-        ("Hopper-v5", "penalized", True),
         ("Hopper-v5", "projected", False),
-        ("Hopper-v5", "guided", False),
         ("Ant-v5", "guided", False),
     ],
-)
+)  # Hopper's Guided-PO (filtered) runs in the kill-and-resume test below
 def test_host_driver_smoke_every_variant(task, variant, shield):
     spec = locomotion.SPECS[task]
     if cfg_filters := shield or variant == "guided":  # a limit tight enough that the filter acts
@@ -188,6 +186,7 @@ def test_host_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
     assert json.loads((tmp_path / "killed" / "config.json").read_text())["env"] == "Hopper-v5"
 
 
+@pytest.mark.slow  # about 1.5 minutes here: three MuJoCo runs in fresh processes, each compiling
 def test_reproduce_table3_writes_the_record_and_figure(tmp_path, capsys):
     args = ["reproduce", "table3", "--tasks", "Hopper-v5", "--out", str(tmp_path), "--steps", "256"]
     args += ["--last-evals", "1"]
