@@ -91,7 +91,7 @@ def test_road_rows_hold_exactly_after_the_step():
 
 
 def test_random_soak_with_the_projection_collides_only_after_infeasible_qps():
-    """10^5 steps of an aggressive random policy projected onto QP (43) each step: with the exact
+    """At least 10^5 executed steps of an aggressive random policy projected onto QP (43) each step: with the exact
     model no collision happens in an episode whose QPs were all feasible; every collision is
     preceded (or accompanied) by a reported infeasible QP, and those are counted."""
     sc = I.Scenario()
@@ -113,18 +113,18 @@ def test_random_soak_with_the_projection_collides_only_after_infeasible_qps():
                 infeasible_before | (alive & ~res.feasible),
                 at_infeasible | (hit & ~res.feasible),
             )
-            return c, alive & ~res.feasible
+            return c, (alive & ~res.feasible, alive)
 
         init = (I.reset(sc, key), jnp.array(True), jnp.array(False), jnp.array(False), jnp.array(False))
-        (_, _, collided, infeasible_any, at_infeasible), infeasible_steps = jax.lax.scan(
+        (_, _, collided, infeasible_any, at_infeasible), (infeasible_steps, alive) = jax.lax.scan(
             body, init, jax.random.split(key, sc.horizon)
         )
-        return collided, infeasible_any, at_infeasible, jnp.sum(infeasible_steps)
+        return collided, infeasible_any, at_infeasible, jnp.sum(infeasible_steps), jnp.sum(alive)
 
-    n_episodes = 100_000 // sc.horizon + 1
     soak = jax.jit(jax.vmap(episode, in_axes=(0, None)))
-    keys = jax.random.split(jax.random.key(7), n_episodes)
-    collided, infeasible_any, _, steps = jax.device_get(soak(keys, True))
+    keys = jax.random.split(jax.random.key(7), 2500)  # episodes end early: 2500 of them make 10^5 steps
+    collided, infeasible_any, _, steps, executed = jax.device_get(soak(keys, True))
+    assert executed.sum() >= 100_000
     assert collided.sum() > 0 and steps.sum() > 0  # the soak does reach hard situations
     assert not np.any(collided & ~infeasible_any)
     unfiltered = jax.device_get(soak(keys, False))[0]
