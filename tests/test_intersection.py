@@ -90,10 +90,10 @@ def test_road_rows_hold_exactly_after_the_step():
         np.testing.assert_allclose(nxt.v[0, 0], sc.v_max, rtol=1e-12)
 
 
-def test_random_soak_with_the_projection_collides_only_after_infeasible_qps():
-    """At least 10^5 executed steps of an aggressive random policy projected onto QP (43) each step: with the exact
-    model no collision happens in an episode whose QPs were all feasible; every collision is
-    preceded (or accompanied) by a reported infeasible QP, and those are counted."""
+def test_random_soak_with_the_projection_collides_only_on_infeasible_qps():
+    """At least 10^5 executed steps of an aggressive random policy projected onto QP (43) each
+    step: with the exact model every collision happens on a step whose QP was reported infeasible
+    (the least-violation input was executed), and those steps are counted."""
     sc = I.Scenario()
     lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
 
@@ -123,10 +123,12 @@ def test_random_soak_with_the_projection_collides_only_after_infeasible_qps():
 
     soak = jax.jit(jax.vmap(episode, in_axes=(0, None)))
     keys = jax.random.split(jax.random.key(7), 2500)  # episodes end early: 2500 of them make 10^5 steps
-    collided, infeasible_any, _, steps, executed = jax.device_get(soak(keys, True))
+    collided, infeasible_any, at_infeasible, steps, executed = jax.device_get(soak(keys, True))
     assert executed.sum() >= 100_000
     assert collided.sum() > 0 and steps.sum() > 0  # the soak does reach hard situations
     assert not np.any(collided & ~infeasible_any)
+    # measured: 896 collisions in 129,901 steps, every one on a step whose QP was infeasible
+    assert np.all(at_infeasible[collided])
     unfiltered = jax.device_get(soak(keys, False))[0]
     assert collided.mean() < 0.8 * unfiltered.mean()  # and the projection does avoid collisions
 
