@@ -32,6 +32,7 @@ from cbfrl.algos import ppo
 from cbfrl.envs import intersection
 from cbfrl.experiments import Cells
 
+Array = jax.Array
 VARIANTS = ("penalized", "projected", "guided")
 # Table 4 of the paper: Penalized / Projected / Guided.
 PAPER = {
@@ -86,9 +87,6 @@ class Drive(NamedTuple):
     """``[H, N+1, 2]`` positions (frozen after the episode ends)."""
     alive: Array
     """``[H]`` the step belongs to the episode."""
-
-
-Array = jax.Array
 
 
 def drive(config: ppo.Config, sc: intersection.Scenario, learner: ppo.Learner, key: Array) -> Drive:
