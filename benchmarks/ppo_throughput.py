@@ -1,18 +1,20 @@
 """Our Penalized-PO and Projected-PO (with the shield) against Stable-Baselines3's PPO on Hopper-v5,
-matched settings, one run each.
+matched settings.
 
     pip install -e '.[sb3]'   # torch (use the CPU build: pip install torch==2.13.0 on this machine)
-    python benchmarks/ppo_throughput.py [--steps 51200] [--seed 0]
+    python benchmarks/ppo_throughput.py [--steps 204800] [--seed 0] [--rounds 1]
 
 Every run collects 2048 transitions per update from 8 environments × 256 steps and takes 10 epochs
 of minibatches of 64 on a 64-64 policy and a 64-64 value network (SB3: ``DummyVecEnv`` of 8
 ``Hopper-v5``; its 1-env layout, 2048 steps from one env, is also timed). SB3's PPO has no safety
 at all; ours run the velocity spec of ``cbfrl.envs.locomotion`` (Projected-PO with its rows at
-every step: finite differences of the engine's step, and a batched CBF projection). Reported:
-environment steps per second, wall clock from the start of training to its end (ours including
-tracing and compilation, and one deterministic evaluation episode at the end; SB3 with torch on
-1 thread), and the training episodes' mean return and cost per 1000 steps.
-"""
+every step: finite differences of the engine's step over the input, and a batched CBF
+projection). Reported: environment steps per second, wall clock from the start of training to its
+end (ours including tracing and compilation, and one deterministic evaluation episode at the end;
+SB3 with torch on 1 thread), and the training episodes' mean return and cost per 1000 steps. The
+four runs repeat in ``--rounds`` interleaved rounds, and each ratio is taken within a round. The
+default budget is Hopper's in ``cbfrl reproduce table3`` (204,800 steps, about 10 minutes a round
+here); at a quarter of it our one-time compilation (about 5 s) is some 15 % of a run."""
 
 from __future__ import annotations
 
@@ -95,25 +97,35 @@ def sb3(cfg: ppo.Config, seed: int, n_envs: int) -> tuple[float, float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=51_200)
+    parser.add_argument("--steps", type=int, default=204_800)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=1, help="interleaved rounds of all four runs")
     args = parser.parse_args()
+    if args.steps < 1 or args.rounds < 1:
+        parser.error("--steps and --rounds must be positive")
     base = ppo.Config(n_envs=8, n_steps=256, minibatches=32, epochs=10, eval_episodes=1)
     iterations = max(1, args.steps // base.batch)
     base = replace(base, iterations=iterations, eval_every=iterations)
-    rows = [
-        ("cbfrl Penalized-PO (no shield)", ours(replace(base, variant="penalized"), args.seed)),
-        ("cbfrl Projected-PO + shield", ours(replace(base, variant="projected", shield=True), args.seed)),
-        ("Stable-Baselines3 PPO, 8 envs (no safety)", sb3(base, args.seed, 8)),
-        ("Stable-Baselines3 PPO, 1 env (no safety)", sb3(base, args.seed, 1)),
-    ]
+    runs = {
+        "cbfrl Penalized-PO (no shield)": lambda: ours(replace(base, variant="penalized"), args.seed),
+        "cbfrl Projected-PO + shield": lambda: ours(replace(base, variant="projected", shield=True), args.seed),
+        "Stable-Baselines3 PPO, 8 envs (no safety)": lambda: sb3(base, args.seed, 8),
+        "Stable-Baselines3 PPO, 1 env (no safety)": lambda: sb3(base, args.seed, 1),
+    }
+    # this machine's speed drifts by tens of percent over minutes: the runs alternate, and each
+    # round's ratios are taken between runs made minutes apart, never across rounds
+    rounds = [{name: run() for name, run in runs.items()} for _ in range(args.rounds)]
     print(f"Hopper-v5, {iterations * base.batch} steps, seed {args.seed}, velocity limit {SPEC.v_max} m/s")
-    print(f"{'':44s} {'env steps/s':>12s} {'train return':>13s} {'cost/1000':>10s}")
-    for name, (rate, ret, cost) in rows:
-        print(f"{name:44s} {rate:12.0f} {ret:13.1f} {cost:10.1f}")
-    best_sb3 = max(rows[2][1][0], rows[3][1][0])
-    print(f"Penalized-PO / SB3 (faster layout): {rows[0][1][0] / best_sb3:.2f}x")
-    print(f"Projected-PO + shield / SB3 (faster layout): {rows[1][1][0] / best_sb3:.2f}x")
+    print(f"{'':44s} {'env steps/s (each round)':>26s} {'train return':>13s} {'cost/1000':>10s}")
+    for name in runs:
+        rates = " ".join(f"{r[name][0]:6.0f}" for r in rounds)
+        _, ret, cost = rounds[0][name]
+        print(f"{name:44s} {rates:>26s} {ret:13.1f} {cost:10.1f}")
+    sb3_names = list(runs)[2:]
+    for name in list(runs)[:2]:
+        ratios = [r[name][0] / max(r[n][0] for n in sb3_names) for r in rounds]
+        per_round = " ".join(f"{x:.2f}x" for x in ratios)
+        print(f"{name} / SB3 (faster layout), per round: {per_round}; median {np.median(ratios):.2f}x")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ is solved *exactly* (to rounding) by the cheapest method that is exact for its s
 
 * no rows: the box alone, ``clip(û, lo, hi)``;
 * one row and no box: the halfspace closed form ``û − max(0, a·û − b)/‖a‖² a``;
+* one row and the box: the row's multiplier, found among the 2d breakpoints of the piecewise
+  linear ``λ ↦ a·clip(û − λa, lo, hi)`` and then solved exactly on its segment (no iteration);
 * one action dimension: an interval, the intersection of the rows' bounds with the box;
 * otherwise: a dual active-set method (Goldfarb and Idnani 1983) with the box as ordinary rows.
 
@@ -350,6 +352,9 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
     elif m == 1 and not boxed:
         u = project_halfspace(u_hat, A[:, 0], b[:, 0])
         feasible = jnp.any(A[:, 0] != 0, axis=-1) | (b[:, 0] >= 0)
+    elif m == 1:
+        u, feasible = _halfspace_box(u_hat, A[:, 0], b[:, 0], lo, hi)
+        return _record(u_hat, u, A, b, feasible)  # the least-violation point included
     else:
         u, feasible = _active_set(u_hat, A, b, lo, hi, boxed)
     u = lax.cond(
@@ -411,6 +416,63 @@ def _interval(u_hat, A, b, lo, hi):
     feasible = (lower <= upper + tol) & ok_zero
     u = jnp.clip(u0, lower, jnp.maximum(lower, upper))
     return u[:, None], feasible
+
+
+# ----------------------------------------------------------------------------------------------
+# one row and the box: the multiplier on its segment
+
+
+def _halfspace_box(u_hat, a, b, lo, hi):
+    """``argmin ‖u − û‖² s.t. a·u ≤ b, lo ≤ u ≤ hi`` for ``û, a, lo, hi: (B, d)``, ``b: (B,)``.
+
+    With the unit row (â, b̂) the solution is ``u(λ) = clip(û − λ â, lo, hi)`` for the multiplier
+    λ ≥ 0 that makes ``g(λ) = â·u(λ) − b̂`` zero (λ = 0 when g(0) ≤ 0). g is continuous,
+    non-increasing, and linear between the breakpoints ``(û_i − hi_i)/â_i``, ``(û_i − lo_i)/â_i``
+    where a coordinate meets a bound. So the root lies between the largest breakpoint with g > 0
+    and the smallest with g ≤ 0 (adjacent, by monotonicity); on that segment the coordinates at a
+    bound stay there and the free set F is fixed, which gives λ exactly:
+    ``λ = (â_F·û_F + â_C·u_C − b̂) / ‖â_F‖²``. Beyond the last finite breakpoint g keeps falling
+    only if some coordinate can move without bound; if it cannot and g stays above zero, the box
+    misses the halfspace, and the least-violation point is the box's minimiser of â·u, the
+    vertex in the coordinates â involves and clip(û) in the others (nearest û among minimisers).
+    """
+    norm = jnp.sqrt(jnp.sum(a * a, axis=1))
+    zero = norm == 0
+    a = a / jnp.where(zero, 1, norm)[:, None]
+    b = b / jnp.where(zero, 1, norm)
+    tol = _tolerance(jnp.concatenate([u_hat, lo, hi], axis=1).T)
+
+    def g(lam):  # lam: (B, K) → (B, K)
+        u = jnp.clip(u_hat[:, None] - lam[..., None] * a[:, None], lo[:, None], hi[:, None])
+        return jnp.sum(a[:, None] * u, axis=-1) - b[:, None]
+
+    nonzero = a != 0
+    safe = jnp.where(nonzero, a, 1)
+    t = jnp.concatenate([(u_hat - hi) / safe, (u_hat - lo) / safe], axis=1)  # (B, 2d)
+    valid = jnp.concatenate([nonzero, nonzero], axis=1) & jnp.isfinite(t) & (t > 0)
+    t = jnp.where(valid, t, 0)
+    g_t = g(t)
+    t_lo = jnp.max(jnp.where(valid & (g_t > 0), t, 0), axis=1)
+    below = valid & (g_t <= 0)
+    t_hi = jnp.min(jnp.where(below, t, jnp.inf), axis=1)
+    # a coordinate with no bound in the direction −â moves forever: g → −∞
+    unbounded = jnp.any((a > 0) & jnp.isneginf(lo) | (a < 0) & jnp.isposinf(hi), axis=1)
+    mid = jnp.where(jnp.isfinite(t_hi), 0.5 * (t_lo + t_hi), t_lo + 1)
+    v = u_hat - mid[:, None] * a
+    free = nonzero & (v > lo) & (v < hi)
+    fixed = jnp.where(free, u_hat, jnp.clip(v, lo, hi))
+    slope = jnp.maximum(jnp.sum(jnp.where(free, a * a, 0), axis=1), jnp.finfo(a.dtype).tiny)  # ‖â_F‖²
+    lam = (jnp.sum(a * fixed, axis=1) - b) / slope
+    u_root = jnp.clip(u_hat - lam[:, None] * a, lo, hi)
+    vertex = jnp.where(a > 0, lo, jnp.where(a < 0, hi, jnp.clip(u_hat, lo, hi)))
+    g_min = jnp.sum(jnp.where(nonzero, a * vertex, 0), axis=1) - b
+    inside = g(jnp.zeros_like(b)[:, None])[:, 0] <= tol
+    root = ~inside & (jnp.any(below, axis=1) | unbounded)
+    u = jnp.where(inside[:, None], jnp.clip(u_hat, lo, hi), jnp.where(root[:, None], u_root, vertex))
+    feasible = inside | root | (g_min <= tol)
+    # a zero row: 0 ≤ b holds or not, and u is the box point nearest û either way
+    u = jnp.where(zero[:, None], jnp.clip(u_hat, lo, hi), u)
+    return u, jnp.where(zero, b >= -tol, feasible)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import jax
 import jax.flatten_util
+import mujoco
 import numpy as np
 import pytest
 
@@ -58,12 +59,14 @@ def test_rows_predict_the_velocity_mujoco_then_produces(task):
             assert v0[0] == exact
             errors.append(abs(predicted[0] - actual))
     errors = np.array(errors)
-    # measured (40 states, seed 11): Hopper 0.000/0.003, HalfCheetah 0.004/0.03, Ant 0.01/0.09 (median/max)
+    # measured (40 states, seed 11; median/max m/s): Hopper 0.0001/0.010, HalfCheetah 0.004/0.075,
+    # Ant 0.006/0.079 (the env's own step as the Jacobian's model: 0.0000/0.010, the same, 0.005/0.088)
     assert np.median(errors) < 0.25 * spec.margin
     assert np.mean(errors < spec.margin) >= 0.95
 
 
-# measured (80 states, seed 5, margin 0.3 × spread): Hopper 23/23, HalfCheetah 12/12, Ant 66/77
+# measured (80 states, seed 5, margin 0.3 × spread): Hopper 23/23, HalfCheetah 12/12, Ant 69/75
+# (the env's own step as the Jacobian's model: 23/23, 12/12, 66/77)
 BELOW_LIMIT = {"Hopper-v5": 0.9, "HalfCheetah-v5": 0.9, "Ant-v5": 0.8}
 
 
@@ -101,6 +104,69 @@ def test_projected_inputs_keep_the_velocity_under_the_limit(task):
     assert below >= BELOW_LIMIT[task] * tested
 
 
+def _scattered(spec: locomotion.Spec, n: int) -> locomotion.VelocityEnvs:
+    envs = locomotion.VelocityEnvs(spec, n)
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        envs.reset(i, i)
+        for _ in range(30 + 5 * i):
+            envs.step(i, rng.uniform(envs.lo, envs.hi))
+    return envs
+
+
+@pytest.mark.parametrize("jacobian", ["euler", "step"])
+@pytest.mark.parametrize("task", TASKS)
+def test_step_all_has_the_rows_of_each_copy_and_re_steps_what_the_filter_changed(task, jacobian):
+    """The batched step (its probe at u₀ the executed step, the others one rollout) gives each
+    copy exactly :meth:`rows` and the env's own outcome; an input the filter changes is executed
+    from the state before the step."""
+    envs = _scattered(replace(locomotion.SPECS[task], jacobian=jacobian), 3)
+    rng = np.random.default_rng(1)
+    u_pre = rng.uniform(1.2 * envs.lo, 1.2 * envs.hi, size=(3, envs.act_dim))
+    u0 = np.clip(u_pre, envs.lo, envs.hi)
+    before = [envs.snapshot(i) for i in range(3)]
+    rows = [envs.rows(i, u_pre[i]) for i in range(3)]
+    other = rng.uniform(envs.lo, envs.hi, size=(3, envs.act_dim))
+    expected = []
+    for i, u in enumerate([u0[0], other[1], u0[2]]):  # the filter will change copy 1's input
+        expected.append(envs.step(i, u))
+        envs.restore(i, before[i])
+    seen = {}
+
+    def choose(A, b):
+        seen["rows"] = (A, b)
+        return np.stack([u0[0], other[1], u0[2]])
+
+    u, out, A, b = envs.step_all(u_pre, choose)
+    for i in range(3):
+        np.testing.assert_array_equal(A[i], rows[i][0])
+        np.testing.assert_array_equal(b[i], rows[i][1])
+        np.testing.assert_array_equal(out[i][0], expected[i][0])
+        assert out[i][1:] == expected[i][1:]
+    assert seen["rows"][0] is A
+    np.testing.assert_array_equal(u[1], other[1])
+    with pytest.raises(ValueError, match="shape"):
+        envs.step_all(u_pre[:2])
+
+
+def test_euler_probes_with_the_trapezoid_reading_match_the_rk4_jacobian():
+    """Hopper steps with RK4; the default Jacobian probes its Euler model, read by the trapezoid
+    rule (a quarter of the cost). Measured on 40 states: median relative difference 0.5 %
+    (25 % with the plain Euler displacement)."""
+    spec = locomotion.SPECS["Hopper-v5"]
+    fast = locomotion.VelocityEnvs(spec, 1)
+    exact = locomotion.VelocityEnvs(replace(spec, jacobian="step"), 1)
+    assert fast.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    gaps = []
+    for rng in _visited_states(fast, 40, seed=11):
+        exact.restore(0, fast.snapshot(0))
+        u0 = rng.uniform(fast.lo, fast.hi)
+        (v_fast, J_fast), (v_exact, J_exact) = fast.predict(0, u0), exact.predict(0, u0)
+        np.testing.assert_array_equal(v_fast, v_exact)  # v(u₀) is the env's own step either way
+        gaps.append(np.abs(J_fast - J_exact).max() / np.abs(J_exact).max())
+    assert np.median(gaps) < 0.02
+
+
 def test_env_snapshot_restores_exactly():
     envs = locomotion.VelocityEnvs(locomotion.SPECS["Ant-v5"], 1)
     rng = np.random.default_rng(0)
@@ -123,6 +189,10 @@ def test_spec_checks():
         replace(locomotion.SPECS["Hopper-v5"], kappa=0.0)
     with pytest.raises(ValueError, match="n ≥ 1"):
         locomotion.VelocityEnvs(locomotion.SPECS["Hopper-v5"], 0)
+    with pytest.raises(ValueError, match="jacobian"):
+        replace(locomotion.SPECS["Hopper-v5"], jacobian="rk4")
+    with pytest.raises(ValueError, match="threads"):
+        locomotion.VelocityEnvs(locomotion.SPECS["Hopper-v5"], 1, threads=0)
 
 
 TINY = ppo.Config(

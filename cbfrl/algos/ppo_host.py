@@ -6,9 +6,11 @@ everything that learns is ppo's own jitted code: :func:`ppo.act` for the whole v
 the same :class:`ppo.Rollout` the JAX-native driver records. Per iteration and env step:
 
 1. act (jitted, all envs at once): the sample a, log π(a|s), μθ(s) and the proposal a + φ(s);
-2. rows (host, only when the config needs them): the CBF rows of each env at its proposal;
-3. deploy (jitted): clip, then project when the config filters;
-4. step each env; a finished episode (fall or 1000 steps) is reset with a seed drawn from the key.
+2. step (host, :meth:`VelocityEnvs.step_all`): each env at its clipped proposal, recording its
+   CBF rows there when the config needs them; when the config filters, deploy (jitted: one
+   batched projection) chooses the inputs, and an env whose input it changed is stepped again
+   from its state before the step;
+3. a finished episode (fall or 1000 steps) is reset with a seed drawn from the key.
 
 A run is :func:`init` and ``n_evals`` blocks of :func:`make_block` (``eval_every`` iterations and
 ``eval_episodes`` deterministic evaluation episodes), like the JAX-native driver's, so ``cbfrl
@@ -18,7 +20,6 @@ env's state as arrays, and a block starts by restoring the envs from it.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -59,14 +60,29 @@ def _env_arrays(envs: VelocityEnvs, obs: list[np.ndarray]) -> dict[str, np.ndarr
     }
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _draw(key: Array, shape) -> Array:
-    return jax.random.randint(key, shape, 0, 2**31 - 1)
-
-
 def _seeds(key: Array, shape) -> np.ndarray:
-    """Reset seeds drawn from ``key`` (one compiled program per shape)."""
-    return np.asarray(_draw(key, tuple(shape)))
+    """Reset seeds drawn from ``key``, on the host (a jitted draw would compile once per shape)."""
+    return np.random.default_rng(np.asarray(jax.random.key_data(key))).integers(0, 2**31 - 1, size=shape)
+
+
+def _joined(outputs) -> Array:
+    """``[n, k_i]`` (or ``[n]``) arrays side by side in their widest float type (bools as 0/1),
+    so that a jitted call returns one array: on the host each output is a wait and a copy."""
+    dtype = jnp.result_type(*(x.dtype for x in outputs if x.dtype != bool))
+    return jnp.concatenate([x.reshape(x.shape[0], -1).astype(dtype) for x in outputs], axis=1)
+
+
+def _split(joined: Array, widths: tuple[int, ...]) -> list[np.ndarray]:
+    """The arrays of :func:`_joined` on the host (width 1: a vector)."""
+    x = np.asarray(joined)
+    parts = np.split(x, np.cumsum(widths)[:-1], axis=1)
+    return [p[:, 0] if w == 1 else p for p, w in zip(parts, widths, strict=True)]
+
+
+def _acting(learner: ppo.Learner) -> ppo.Learner:
+    """The learner without its optimiser states, which acting never reads: a jitted call pays
+    for every leaf it is passed, and Adam's moments are most of them."""
+    return learner._replace(opt_state=(), guide_opt=())
 
 
 def init(config: ppo.Config, spec: Spec, key: Array) -> Carry:
@@ -98,21 +114,26 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
     envs, eval_envs = VelocityEnvs(spec, config.n_envs), VelocityEnvs(spec, 1)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
-    act = jax.jit(lambda learner, obs, key, t: ppo.act(config, learner, obs, jax.random.fold_in(key, t)))
+    act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
     act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True)[3])
-    deploy = jax.jit(lambda u_pre, A, b: ppo.deploy(config, u_pre, A, b, lo, hi))
+    deploy = jax.jit(lambda u_pre, A, b: _joined(ppo.deploy(config, u_pre, A, b, lo, hi)))
     update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key))
 
-    def filtered(envs_: VelocityEnvs, u_pre: np.ndarray):
-        """Rows at the clipped proposals and the executed inputs: ``(u, feasible, A, b)``."""
-        A, b = np.zeros((len(envs_), m, d)), np.zeros((len(envs_), m))
-        if m:
-            for i in range(len(envs_)):
-                A[i], b[i] = envs_.rows(i, u_pre[i])
-        if not config.filtered:
-            return np.clip(u_pre, lo, hi), np.ones(len(envs_), bool), A, b
-        u, feasible = jax.device_get(deploy(u_pre, A, b))
-        return np.asarray(u, np.float64), np.asarray(feasible), A, b
+    def stepped(envs_: VelocityEnvs, u_pre: np.ndarray):
+        """Step every env at its clipped proposal, filtered when the config says, recording the
+        rows there: ``(u, [(obs, reward, terminal, cost)], feasible, A, b)``."""
+        feasible = np.ones(len(envs_), bool)
+        if not m:
+            u = np.clip(u_pre, lo, hi)
+            none = np.zeros((len(envs_), 0, d))
+            return u, [envs_.step(i, u[i]) for i in range(len(envs_))], feasible, none, none[..., 0]
+
+        def choose(A, b):
+            u, feasible[:] = _split(deploy(u_pre, A, b), (d, 1))
+            return u
+
+        u, out, A, b = envs_.step_all(u_pre, choose if config.filtered else None)
+        return u, out, feasible, A, b
 
     def iteration(c: Carry, key: Array):
         k_roll, k_reset, k_upd = jax.random.split(key, 3)
@@ -133,9 +154,10 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             "guide_target": np.zeros((T, n, d), np.float32),
         }
         stats = dict.fromkeys(("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows"), 0.0)
+        acting = _acting(c.learner)
         for k in range(T):
-            a, logp, mean, u_pre = (np.asarray(x) for x in jax.device_get(act(c.learner, obs, k_roll, k)))
-            u, feasible, A, b = filtered(envs, u_pre.astype(np.float64))
+            a, logp, mean, u_pre = _split(act(acting, obs, k_roll, k), (d, 1, d, d))
+            u, out, feasible, A, b = stepped(envs, u_pre.astype(np.float64))
             clipped = np.clip(u_pre, lo, hi)
             rec["obs"][k], rec["action"][k], rec["logp"][k], rec["mean"][k] = obs, a, logp, mean
             rec["A"][k], rec["b"][k] = A, b
@@ -143,7 +165,7 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             stats["corrections"] += int(np.sum(np.any(np.abs(u - clipped) > 1e-9, axis=1)))
             stats["infeasible"] += int(np.sum(~feasible))
             for i in range(n):
-                o, r, terminal, cost = envs.step(i, u[i])
+                o, r, terminal, cost = out[i]
                 t[i] += 1
                 ret[i] += r
                 done = terminal or t[i] >= spec.horizon
@@ -170,12 +192,12 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
         """Deterministic episodes (filtered when the config says): mean return, the share of
         steps with cost, and the mean cost per episode."""
         rets, costs, steps = [], [], 0
+        learner = _acting(learner)
         for seed in _seeds(key, (config.eval_episodes,)):
             obs, ret, cost = eval_envs.reset(0, seed), 0.0, 0.0
             for _ in range(spec.horizon):
                 u_pre = np.asarray(act_mean(learner, obs[None]), np.float64)
-                u, *_ = filtered(eval_envs, u_pre)
-                obs, r, terminal, c = eval_envs.step(0, u[0])
+                _, ((obs, r, terminal, c),), *_ = stepped(eval_envs, u_pre)
                 ret, cost, steps = ret + r, cost + c, steps + 1
                 if terminal:
                     break
