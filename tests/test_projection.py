@@ -11,7 +11,7 @@ from hypothesis.extra import numpy as hnp
 import cbfrl
 from tests.qp_instances import KINDS, daqp_solve, generate, least_violation
 
-FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 8), (8, 20), (8, 32)]
+FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 1), (6, 8), (8, 20), (8, 32)]
 N_INSTANCES = 10_000
 
 
