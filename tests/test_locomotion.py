@@ -149,6 +149,17 @@ def test_step_all_has_the_rows_of_each_copy_and_re_steps_what_the_filter_changed
         envs.step_all(u_pre[:2])
 
 
+def test_step_all_in_two_threads_gives_the_same_rows():
+    spec = locomotion.SPECS["HalfCheetah-v5"]
+    one, two = _scattered(spec, 3), locomotion.VelocityEnvs(spec, 3, threads=2)
+    for i in range(3):
+        two.restore(i, one.snapshot(i))
+    u = np.random.default_rng(2).uniform(one.lo, one.hi, size=(3, one.act_dim))
+    (_, _, A1, b1), (_, _, A2, b2) = one.step_all(u), two.step_all(u)
+    np.testing.assert_array_equal(A1, A2)
+    np.testing.assert_array_equal(b1, b2)
+
+
 def test_euler_probes_with_the_trapezoid_reading_match_the_rk4_jacobian():
     """Hopper steps with RK4; the default Jacobian probes its Euler model, read by the trapezoid
     rule (a quarter of the cost). Measured on 40 states: median relative difference 0.5 %
