@@ -109,6 +109,23 @@ def test_temporally_extended_exploration_holds_its_action():
     assert int(a) == 0 and int(hold.left) == 2  # held even with ε = 0
 
 
+def test_ensemble_init_draws_like_mlp_init():
+    """One draw cut into layers: the shapes of mlp_init, U(±1/√fan_in) entries, members distinct."""
+    sizes = (4, 64, 64, 2)
+    params = nets.ensemble_init(jax.random.key(3), 5, sizes)
+    single = nets.mlp_init(jax.random.key(3), sizes)
+    assert jax.tree.map(lambda x: x.shape[1:], params) == jax.tree.map(jnp.shape, single)
+    for layer, n_in in zip(params, sizes[:-1], strict=True):
+        bound = 1 / np.sqrt(n_in)
+        for x in (np.asarray(layer["w"]), np.asarray(layer["b"])):
+            assert x.shape[0] == 5 and np.all(np.abs(x) <= bound)
+            if x.size >= 300:
+                assert np.std(x) == pytest.approx(bound / np.sqrt(3), rel=0.1)  # a uniform's std
+            assert not np.allclose(x[0], x[1])
+    w = np.asarray(params[1]["w"]).ravel()
+    assert abs(np.corrcoef(w[:-1], w[1:])[0, 1]) < 0.02  # no structure between neighbours
+
+
 def test_config_and_inputs_are_validated():
     with pytest.raises(ValueError, match="variant"):
         dqn.Config(variant="penalized")

@@ -334,7 +334,7 @@ def _check_classifier(config: Config, classifier) -> None:
 
 
 def _optimizer(config: Config) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+    return optax.flatten(optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr)))
 
 
 def init(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> _Carry:
@@ -376,7 +376,7 @@ def block(
     optimizer = _optimizer(config)
 
     def env_step(c: _Carry, xs) -> tuple[_Carry, None]:
-        u, (reset_state, reset_safe, reset_violation) = xs  # drawn for the whole iteration: no PRNG here
+        u, (reset_state, reset_safe, reset_violation) = xs  # drawn for the whole block: no PRNG in the loops
         env = c.env
         obs = task.observe(env.state)
         q0 = nets.mlp(jax.tree.map(lambda x: x[0], c.params), obs)
@@ -413,8 +413,9 @@ def block(
             env=env, buffer=buffer, size=jnp.minimum(c.size + 1, config.buffer_size), step=c.step + 1, stats=stats
         ), None
 
-    def update(c: _Carry, key) -> _Carry:
-        idx = jax.random.randint(key, (config.batch_size,), 0, jnp.maximum(c.size, 1))
+    def update(c: _Carry, bits: Array) -> _Carry:
+        # uniform over the filled slots, up to a modulo bias below size / 2³²
+        idx = (bits % jnp.maximum(c.size, 1).astype(bits.dtype)).astype(jnp.int32)
         batch = jax.tree.map(lambda x: x[idx], c.buffer)
         y = lax.stop_gradient(td_target(config, c.params, c.target, batch))
         grads = jax.grad(loss_fn)(c.params, y, batch)
@@ -424,22 +425,29 @@ def block(
         opt_state = jax.tree.map(lambda new, old: jnp.where(learn, new, old), opt_state, c.opt_state)
         return c._replace(params=params, opt_state=opt_state)
 
-    def iteration(c: _Carry, key) -> tuple[_Carry, None]:
-        k_act, k_reset, k_upd = jax.random.split(key, 3)
+    def iteration(c: _Carry, xs) -> tuple[_Carry, None]:
+        u, resets, bits = xs
         before = c.step
-        u = jax.random.uniform(k_act, (config.train_freq, 3))
-        states = jax.vmap(task.reset)(jax.random.split(k_reset, config.train_freq))
-        resets = (states, *jax.vmap(lambda x: behaviour_safe_set(config, task, classifier, x))(states))
         c, _ = lax.scan(env_step, c, (u, resets))
-        c = update(c, k_upd)
+        c = update(c, bits)
         # hard target sync whenever a multiple of target_update was crossed
         sync = (c.step // config.target_update) > (before // config.target_update)
         target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), c.target, c.params)
         return c._replace(target=target), None
 
-    k_train, k_eval = jax.random.split(key)
+    # Every random draw of the block happens here, once, outside the loops. On CPU each draw site
+    # compiles to its own kernels (threefry is a loop), so drawing inside the loops' bodies made
+    # them most of the run's compile time. Memory: (3 + state size) floats per step and one word
+    # per sampled transition.
+    n_iter, freq = config.eval_every // config.train_freq, config.train_freq
+    k_act, k_reset, k_batch, k_eval = jax.random.split(key, 4)
+    u = jax.random.uniform(k_act, (n_iter, freq, 3))
+    states = jax.vmap(task.reset)(jax.random.split(k_reset, n_iter * freq))
+    safe, violation = jax.vmap(lambda x: behaviour_safe_set(config, task, classifier, x))(states)
+    resets = jax.tree.map(lambda x: x.reshape(n_iter, freq, *x.shape[1:]), (states, safe, violation))
+    bits = jax.random.bits(k_batch, (n_iter, config.batch_size), jnp.uint32)
     c = c._replace(stats=jax.tree.map(jnp.zeros_like, c.stats))
-    c, _ = lax.scan(iteration, c, jax.random.split(k_train, config.eval_every // config.train_freq))
+    c, _ = lax.scan(iteration, c, (u, resets, bits))
     ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
     return c, Block(c.step, metrics.ner_affine(ret, task.r_low, task.r_high), ret, violation_rate, c.stats)
 
