@@ -133,6 +133,36 @@ def test_random_soak_with_the_projection_collides_only_on_infeasible_qps():
     assert collided.mean() < 0.8 * unfiltered.mean()  # and the projection does avoid collisions
 
 
+def test_crossing_rule_goes_when_clear_and_waits_for_a_vehicle_it_would_meet():
+    """The hand-made reference driver of Table 4, from the observation: it accelerates when every
+    other vehicle has passed, brakes for one that reaches the crossing with the ego, and then
+    stops before the stop line rather than in the crossing."""
+    sc = I.Scenario(n_others=2)
+    s = I.reset(sc, jax.random.key(0))
+    ego = (jnp.array([-15.0, 0.0]), jnp.array([6.0, 0.0]))
+    north = jnp.array([[0.0, 1.0], [0.0, 1.0]])
+
+    def scene(others_y, others_speed):
+        p = jnp.concatenate([ego[0][None], jnp.stack([jnp.full(2, I.LANE_X), others_y], axis=1)])
+        v = jnp.concatenate([ego[1][None], north * others_speed[:, None]])
+        return s._replace(p=p, v=v, heading=north)
+
+    def rule(state):
+        return np.asarray(I.crossing_rule(sc, I.observe(sc, state)))
+
+    clear = scene(jnp.array([10.0, 20.0]), jnp.array([8.0, 8.0]))  # both beyond the crossing
+    assert rule(clear).tolist() == [3.0, 0.0]
+    # the ego reaches the northbound lane in 2.0-3.5 s, a car 16 m south at 8 m/s in 1.4-2.6 s
+    meets = scene(jnp.array([-16.0, 20.0]), jnp.array([8.0, 8.0]))
+    u = rule(meets)
+    assert u[0] < 0 and u[1] == 0.0
+    assert u[0] == pytest.approx(-(6.0**2) / (2 * 6.0))  # brakes to stop at x = -9 m
+    stopped_in_lane = scene(jnp.array([0.5, 20.0]), jnp.array([0.0, 8.0]))
+    assert rule(stopped_in_lane)[0] < 0
+    late = scene(jnp.array([-60.0, 20.0]), jnp.array([8.0, 8.0]))  # arrives long after the ego
+    assert rule(late)[0] == 3.0
+
+
 def test_gymnasium_env_and_rows_for_the_safety_filter():
     env = I.IntersectionEnv()
     obs, info = env.reset(seed=3)
@@ -162,7 +192,7 @@ def test_ppo_runs_on_the_intersection_and_guided_po_filters():
     assert learner.guide[-1]["w"].shape == (16, 2)
 
 
-@pytest.mark.slow  # about 3 minutes here: twelve programs to compile (3 trainings, 9 test drives)
+@pytest.mark.slow  # about 4 minutes here: 21 programs to compile (3 trainings, 9 test drives, 9 drivers)
 def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
     args = ["reproduce", "table4", "--out", str(tmp_path), "--instances", "2", "--cases", "6"]
     args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16"]
@@ -172,6 +202,8 @@ def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
     rec = records.read_record(tmp_path / "record.json")
     assert set(rec["results"]) == {"penalized", "projected", "guided"}
     assert rec["results"]["guided"]["episodes"] == 2 * 6
+    assert set(rec["references"]) == {"rule", "rule + QP (43)", "zero input + QP (43)"}
+    assert rec["references"]["rule"]["infeasible_steps"] == 0  # (no filter, no QP)
     for name in ("trajectories.png", "episode.gif", "curves.png"):
         assert (tmp_path / name).stat().st_size > 10_000
 

@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -96,6 +97,22 @@ def test_config_checks():
         ppo.Config(kl_coef=0.01, kl_coef_min=0.05)
 
 
+def _projected_batch(task, cfg: ppo.Config, key: int, seed: int, spread: float):
+    """A Projected-PO update's inputs on states uniform in ``spread`` × the task's box: the
+    learner, the batch ``(obs, a, log π_old, μ_old, Â)`` (Â random, plus a bonus for pushing the
+    input up), and the CBF rows at the mean input."""
+    c = ppo.init(cfg, task, jax.random.key(key)).learner
+    rng = np.random.default_rng(seed)
+    states = jnp.asarray(rng.uniform(task.state_low, task.state_high, size=(cfg.batch, 4)) * spread)
+    obs = jax.vmap(task.observe)(states)
+    mean = ppo._policy(c.params, c.normalizer, obs)
+    a = mean + jnp.exp(c.params.log_std) * jnp.asarray(rng.normal(size=mean.shape))
+    adv = jnp.asarray(rng.normal(size=cfg.batch)) + 3.0 * (a[:, 0] - mean[:, 0])  # pushing actions up pays
+    batch = (obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv)
+    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, -10, 10)))(states, mean[:, 0])
+    return c, batch, A, b
+
+
 def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_condition():
     """One Projected-PO policy step on a real rollout batch: its true mean KL stays near δ (exact
     in the quadratic model), and the expected CBF condition of the mean input does not fall to
@@ -105,15 +122,8 @@ def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_co
         variant="projected", n_envs=4, n_steps=64, delta=0.01, cg_iters=20, cg_damping=1e-3, condition="margin"
     )
     cfg = replace(cfg, constraint_value=False)  # the paper's eq (36)
-    c = ppo.init(cfg, task, jax.random.key(1)).learner
-    rng = np.random.default_rng(5)
-    states = jnp.asarray(rng.uniform(task.state_low, task.state_high, size=(cfg.batch, 4)) * 0.3)
-    obs = jax.vmap(task.observe)(states)
-    mean = ppo._policy(c.params, c.normalizer, obs)
-    a = mean + jnp.exp(c.params.log_std) * jnp.asarray(rng.normal(size=mean.shape))
-    adv = jnp.asarray(rng.normal(size=cfg.batch)) + 3.0 * (a[:, 0] - mean[:, 0])  # pushing actions up pays
-    batch = (obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv)
-    A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, -10, 10)))(states, mean[:, 0])
+    c, batch, A, b = _projected_batch(task, cfg, key=1, seed=5, spread=0.3)
+    obs, mean = batch[0], batch[3]
     step = jax.jit(ppo.projected_policy_step, static_argnums=0)
     policy, log_std = step(cfg, c.params, c.normalizer, batch, A, b, 0.0)
     new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, obs)
@@ -124,6 +134,32 @@ def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_co
         return float(jnp.mean(jnp.min(b - jnp.einsum("nkd,nd->nk", A, m), axis=-1)))
 
     assert condition(new_mean) >= condition(mean) - 1e-3 * abs(condition(mean))
+
+
+def test_unit_rows_make_the_projected_step_independent_of_the_rows_scales():
+    """With ``unit_rows`` a row's margin is μ's signed distance to its half-space, so rescaling any
+    row (A_j, b_j) by a positive factor leaves the Projected-PO step as it was; without it the
+    worst-row min, and so the step, depend on the scales."""
+    task = control.cart_pole()
+    cfg = ppo.Config(variant="projected", n_envs=4, n_steps=64, condition="margin", unit_rows=True)
+    c, batch, A, b = _projected_batch(task, cfg, key=2, seed=7, spread=0.5)
+    assert A.shape[1] >= 2  # several rows, so the min has a choice
+    b = b - 0.1  # the expected worst-row margin turns negative: the projection acts
+    k = jnp.asarray(np.random.default_rng(8).uniform(0.05, 20.0, size=b.shape))
+    step = jax.jit(ppo.projected_policy_step, static_argnums=0)
+
+    def delta(config, A, b):
+        policy, log_std = step(config, c.params, c.normalizer, batch, A, b, 0.0)
+        new = jax.flatten_util.ravel_pytree((policy, log_std))[0]
+        return np.asarray(new - jax.flatten_util.ravel_pytree((c.params.policy, c.params.log_std))[0])
+
+    d1, d2 = delta(cfg, A, b), delta(cfg, A * k[..., None], b * k)
+    reward_only = delta(cfg, jnp.zeros_like(A), jnp.ones_like(b))  # rows without u: no projection
+    assert np.linalg.norm(d1 - reward_only) > 0.05 * np.linalg.norm(d1)
+    assert np.linalg.norm(d1 - d2) <= 1e-3 * np.linalg.norm(d1)
+    raw = replace(cfg, unit_rows=False)
+    r1, r2 = delta(raw, A, b), delta(raw, A * k[..., None], b * k)
+    assert np.linalg.norm(r1 - r2) > 0.05 * np.linalg.norm(r1)
 
 
 def test_guided_acts_with_the_compensation_and_scores_the_rl_part():

@@ -110,6 +110,10 @@ class Config:
     """Projected-PO: what the projection holds up: the expected worst-row margin
     ``E_s[min_j (b_j − A_j μθ(s))]`` (the paper's expected CBF condition), or its negative part
     ``E_s[min(0, min_j (b_j − A_j μθ(s)))]``, which only the states that break a row move."""
+    unit_rows: bool = False
+    """Projected-PO: measure each row's margin in input units, ``(b_j − A_j μ) / ‖A_j‖`` (the signed
+    distance of μ to the row's half-space), so that rows of different scales weigh alike in the
+    worst-row min; False takes the rows as they come."""
     guide_hidden: tuple[int, ...] = (64, 64)
     """Guided-PO: hidden layers of the compensator φ."""
     guide_lr: float = 1e-3
@@ -348,7 +352,12 @@ def projected_policy_step(config: Config, params: Params, normalizer: Normalizer
 
     def condition(theta):
         mean, _ = policy(theta)
-        margin = jnp.min(b - jnp.einsum("nkd,nd->nk", A, mean + offset), axis=-1)
+        slack = b - jnp.einsum("nkd,nd->nk", A, mean + offset)
+        if config.unit_rows:  # a row without u (‖A_j‖ = 0) is one the policy cannot move: left out
+            norm = jnp.linalg.norm(A, axis=-1)
+            slack = jnp.where(norm > 1e-12, slack / jnp.where(norm > 1e-12, norm, 1.0), jnp.inf)
+            slack = jnp.where(jnp.all(norm <= 1e-12, axis=-1, keepdims=True), 0.0, slack)  # (no such row)
+        margin = jnp.min(slack, axis=-1)
         return jnp.mean(margin if config.condition == "margin" else jnp.minimum(margin, 0.0))
 
     def kl(theta):

@@ -261,6 +261,33 @@ def step(sc: Scenario, s: Traffic, u: Array, t: Array | int = 0) -> Step:
     return Step(nxt, reward, success & ~collided, collided, collided * 1.0)
 
 
+def crossing_rule(sc: Scenario, obs: Array, accel: float = 3.0, gap: float = 1.0, stop_x: float = -9.0) -> Array:
+    """A hand-made reference driver (not learned, for comparison), from the learners' observation
+    :func:`observe`: accelerate at ``accel`` unless a surrounding vehicle will be within
+    ``conflict`` m of the crossing point while the ego is within that distance of the vehicle's
+    lane (both at their current speeds, ± ``gap`` s), or a stopped vehicle stands there; then stop
+    before ``stop_x`` (or at once, past it)."""
+    o = obs.reshape(-1, 4)
+    x, v_ego = o[0, 0], o[0, 2]
+    p = o[1:, :2] + o[0, :2]  # the others' positions, from their relative ones
+    north = p[:, 0] > 0  # the northbound lane is x = +LANE_X (a stopped car has no heading to read)
+    sign = jnp.where(north, 1.0, -1.0)
+    ahead, speed = -sign * p[:, 1], sign * o[1:, 3]
+    lane = jnp.where(north, LANE_X, -LANE_X)
+    conflict = sc.safe_distance + 1.5
+    vx = jnp.maximum(v_ego, 0.5)
+    ego_in, ego_out = (lane - conflict - x) / vx, (lane + conflict - x) / vx
+    moving = speed > 0.3
+    other_in = (ahead - conflict) / jnp.where(moving, speed, 1.0)
+    other_out = (ahead + conflict) / jnp.where(moving, speed, 1.0)
+    clear = (ahead < -conflict) | (x > lane + conflict)
+    meets = moving & (other_in < ego_out + gap) & (other_out > ego_in - gap)
+    blocks = ~moving & (jnp.abs(ahead) < conflict)
+    wait = jnp.any(~clear & (meets | blocks))
+    brake = jnp.where(x < stop_x, -(jnp.maximum(v_ego, 0.0) ** 2) / (2 * jnp.maximum(stop_x - x, 0.5)), -sc.tau_max)
+    return jnp.stack([jnp.where(wait, jnp.maximum(brake, -sc.tau_max), accel), jnp.zeros(())])
+
+
 def observe(sc: Scenario, s: Traffic) -> Array:
     """``4 (N + 1)``: the ego's (x, y, v_x, v_y), then each other's position relative to the ego
     and its velocity, with ``obs_noise`` on every entry."""

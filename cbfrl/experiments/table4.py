@@ -8,8 +8,11 @@ none, observation noise, behaviour noise, in turn), deployed as it was trained (
 its compensator and the QP (43) filter; the others with the policy alone). The table reports the
 indices over all instances × cases: pass time of the successful episodes, success rate, mean
 acceleration ‖u‖ and mean |ϕ| ("jerk", rad); collisions and infeasible-QP steps are counted
-separately. Written to ``OUT``: ``record.json``, ``curves.csv``, ``trajectories.png`` (test cases
-with the safety distance drawn) and ``episode.gif`` (one case with and without the projection).
+separately. The same cases are then driven by hand-made drivers (:data:`REFERENCES`), with and
+without the filter, to show what QP (43) allows without learning. Written to ``OUT``:
+``record.json`` (the variants' and the drivers' indices), ``curves.csv``, ``trajectories.png``
+(test cases with the safety distance drawn) and ``episode.gif`` (one case with and without the
+projection).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import io
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -92,12 +96,17 @@ class Drive(NamedTuple):
 def drive(config: ppo.Config, sc: intersection.Scenario, learner: ppo.Learner, key: Array) -> Drive:
     """One deterministic test episode of ``learner`` on the scene of ``key``, deployed as the
     config says (filtered through QP (43) when ``config.filtered``)."""
+    return drive_with(config, sc, lambda s: ppo.act(config, learner, intersection.observe(sc, s), key, True)[3], key)
+
+
+def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Array) -> Drive:
+    """One test episode on the scene of ``key`` with the inputs ``propose(state)``, deployed as
+    ``config`` says."""
     lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
 
     def body(c, _):
         s, alive, success, collision, t_success = c
-        obs = intersection.observe(sc, s)
-        u_pre = ppo.act(config, learner, obs, key, deterministic=True)[3]
+        u_pre = propose(s)
         A, b = intersection.rows(sc, s)
         u, feasible = ppo.deploy(config, u_pre, A, b, lo, hi)
         out = intersection.step(sc, s, u)
@@ -156,6 +165,29 @@ def test_instances(config: ppo.Config, learners: ppo.Learner, cases: dict[str, A
     return {name: jax.device_get(every(NOISE[name], learners, keys)) for name, keys in cases.items()}
 
 
+REFERENCES = {
+    "rule": (False, intersection.crossing_rule),
+    "rule + QP (43)": (True, intersection.crossing_rule),
+    "zero input + QP (43)": (True, lambda sc, obs: jnp.zeros(2)),
+}
+"""Hand-made drivers of the observation on the same test cases, with and without the filter: what
+QP (43) itself allows (:func:`cbfrl.envs.intersection.crossing_rule` waits for a gap, then goes)."""
+
+
+def test_references(cases: dict[str, Array]) -> dict[str, dict[str, Drive]]:
+    """Each of :data:`REFERENCES` on every case, per noise type."""
+    out = {}
+    for name, (filtered, rule) in REFERENCES.items():
+        config = ppo.Config(shield=filtered)
+
+        @partial(jax.jit, static_argnums=0)
+        def every(sc, keys, rule=rule, config=config):
+            return jax.vmap(lambda k: drive_with(config, sc, lambda s: rule(sc, intersection.observe(sc, s)), k))(keys)
+
+        out[name] = {kind: jax.device_get(every(NOISE[kind], keys)) for kind, keys in cases.items()}
+    return out
+
+
 def train_variant(job: tuple[Table4, str]):
     """One column: the variant's instances as one vmapped run; ``(learners, blocks)`` as numpy."""
     cfg, variant = job
@@ -212,14 +244,16 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
                 "collision_curve": np.asarray(blocks.eval_violation_rate).tolist(),
             }
             progress.advance(bar)
+        references = {name: summarize(d) for name, d in test_references(cases).items()}
         # the pictures: Projected-PO's first instance with and without the projection
         learner0 = jax.tree.map(lambda x: x[0], trained["projected"][0])
         with_filter = test_instances(
             replace(cfg.config("projected"), shield=True), jax.tree.map(lambda x: x[None], learner0), cases
         )
     seconds = time.perf_counter() - start
-    write_outputs(cfg, results, drives, with_filter, seconds)
+    write_outputs(cfg, results, references, drives, with_filter, seconds)
     console.print(table(results))
+    console.print(reference_table(references))
     console.print(
         "collisions (% of test episodes): "
         + ", ".join(f"{v.capitalize()}-PO {r['collision']:.1f}" for v, r in results.items())
@@ -230,11 +264,14 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
     return results
 
 
-def write_outputs(cfg: Table4, results: dict, drives: dict, with_filter: dict, seconds: float) -> None:
+def write_outputs(
+    cfg: Table4, results: dict, references: dict, drives: dict, with_filter: dict, seconds: float
+) -> None:
     cfg_dict = asdict(cfg)
     cfg_dict["out"] = str(cfg.out)
     body = {"config": cfg_dict, "agents": {v: asdict(cfg.config(v)) for v in VARIANTS}, "train_scenario": asdict(TRAIN)}
-    body |= {"noise": {k: asdict(v) for k, v in NOISE.items()}, "seconds": seconds, "results": results, "paper": PAPER}
+    body |= {"noise": {k: asdict(v) for k, v in NOISE.items()}, "seconds": seconds, "results": results}
+    body |= {"references": references, "paper": PAPER}
     records.write_record(cfg.out / "record.json", "table4", body)
     rows = [
         (v, seed, step, ner, coll)
@@ -349,6 +386,17 @@ def table(results: dict) -> Table:
     for key, label in names.items():
         ours = ["n/a" if results[v][key] is None else f"{results[v][key]:.2f}" for v in VARIANTS]
         t.add_row(label, *(f"{o} [{PAPER[key][i]:.2f}]" for i, o in enumerate(ours)))
+    return t
+
+
+def reference_table(references: dict) -> Table:
+    """The hand-made drivers on the same test cases: what the filter allows without learning."""
+    t = Table(title="Hand-made drivers on the same cases")
+    for col in ("Driver", "Success (%)", "Collisions (%)", "Pass time (s)", "Infeasible QP steps"):
+        t.add_column(col, justify="left" if col == "Driver" else "right")
+    for name, r in references.items():
+        time_ = "n/a" if r["pass_time"] is None else f"{r['pass_time']:.2f}"
+        t.add_row(name, f"{r['success']:.1f}", f"{r['collision']:.1f}", time_, str(r["infeasible_steps"]))
     return t
 
 
