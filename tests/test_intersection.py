@@ -1,8 +1,10 @@
 """The intersection (§5.4): rows of eq (41) against autodiff of the barrier (39), the road rows,
 the projection's safety on a random soak, the Gymnasium env, and Table 4's command."""
 
+import importlib.util
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -161,6 +163,23 @@ def test_crossing_rule_goes_when_clear_and_waits_for_a_vehicle_it_would_meet():
     assert rule(stopped_in_lane)[0] < 0
     late = scene(jnp.array([-60.0, 20.0]), jnp.array([8.0, 8.0]))  # arrives long after the ego
     assert rule(late)[0] == 3.0
+
+
+def test_intersection_diagnostics_example_measures_the_rows_at_zero_input():
+    """The README's measurements script, its first part on a few episodes: at zero input only
+    vehicle rows break (the lane and speed rows hold for a coasting ego in its lane), and their
+    corrections brake."""
+    path = Path(__file__).resolve().parents[1] / "examples" / "intersection_diagnostics.py"
+    spec = importlib.util.spec_from_file_location("intersection_diagnostics", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    sc = I.Scenario()
+    keys = jax.random.split(jax.random.key(1), 20)
+    rows = example.rows_at_zero_input(sc, keys)
+    assert rows["states"] > 20 * 20 and 0 < rows["broken_share"] < 1
+    worst = rows["worst_row"]
+    assert sum(worst.values()) > 0 and all(worst[n] == 0 for n in ("lane +", "lane −", "v ≤ v_max", "v ≥ 0"))
+    assert rows["backwards_share"] > 0.8 and rows["outside_median"] > 0
 
 
 def test_gymnasium_env_and_rows_for_the_safety_filter():
