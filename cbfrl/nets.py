@@ -50,8 +50,8 @@ def mlp(params: Params, x: Array) -> Array:
 def ensemble_init(key: Array, n: int, sizes: Sequence[int], dtype=jnp.float32) -> Params:
     """``n`` independently initialised MLPs stacked on a leading ``[n]`` axis, distributed as
     :func:`mlp_init`'s. All weights come from one draw, cut into layers: on CPU every random draw
-    site compiles to its own loop kernels, and one site instead of three per layer took a
-    fifth off the compilation of a whole DQN run."""
+    site compiles to its own loop kernels, and one site instead of three per layer took about
+    a quarter off the compilation of a whole DQN run."""
     if n < 1:
         raise ValueError(f"an ensemble needs n ≥ 1 members, got {n}")
     _check_sizes(sizes)

@@ -163,6 +163,10 @@ def test_crossing_rule_goes_when_clear_and_waits_for_a_vehicle_it_would_meet():
     assert rule(stopped_in_lane)[0] < 0
     late = scene(jnp.array([-60.0, 20.0]), jnp.array([8.0, 8.0]))  # arrives long after the ego
     assert rule(late)[0] == 3.0
+    with pytest.raises(ValueError, match="accel"):
+        I.crossing_rule(sc, I.observe(sc, clear), accel=0.0)
+    with pytest.raises(ValueError, match="obs"):
+        I.crossing_rule(sc, jnp.zeros(5))
 
 
 def test_intersection_diagnostics_example_measures_the_rows_at_zero_input():

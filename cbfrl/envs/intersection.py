@@ -267,6 +267,10 @@ def crossing_rule(sc: Scenario, obs: Array, accel: float = 3.0, gap: float = 1.0
     ``conflict`` m of the crossing point while the ego is within that distance of the vehicle's
     lane (both at their current speeds, ± ``gap`` s), or a stopped vehicle stands there; then stop
     before ``stop_x`` (or at once, past it)."""
+    if not 0 < accel <= sc.tau_max or not gap >= 0 or not stop_x < LANE_X:
+        raise ValueError(f"need 0 < accel ≤ τ_max, gap ≥ 0 and stop_x < {LANE_X}; got {accel}, {gap}, {stop_x}")
+    if jnp.shape(obs) != (4 * (sc.n_others + 1),):
+        raise ValueError(f"obs must be one observation of shape ({4 * (sc.n_others + 1)},), got {jnp.shape(obs)}")
     o = obs.reshape(-1, 4)
     x, v_ego = o[0, 0], o[0, 2]
     p = o[1:, :2] + o[0, :2]  # the others' positions, from their relative ones
