@@ -96,17 +96,17 @@ class Drive(NamedTuple):
 def drive(config: ppo.Config, sc: intersection.Scenario, learner: ppo.Learner, key: Array) -> Drive:
     """One deterministic test episode of ``learner`` on the scene of ``key``, deployed as the
     config says (filtered through QP (43) when ``config.filtered``)."""
-    return drive_with(config, sc, lambda s: ppo.act(config, learner, intersection.observe(sc, s), key, True)[3], key)
+    return drive_with(config, sc, lambda obs: ppo.act(config, learner, obs, key, deterministic=True)[3], key)
 
 
 def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Array) -> Drive:
-    """One test episode on the scene of ``key`` with the inputs ``propose(state)``, deployed as
-    ``config`` says."""
+    """One test episode on the scene of ``key`` with the inputs ``propose(observation)``, deployed
+    as ``config`` says."""
     lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
 
     def body(c, _):
         s, alive, success, collision, t_success = c
-        u_pre = propose(s)
+        u_pre = propose(intersection.observe(sc, s))
         A, b = intersection.rows(sc, s)
         u, feasible = ppo.deploy(config, u_pre, A, b, lo, hi)
         out = intersection.step(sc, s, u)
@@ -182,7 +182,7 @@ def test_references(cases: dict[str, Array]) -> dict[str, dict[str, Drive]]:
 
         @partial(jax.jit, static_argnums=0)
         def every(sc, keys, rule=rule, config=config):
-            return jax.vmap(lambda k: drive_with(config, sc, lambda s: rule(sc, intersection.observe(sc, s)), k))(keys)
+            return jax.vmap(lambda k: drive_with(config, sc, lambda obs: rule(sc, obs), k))(keys)
 
         out[name] = {kind: jax.device_get(every(NOISE[kind], keys)) for kind, keys in cases.items()}
     return out
