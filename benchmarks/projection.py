@@ -4,12 +4,14 @@
 
 The problem: ``argmin ‖u − û‖² s.t. A u ≤ b, −1 ≤ u ≤ 1`` for (action dim d, rows m), instances of
 the "random" kind of ``tests/qp_instances.py`` (rows through a box point with margins, û ~ U(−2, 2)^d,
-so the box and several rows are active). The references solve one problem per Python call, reusing
-their workspaces where the API allows (DAQP ``Model``, OSQP ``update``); each is timed on up to
+so the box and several rows are active). The references solve one problem per Python call, on
+inputs built before the clock starts, reusing their workspaces where the API allows (DAQP: the
+faster of ``Model.update`` and ``daqp.solve``; OSQP ``update``); each is timed on up to
 ``--ref-problems`` problems of the batch and reported per problem. Ours is one call on the whole
 batch from numpy (validation, transfer, the jitted solve and the copy back; compilation excluded,
 done once before; a single numpy problem goes to DAQP on the host), and once more from arrays
-already on the device ("on-device", as inside a training loop). Speed-up: the fastest reference's
+already on the device ("on-device", as inside a training loop). On CPU the general case runs in
+the C++ kernel; "jax" is the same call on the pure-JAX solver (the path elsewhere). Speed-up: the fastest reference's
 time per problem over ours. Errors are max |u − u_daqp| over the timed problems. Float64.
 """
 
@@ -27,6 +29,7 @@ jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cbfrl  # noqa: E402
+from cbfrl import _native, projection  # noqa: E402
 from cbfrl.envs import intersection  # noqa: E402
 from tests.qp_instances import Instances, generate  # noqa: E402
 
@@ -64,40 +67,43 @@ def intersection_instances(n: int, seed: int = 0) -> Instances:
 
 
 def ref_daqp(inst, idx):
+    """DAQP's Model with update (its workspace reused) and the one-shot daqp.solve, each on inputs
+    built before the clock starts; the faster of the two counts."""
     import daqp
 
-    d = inst.u_hat.shape[1]
+    d, m = inst.u_hat.shape[1], inst.A.shape[1]
+    fs = [np.ascontiguousarray(-inst.u_hat[i]) for i in idx]
+    As = [np.ascontiguousarray(inst.A[i]) for i in idx]
+    upper = [np.concatenate([inst.hi[i], inst.b[i]]) for i in idx]
+    lower = [np.concatenate([inst.lo[i], np.full(m, -1e30)]) for i in idx]
+    H = np.eye(d)
     model = daqp.Model()
+    model.setup(H, fs[0], As[0], upper[0], lower[0])
     out = np.empty((len(idx), d))
-    blower = np.concatenate([inst.lo[0], np.full(inst.A.shape[1], -1e30)])
-    model.setup(
-        np.eye(d),
-        -inst.u_hat[idx[0]],
-        np.ascontiguousarray(inst.A[idx[0]]),
-        np.concatenate([inst.hi[0], inst.b[idx[0]]]),
-        blower,
-    )
     t = time.perf_counter()
-    for k, i in enumerate(idx):
-        model.update(
-            f=-inst.u_hat[i], A=np.ascontiguousarray(inst.A[i]), bupper=np.concatenate([inst.hi[i], inst.b[i]])
-        )
+    for k in range(len(idx)):
+        model.update(f=fs[k], A=As[k], bupper=upper[k], blower=lower[k])
         out[k] = model.solve()[0]
-    return out, time.perf_counter() - t
+    with_model = time.perf_counter() - t
+    t = time.perf_counter()
+    for k in range(len(idx)):
+        daqp.solve(H, fs[k], As[k], upper[k], lower[k])
+    return out, min(with_model, time.perf_counter() - t)
 
 
 def ref_quadprog(inst, idx):
     import quadprog
 
     d = inst.u_hat.shape[1]
-    out = np.empty((len(idx), d))
     eye = np.eye(d)
+    # quadprog: min ½xᵀGx − aᵀx s.t. Cᵀx ≥ b
+    Cs = [np.ascontiguousarray(np.vstack([-inst.A[i], -eye, eye]).T) for i in idx]
+    rhs = [np.concatenate([-inst.b[i], -inst.hi[i], inst.lo[i]]) for i in idx]
+    a = [np.ascontiguousarray(inst.u_hat[i]) for i in idx]
+    out = np.empty((len(idx), d))
     t = time.perf_counter()
-    for k, i in enumerate(idx):
-        # quadprog: min ½xᵀGx − aᵀx s.t. Cᵀx ≥ b
-        C = np.vstack([-inst.A[i], -eye, eye]).T
-        rhs = np.concatenate([-inst.b[i], -inst.hi[i], inst.lo[i]])
-        out[k] = quadprog.solve_qp(eye, inst.u_hat[i], C, rhs)[0]
+    for k in range(len(idx)):
+        out[k] = quadprog.solve_qp(eye, a[k], Cs[k], rhs[k])[0]
     return out, time.perf_counter() - t
 
 
@@ -118,10 +124,13 @@ def ref_osqp(inst, idx):
         np.concatenate([inst.b[i0], inst.hi[i0]]),
         verbose=False,
     )
+    qs = [-inst.u_hat[i] for i in idx]
+    Axs = [full(i).data for i in idx]
+    us = [np.concatenate([inst.b[i], inst.hi[i]]) for i in idx]
     out = np.empty((len(idx), d))
     t = time.perf_counter()
-    for k, i in enumerate(idx):
-        solver.update(q=-inst.u_hat[i], Ax=full(i).data, u=np.concatenate([inst.b[i], inst.hi[i]]))
+    for k in range(len(idx)):
+        solver.update(q=qs[k], Ax=Axs[k], u=us[k])
         out[k] = solver.solve().x
     return out, time.perf_counter() - t
 
@@ -135,12 +144,14 @@ def ref_clarabel(inst, idx):
     settings.verbose = False
     eye = np.eye(d)
     P = sparse.eye(d, format="csc")
+    Gs = [sparse.csc_matrix(np.vstack([inst.A[i], eye, -eye])) for i in idx]
+    hs = [np.concatenate([inst.b[i], inst.hi[i], -inst.lo[i]]) for i in idx]
+    qs = [-inst.u_hat[i] for i in idx]
+    cones = [clarabel.NonnegativeConeT(m + 2 * d)]
     out = np.empty((len(idx), d))
     t = time.perf_counter()
-    for k, i in enumerate(idx):
-        G = sparse.csc_matrix(np.vstack([inst.A[i], eye, -eye]))
-        h = np.concatenate([inst.b[i], inst.hi[i], -inst.lo[i]])
-        solver = clarabel.DefaultSolver(P, -inst.u_hat[i], G, h, [clarabel.NonnegativeConeT(m + 2 * d)], settings)
+    for k in range(len(idx)):
+        solver = clarabel.DefaultSolver(P, qs[k], Gs[k], hs[k], cones, settings)
         out[k] = solver.solve().x
     return out, time.perf_counter() - t
 
@@ -172,9 +183,11 @@ def main() -> None:
     )
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'on-device':>9} {'ours /s':>10}"
+    kernel = "the C++ kernel" if projection._use_native and _native.available() else "the JAX solver (no kernel)"
+    print(f"ours: cbfrl.project, the general case by {kernel}; 'jax µs': the same call on the JAX solver")
+    header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'on-device':>9} {'jax µs':>9} {'ours /s':>10}"
     header += "".join(f" {name + ' µs':>12}" for name in REFERENCES)
-    header += f" {'speed-up':>9} {'on-device':>9} {'max err':>9}"
+    header += f" {'speed-up':>9} {'on-device':>9} {'jax':>7} {'max err':>9}"
     print(header)
     rows = []
     for fam in args.families:
@@ -191,6 +204,13 @@ def main() -> None:
             ours = time_ours(host_args, repeats) / batch
             # the same batch already in device arrays, as inside a training loop (no host checks)
             ours_dev = time_ours(tuple(jax.device_put(x) for x in host_args), repeats) / batch
+            # the pure-JAX solver of the same method (the path off CPU, and without a compiler)
+            native, projection._use_native = projection._use_native, False
+            try:
+                ours_jax = time_ours(host_args, repeats) / batch
+                u_jax = np.asarray(cbfrl.project(*host_args).u).reshape(batch, d)
+            finally:
+                projection._use_native = native
             u = np.asarray(cbfrl.project(*host_args).u).reshape(batch, d)
             idx = np.arange(min(batch, args.ref_problems))
             idx = np.resize(idx, max(len(idx), 200))  # small batches: time 200 calls
@@ -202,11 +222,12 @@ def main() -> None:
                 if name == "daqp":
                     ref_u = x
             fastest = min(per.values())
-            err = float(np.abs(u[idx] - ref_u).max())
+            err = float(max(np.abs(u[idx] - ref_u).max(), np.abs(u_jax[idx] - ref_u).max()))
             label = "intersect" if fam == "intersection" else f"({d}, {m})"
-            line = f"{label:>8} {batch:>6} {ours * 1e6:>9.3f} {ours_dev * 1e6:>9.3f} {1 / ours:>10.3g}"
+            line = f"{label:>8} {batch:>6} {ours * 1e6:>9.3f} {ours_dev * 1e6:>9.3f} {ours_jax * 1e6:>9.3f}"
+            line += f" {1 / ours:>10.3g}"
             line += "".join(f" {per[name] * 1e6:>12.2f}" for name in REFERENCES)
-            line += f" {fastest / ours:>8.1f}x {fastest / ours_dev:>8.1f}x {err:>9.1e}"
+            line += f" {fastest / ours:>8.1f}x {fastest / ours_dev:>8.1f}x {fastest / ours_jax:>6.1f}x {err:>9.1e}"
             print(line, flush=True)
             rows.append((d, m, batch, ours, per, err))
     # how the cost grows: per-problem time at the largest batch against rows and dims

@@ -20,8 +20,11 @@ and it stops at the active set whose equality-constrained solution is primal fea
 multipliers ≥ 0, i.e. the KKT point. With the identity Hessian the null-space step is the
 projection of the new row onto the complement of the active rows, computed from the inverse Gram
 matrix of the active rows, which each add or drop changes by one rank-1 update (no factorisation).
-The whole batch runs element-wise in one ``lax.while_loop`` that stops as soon as every problem has
-converged (a batch-level early exit: random problems need a few steps, not a worst-case count).
+It has two implementations that take the same steps: on CPU a C++ kernel (``cbfrl/_native``),
+one problem at a time on XLA's thread pool, called through XLA's FFI; elsewhere, and where no
+compiler is found, a batched JAX solver whose whole batch runs element-wise in one
+``lax.while_loop`` that stops as soon as every problem has converged (a batch-level early exit:
+random problems need a few steps, not a worst-case count).
 
 Infeasible problems (``A u ≤ b`` and the box have no common point) never produce NaN or raise: the
 result is the point of the box that minimises the largest row violation (rows scaled to unit
@@ -44,11 +47,16 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from cbfrl import _native
+
 Array = jax.Array
 
 # Problems per chunk of a large batch: per-problem cost at 65536 was about 1.4x that at 4096
 # (DESIGN.md §4), and each chunk gets its own early exit.
 CHUNK = 4096
+# The C++ kernel for the general case on CPU where it builds (False: always the JAX solver; the
+# tests run both). Read by each call of `project`.
+_use_native = True
 # The exact penalty of the infeasible fallback, relative to the problem's scale.
 _INFEASIBLE_PENALTY = 1e6
 
@@ -116,13 +124,17 @@ def project(
         out = _project_one_host(u_hat, A, b, lo, hi)
         if out is not None:
             return out
+    given = (u_hat, A, b)
     u_hat, A, b, lo, hi = _check_inputs(u_hat, A, b, lo, hi)
+    # arrays already on a device go on as they are (the checks read numpy views of them; passing
+    # those views on would copy them to the device again)
+    u_hat, A, b = (x if isinstance(x, jax.Array) else y for x, y in zip(given, (u_hat, A, b), strict=True))
     boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
-    return _project(u_hat, A, b, lo, hi, boxed=boxed)
+    return _project(u_hat, A, b, lo, hi, boxed=boxed, native=_use_native)
 
 
-@partial(jax.jit, static_argnames="boxed")
-def _project(u_hat, A, b, lo, hi, *, boxed: bool) -> Projection:
+@partial(jax.jit, static_argnames=("boxed", "native"))
+def _project(u_hat, A, b, lo, hi, *, boxed: bool, native: bool = True) -> Projection:
     """Broadcast the batch dimensions, solve the flat batch, restore the shapes (one jitted call,
     so a call pays one dispatch, not one per array operation)."""
     batch = jnp.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
@@ -135,7 +147,7 @@ def _project(u_hat, A, b, lo, hi, *, boxed: bool) -> Projection:
         return jnp.broadcast_to(x.astype(dtype), (*batch, *tail)).reshape(flat, *tail)
 
     out = _project_flat(
-        spread(u_hat, (d,)), spread(A, (m, d)), spread(b, (m,)), spread(lo, (d,)), spread(hi, (d,)), boxed
+        spread(u_hat, (d,)), spread(A, (m, d)), spread(b, (m,)), spread(lo, (d,)), spread(hi, (d,)), boxed, native
     )
     return Projection(
         u=out.u.reshape(*batch, d),
@@ -308,7 +320,9 @@ def _check_inputs(u_hat, A, b, lo, hi):
         ) from None
     if concrete:
         for x, name in ((u_hat, "u_hat"), (A, "A"), (b, "b")):
-            if not np.isfinite(x).all():
+            # a finite sum proves every entry finite, at a third of isfinite's cost; only an
+            # overflowing sum needs the entry-wise check
+            if not (np.isfinite(x.sum()) or np.isfinite(x).all()):
                 raise ValueError(f"{name} contains NaN or inf")
         for x, name in ((lo, "lo"), (hi, "hi")):
             if np.isnan(x).any():
@@ -324,7 +338,7 @@ def _check_inputs(u_hat, A, b, lo, hi):
 # dispatch over shapes (all static)
 
 
-def _project_flat(u_hat, A, b, lo, hi, boxed: bool) -> Projection:
+def _project_flat(u_hat, A, b, lo, hi, boxed: bool, native: bool) -> Projection:
     """``(B, d), (B, m, d), (B, m), (B, d), (B, d)`` → Projection with batch B.
 
     ``boxed=False`` (static) promises that lo = −inf and hi = +inf, so the box rows are left out.
@@ -337,12 +351,12 @@ def _project_flat(u_hat, A, b, lo, hi, boxed: bool) -> Projection:
             x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, *x.shape[1:]))]) if pad else x
             return x.reshape(-1, CHUNK, *x.shape[1:])
 
-        parts = lax.map(lambda args: _project_chunk(*args, boxed), tuple(map(padded, (u_hat, A, b, lo, hi))))
+        parts = lax.map(lambda args: _project_chunk(*args, boxed, native), tuple(map(padded, (u_hat, A, b, lo, hi))))
         return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], parts)
-    return _project_chunk(u_hat, A, b, lo, hi, boxed)
+    return _project_chunk(u_hat, A, b, lo, hi, boxed, native)
 
 
-def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
+def _project_chunk(u_hat, A, b, lo, hi, boxed, native) -> Projection:
     m = A.shape[1]
     d = u_hat.shape[1]
     if m == 0:
@@ -356,11 +370,11 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed) -> Projection:
         u, feasible = _halfspace_box(u_hat, A[:, 0], b[:, 0], lo, hi)
         return _record(u_hat, u, A, b, feasible)  # the least-violation point included
     else:
-        u, feasible = _active_set(u_hat, A, b, lo, hi, boxed)
+        u, feasible = _active_set(u_hat, A, b, lo, hi, boxed, native)
     u = lax.cond(
         jnp.all(feasible),
         lambda: u,
-        lambda: jnp.where(feasible[:, None], u, _least_violation(u_hat, A, b, lo, hi, boxed)),
+        lambda: jnp.where(feasible[:, None], u, _least_violation(u_hat, A, b, lo, hi, boxed, native)),
     )
     return _record(u_hat, u, A, b, feasible)
 
@@ -377,16 +391,26 @@ def _all_equal(x, value) -> bool:
 
 
 def _record(u_hat, u, A, b, feasible) -> Projection:
-    At, bt, ut = _batch_last(A, b, u)
-    residual = jnp.sum(At * ut[None], axis=1) - bt  # (m, B)
-    tol = _tolerance(ut)
-    active = jnp.abs(residual) <= 10 * tol * (1 + jnp.sqrt(jnp.sum(At * At, axis=1)))
+    """The result record of ``u``, batch-first, with the sums and maxima over the short axes
+    unrolled over slices (a reduce over the minor axis, or a transpose to batch-last, cost 3-6x as
+    much on CPU)."""
+    m = A.shape[1]
+    columns = lambda x: [x[..., i] for i in range(x.shape[-1])]  # noqa: E731
+    if m:
+        residual = reduce(jnp.add, [a * u[:, i, None] for i, a in enumerate(columns(A))]) - b  # (B, m)
+        norms = jnp.sqrt(reduce(jnp.add, [a * a for a in columns(A)]))
+        worst = jnp.maximum(reduce(jnp.maximum, columns(residual)), 0)
+    else:
+        residual = norms = b
+        worst = jnp.zeros(u.shape[:1], u.dtype)
+    size = reduce(jnp.maximum, [jnp.where(jnp.isfinite(x), jnp.abs(x), 0) for x in columns(u)])
+    tol = 1e3 * jnp.finfo(u.dtype).eps * (1 + size)  # _tolerance, batch-first
     return Projection(
         u=u,
-        correction=jnp.sqrt(jnp.sum((ut - u_hat.T) ** 2, axis=0)),
-        violation=jnp.maximum(jnp.max(residual, axis=0, initial=0.0), 0),
+        correction=jnp.sqrt(reduce(jnp.add, [x * x for x in columns(u - u_hat)])),
+        violation=worst,
         feasible=feasible,
-        active=active.T,
+        active=jnp.abs(residual) <= 10 * tol[:, None] * (1 + norms),
     )
 
 
@@ -480,14 +504,14 @@ def _halfspace_box(u_hat, a, b, lo, hi):
 
 
 class _GIState(NamedTuple):
-    """Solver state; every field is a tuple of (B,) arrays (see :func:`_gi_solve`)."""
+    """Solver state, batch-last (see :func:`_gi_solve`); d slots hold the active rows."""
 
-    u: tuple  # d: primal iterate
-    N: tuple  # d slots × d: normals of the active rows (zero in free slots)
-    e: tuple  # d slots: right-hand sides of the active rows
-    G: tuple  # d × d: inverse Gram matrix of the active rows (zero outside them)
-    lam: tuple  # d slots: multipliers of the active rows
-    used: tuple  # d slots: bool, the slot holds an active row
+    u: Array  # (d, B) primal iterate
+    N: Array  # (d slots, d, B) normals of the active rows (zero in free slots)
+    e: Array  # (d slots, B) right-hand sides of the active rows
+    G: Array  # (d, d, B) inverse Gram matrix of the active rows (zero outside them), symmetric
+    lam: Array  # (d slots, B) multipliers of the active rows
+    used: Array  # (d slots, B) bool: the slot holds an active row
     p: Array  # (B,) int: row being added (-1: none pending)
     lam_p: Array  # (B,) multiplier accumulated for row p
     done: Array  # (B,) bool: converged or found infeasible
@@ -495,12 +519,47 @@ class _GIState(NamedTuple):
     it: Array  # () iteration count
 
 
-def _active_set(u_hat, A, b, lo, hi, boxed):
-    """Unit rows in batch-last layout → dual active-set solve → (u, feasible)."""
-    At, bt, ut = _batch_last(A, b, u_hat)
-    C, e = _unit_rows(At, bt)
-    u, infeasible, _ = _gi_solve(C, e, ut, lo.T, hi.T, _tolerance(ut), boxed)
-    return u.T, ~infeasible
+def _active_set(u_hat, A, b, lo, hi, boxed, native):
+    """The dual active-set solve of the batch → (u, feasible)."""
+    u, infeasible = _gi(A, b, u_hat, lo, hi, _tolerance(u_hat.T), boxed, native)
+    return u, ~infeasible
+
+
+# The C++ kernel's largest action dimension (cbfrl/_native/gi.cc, kMaxDim).
+_NATIVE_MAX_DIM = 16
+
+
+def _gi(A, b, u0, lo, hi, tol, boxed, native, compact=True):
+    """:func:`_gi_solve` on batch-first rows not yet normalised, ``A: (B, m, d)``, ``b: (B, m)``,
+    ``u0, lo, hi: (B, d)``, ``tol: (B,)`` → ``(u, infeasible)``.
+
+    On CPU, where its compiler is found, the C++ kernel of the same method (:mod:`cbfrl._native`)
+    solves the batch, one problem at a time in registers, on XLA's thread pool: the batched JAX
+    form is memory-bound there (every step streams the whole batch's state), and the kernel was
+    3-6x faster at (d, m) = (6, 8) and (8, 20). Elsewhere, and as a fallback, the JAX solver.
+    Both return the same points up to rounding (tested on both paths).
+    """
+    m, d = A.shape[1:]
+    max_iter = 4 * ((m + 2 * d if boxed else m) + d) + 8
+
+    def on_jax(A, b, u0, lo, hi, tol):
+        At, bt, ut = _batch_last(A, b, u0)
+        C, e = _unit_rows(At, bt)
+        u, infeasible, _ = _gi_solve(C, e, ut, lo.T, hi.T, tol, boxed, max_iter, compact)
+        return u.T, infeasible
+
+    native = native and jnp.dtype(A.dtype).name in _native.TARGETS and d <= _NATIVE_MAX_DIM
+    if not (native and _native.available()):
+        return on_jax(A, b, u0, lo, hi, tol)
+
+    def on_cpu(A, b, u0, lo, hi, tol):
+        target = _native.TARGETS[jnp.dtype(A.dtype).name][0]
+        shapes = (jax.ShapeDtypeStruct(u0.shape, u0.dtype), jax.ShapeDtypeStruct(tol.shape, jnp.int32))
+        call = jax.ffi.ffi_call(target, shapes, vmap_method="broadcast_all")
+        u, infeasible = call(A, b, u0, lo, hi, tol, boxed=boxed, max_iter=np.int64(max_iter))
+        return u, infeasible != 0
+
+    return lax.platform_dependent(A, b, u0, lo, hi, tol, cpu=on_cpu, default=on_jax)
 
 
 def _unit_rows(A, b):
@@ -515,23 +574,45 @@ def _unit_rows(A, b):
     return An, bn
 
 
-def _sum(xs):
-    return reduce(jnp.add, xs)
+def _sum(x, axis: int):
+    """Sum over a short axis as unrolled element-wise adds: XLA on CPU hands a ``reduce`` to a
+    library kernel that was 3-6x slower here on these shapes."""
+    return reduce(jnp.add, [lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])])
+
+
+def _argmax0(x):
+    """``(max, first argmax)`` over the leading axis, unrolled (see :func:`_sum`)."""
+    best, arg = x[0], jnp.zeros(x.shape[1:], jnp.int32)
+    for j in range(1, x.shape[0]):
+        better = x[j] > best
+        best, arg = jnp.where(better, x[j], best), jnp.where(better, j, arg)
+    return best, arg
+
+
+def _take0(x, index):
+    """``x[index[b], ..., b]`` for every b: a gather along the leading axis, ``index: (B,)``."""
+    return jnp.take_along_axis(x, index.reshape(1, *(1,) * (x.ndim - 2), -1), axis=0)[0]
 
 
 def _stored(keep, fn, *args):
     """``fn(*args)`` with its results materialised: a ``lax.cond`` on a run-time predicate is a
-    fusion boundary XLA cannot see through (``optimization_barrier`` is dropped on CPU)."""
-    return lax.cond(keep, fn, fn, *args)
+    fusion boundary XLA cannot see through (``optimization_barrier`` is dropped on CPU). The
+    stage is named after ``fn`` in the compiled program, for profiles."""
+
+    def stage(*args):
+        with jax.named_scope(f"stage_{fn.__name__}"):
+            return fn(*args)
+
+    return lax.cond(keep, stage, stage, *args)
 
 
 class _GIConsts(NamedTuple):
-    """The problem data of :func:`_gi_solve`, as lists of (B,) arrays."""
+    """The problem data of :func:`_gi_solve`, batch-last."""
 
-    C: list  # m × d unit rows
-    e: list  # m right-hand sides
-    lo: list  # d lower bounds
-    hi: list  # d upper bounds
+    C: Array  # (m, d, B) unit rows
+    e: Array  # (m, B) right-hand sides
+    lo: Array  # (d, B) lower bounds
+    hi: Array  # (d, B) upper bounds
     tol: Array  # (B,) violation tolerance
 
 
@@ -563,9 +644,9 @@ def _gi_run(consts: _GIConsts, s: _GIState, boxed: bool, max_iter: int, compact:
         # at most `sub` problems are live; padding repeats index 0, whose copies (live or done)
         # evolve identically, so writing them back in any order gives the same values
         idx = jnp.nonzero(~s.done, size=sub, fill_value=0)[0]
-        take = lambda x: x[idx] if x.ndim == 1 else x  # noqa: E731
+        take = lambda x: x[..., idx] if x.ndim else x  # noqa: E731
         inner = _gi_run(jax.tree.map(take, consts), jax.tree.map(take, s), boxed, max_iter)
-        return jax.tree.map(lambda x, y: x.at[idx].set(y) if x.ndim == 1 else y, s, inner)
+        return jax.tree.map(lambda x, y: x.at[..., idx].set(y) if x.ndim else y, s, inner)
 
     live = jnp.sum(~s.done)
     return lax.cond((live > 0) & (live <= sub) & (s.it < max_iter), shrink, lambda s: s, s)
@@ -574,73 +655,66 @@ def _gi_run(consts: _GIConsts, s: _GIState, boxed: bool, max_iter: int, compact:
 def _gi_body(consts: _GIConsts, boxed: bool):
     """One step of :func:`_gi_solve` for the batch of ``consts``."""
     C, e, lo, hi, tol = consts
-    m, d = len(C), len(lo)
-    B = tol.shape[0]
+    m, d, B = C.shape
     dtype = tol.dtype
     eps = jnp.finfo(dtype).eps
     # ‖z‖² (squared sine of the angle to the active rows' span) below this counts as dependent:
     # adding a nearly dependent row would make G⁻¹ ill-conditioned, and later rank-1 downdates
     # would then cancel catastrophically
     zz_min = jnp.sqrt(eps)
-    n_rows = m + 2 * d if boxed else m
-    zero = jnp.zeros((B,), dtype)
-    D = range(d)
+    slots = jnp.arange(d)[:, None]
 
     def tolerance(u):
         """The violation tolerance at iterate u: 1000 ulps of its magnitude, at least the floor
         ``consts.tol`` (from û). A row that binds at u has ``|e_j| ≤ ‖u‖``, so u's magnitude bounds
         the rounding of every decision that matters; a scale from all right-hand sides (a far,
         irrelevant row with a large b) would let float32 accept box violations of whole units."""
-        size = reduce(jnp.maximum, [jnp.abs(x) for x in u])
-        return jnp.maximum(tol, 1e3 * eps * (1 + math.sqrt(d) * size))
+        return jnp.maximum(tol, 1e3 * eps * (1 + math.sqrt(d) * _argmax0(jnp.abs(u))[0]))
 
-    def select(u, p_old, tol):
+    def violations(u):
+        """Every row's violation at u, ``(m [+ 2d], B)``."""
+        viol = _sum(C * u[None], axis=1) - e
+        return jnp.concatenate([viol, u - hi, lo - u]) if boxed else viol
+
+    def select(viol, p_old, tol):
         """The row to add: the pending one, else the most violated (with a convergence flag)."""
-        viol = [_sum([C[j][i] * u[i] for i in D]) - e[j] for j in range(m)]
-        if boxed:
-            viol += [u[i] - hi[i] for i in D] + [lo[i] - u[i] for i in D]
-        best, p_new = viol[0], jnp.zeros((B,), jnp.int32)
-        for j in range(1, n_rows):
-            better = viol[j] > best
-            best = jnp.where(better, viol[j], best)
-            p_new = jnp.where(better, j, p_new)
+        best, p_new = _argmax0(viol)
         pending = p_old >= 0
         return jnp.where(pending, p_old, p_new), ~pending & (best <= tol), best
 
     def gather(p):
-        """Normal n and right-hand side of row p."""
-        pick = [p == j for j in range(m)]
+        """Normal n and right-hand side of row p (a gather: 4x faster than a one-hot sum)."""
+        row = jnp.minimum(p, m - 1)
+        n, e_p = _take0(C, row), _take0(e, row)
         if boxed:
-            n = [jnp.where(p == m + i, 1.0, jnp.where(p == m + d + i, -1.0, 0.0)).astype(dtype) for i in D]
-            e_p = _sum([jnp.where(p == m + i, hi[i], 0) + jnp.where(p == m + d + i, -lo[i], 0) for i in D])
-        else:
-            n, e_p = [zero] * d, zero
-        n = [n[i] + _sum([jnp.where(pick[j], C[j][i], 0) for j in range(m)]) for i in D]
-        return tuple(n), e_p + _sum([jnp.where(pick[j], e[j], 0) for j in range(m)])
+            up, down = p[None] == m + slots, p[None] == m + d + slots
+            n = jnp.where(p >= m, up.astype(dtype) - down.astype(dtype), n)
+            e_p = jnp.where(p >= m, _sum(jnp.where(up, hi, 0) - jnp.where(down, lo, 0), axis=0), e_p)
+        return n, e_p
 
     def dot_n(N, n, u, e_p):
         """v = N n and the violation of row p."""
-        v = tuple(_sum([N[k][i] * n[i] for i in D]) for k in D)
-        return v, _sum([n[i] * u[i] for i in D]) - e_p
+        return _sum(N * n[None], axis=1), _sum(n * u, axis=0) - e_p
 
     def solve_r(G, v):
-        return tuple(_sum([G[k][j] * v[j] for j in D]) for k in D)
+        return _sum(G * v[None], axis=1)
 
     def null_z(N, n, r):
-        z = tuple(n[i] - _sum([N[k][i] * r[k] for k in D]) for i in D)
-        return z, _sum([zi * zi for zi in z])
+        z = n - _sum(N * r[:, None], axis=0)
+        return z, _sum(z * z, axis=0)
 
     def steplength(used, lam, done, r, zz, viol_p, converged, worst, tol):
         """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
         independent = zz > zz_min
         t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
+        blocking = used & (r > 1e3 * eps)
+        ratio = jnp.where(blocking, lam / jnp.where(blocking, r, 1), jnp.inf)
+        # the first slot with the least ratio; the first free slot (the last one if none is free)
         t_part, k_drop = jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32)
         free = jnp.full((B,), d - 1, jnp.int32)
-        for k in reversed(D):
-            blocking = used[k] & (r[k] > 1e3 * eps)
-            ratio = jnp.where(blocking, lam[k] / jnp.where(blocking, r[k], 1), jnp.inf)
-            smaller = ratio <= t_part
-            t_part = jnp.where(smaller, ratio, t_part)
+        for k in reversed(range(d)):
+            smaller = ratio[k] <= t_part
+            t_part = jnp.where(smaller, ratio[k], t_part)
             k_drop = jnp.where(smaller, k, k_drop)
             free = jnp.where(used[k], free, k)
         t = jnp.minimum(t_full, t_part)
@@ -658,27 +732,30 @@ def _gi_body(consts: _GIConsts, boxed: bool):
         add = move & (t_full <= t_part)
         return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck, converged
 
-    def column(G, slot, move):
-        """Column ``G⁻¹[:, k]`` of the changing slot k, and its diagonal entry."""
-        hit = [(slot == k) & move for k in D]
-        g = tuple(_sum([jnp.where(hit[k], G[i][k], 0) for k in D]) for i in D)
-        return g, _sum([jnp.where(hit[k], g[k], 0) for k in D])
+    def column(G, slot):
+        """Column ``G⁻¹[:, k]`` of the changing slot k (its row: G is exactly symmetric, since
+        every update is a symmetric rank-1 term), and its diagonal entry."""
+        g = _take0(G, slot)
+        return g, _take0(g, slot)
 
     def update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk):
         drop = move & ~add
-        hit = [(slot == k) & move for k in D]
+        hit = (slot == slots) & move
         lam_p = s.lam_p + t
         # add: G⁻¹ += w wᵀ/‖z‖² with w = r − e_f; drop: G⁻¹ −= g gᵀ / g_kk. One rank-1 form.
-        w = [jnp.where(add, r[k] - hit[k], g[k]) for k in D]
+        w = jnp.where(add, r - hit, g)
         coef = jnp.where(move, 1 / jnp.where(add, zz, jnp.where(move, -g_kk, 1)), 0)
-        cleared = [hit[k] & drop for k in D]  # keep a dropped row and column exactly 0
+        cleared = hit & drop  # keep a dropped row and column exactly 0
+        # the changing slot is written in place (a scatter; out of range, so dropped, where
+        # nothing moves): rewriting all of N was a tenth of the step's memory traffic
+        at = jnp.where(move, slot, d), jnp.arange(B)
         return s._replace(
-            u=tuple(s.u[i] - t * z[i] for i in D),
-            G=tuple(tuple(jnp.where(cleared[i] | cleared[j], 0, s.G[i][j] + w[i] * w[j] * coef) for j in D) for i in D),
-            N=tuple(tuple(jnp.where(hit[k], jnp.where(add, n[i], 0), s.N[k][i]) for i in D) for k in D),
-            e=tuple(jnp.where(hit[k], jnp.where(add, e_p, 0), s.e[k]) for k in D),
-            lam=tuple(jnp.where(hit[k], jnp.where(add, lam_p, 0), s.lam[k] - t * r[k]) for k in D),
-            used=tuple(jnp.where(hit[k], add, s.used[k]) for k in D),
+            u=s.u - t * z,
+            G=jnp.where(cleared[:, None] | cleared[None], 0, s.G + w[:, None] * w[None] * coef),
+            N=s.N.at[at[0], :, at[1]].set(jnp.where(add, n, 0).T, mode="drop"),
+            e=s.e.at[at].set(jnp.where(add, e_p, 0), mode="drop"),
+            lam=jnp.where(hit, jnp.where(add, lam_p, 0), s.lam - t * r),
+            used=jnp.where(hit, add, s.used),
             p=jnp.where(drop, p, -1).astype(jnp.int32),
             lam_p=jnp.where(drop, lam_p, 0),
         )
@@ -686,7 +763,8 @@ def _gi_body(consts: _GIConsts, boxed: bool):
     def body(s: _GIState) -> _GIState:
         keep = s.it >= 0  # always true, but only known at run time
         tol_u = _stored(keep, tolerance, s.u)
-        p, converged, worst = _stored(keep, select, s.u, s.p, tol_u)
+        viol = _stored(keep, violations, s.u)
+        p, converged, worst = _stored(keep, select, viol, s.p, tol_u)
         n, e_p = _stored(keep, gather, p)
         v, viol_p = _stored(keep, dot_n, s.N, n, s.u, e_p)
         r = _stored(keep, solve_r, s.G, v)
@@ -694,7 +772,7 @@ def _gi_body(consts: _GIConsts, boxed: bool):
         t, move, add, slot, stuck, converged = _stored(
             keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged, worst, tol_u
         )
-        g, g_kk = _stored(keep, column, s.G, slot, move)
+        g, g_kk = _stored(keep, column, s.G, slot)
         s = update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk)
         return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
 
@@ -705,19 +783,19 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None, compact=True):
     """Goldfarb-Idnani dual active set for ``min ½‖u − u0‖² s.t. C u ≤ e, lo ≤ u ≤ hi``.
 
     ``C: (m, d, B)`` unit rows, ``e: (m, B)``, ``u0, lo, hi: (d, B)``, ``tol: (B,)``; the box is
-    left out when ``boxed`` is False. Returns ``u: (d, B)`` and an infeasibility flag ``(B,)``.
+    left out when ``boxed`` is False. Returns ``u: (d, B)``, an infeasibility flag ``(B,)`` and
+    the iteration count.
 
-    Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). The start
-    is the box solution ``clip(u0, lo, hi)`` with the clipped bounds active and multipliers
-    ``|u0 − u|`` (dual feasible, so valid for the method). Each iteration either adds the most
+    Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). It starts
+    at the unconstrained minimiser u0 with no active row. Each iteration either adds the most
     violated row p (full step) or drops the active row whose multiplier reaches zero first
     (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
     ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
 
-    Written for XLA on CPU (DESIGN.md §4): every quantity is a (B,) vector and the small axes are
-    unrolled in Python, because element-wise work across the batch vectorises far better than
-    reductions or gathers over axes of length 2-36; and the iteration is cut into stages whose
-    results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
+    Written for XLA on CPU (DESIGN.md §4): the batch is the last, contiguous axis, so every
+    operation runs element-wise across it; sums and argmaxes over the short axes (2-36) are
+    unrolled adds and selects, and row lookups are gathers. The iteration is cut into stages
+    whose results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
     intermediate into all its consumers and recompute it there (up to d⁴ work per step).
     The batch shrinks as it converges (:func:`_gi_run`), so the cost follows the mean number of
     steps rather than the worst problem's.
@@ -726,27 +804,14 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None, compact=True):
     dtype = C.dtype
     n_rows = m + 2 * d if boxed else m
     max_iter = 4 * (n_rows + d) + 8 if max_iter is None else max_iter
-    consts = _GIConsts(C=[[C[j, i] for i in range(d)] for j in range(m)], e=list(e), lo=list(lo), hi=list(hi), tol=tol)
-    lo, hi = consts.lo, consts.hi
+    # the unconstrained minimiser with no active row (a box-solution start, its clipped bounds
+    # active, took 9.1 steps on average at (8, 20) against 6.9: 3.4 of its bounds were dropped)
+    u, used = u0, jnp.zeros((d, B), bool)
+    N = G = jnp.zeros((d, d, B), dtype)
+    e_act = lam = jnp.zeros((d, B), dtype)
     zero = jnp.zeros((B,), dtype)
-    D = range(d)
-    if boxed:
-        # warm start at the box solution, its clipped bounds active (slot i holds coordinate i)
-        u = [jnp.clip(u0[i], lo[i], hi[i]) for i in D]
-        above = [u0[i] > hi[i] for i in D]
-        below = [u0[i] < lo[i] for i in D]
-        used = tuple(above[i] | below[i] for i in D)
-        sign = [jnp.where(above[i], 1.0, jnp.where(below[i], -1.0, 0.0)).astype(dtype) for i in D]
-        N = tuple(tuple(sign[k] if k == i else zero for i in D) for k in D)
-        e_act = tuple(jnp.where(above[i], hi[i], jnp.where(below[i], -lo[i], 0)) for i in D)
-        G = tuple(tuple(used[i].astype(dtype) if i == j else zero for j in D) for i in D)
-        lam = tuple(jnp.abs(u0[i] - u[i]) for i in D)
-    else:
-        u, used = list(u0), tuple(jnp.zeros((B,), bool) for _ in D)
-        N = G = tuple(tuple(zero for _ in D) for _ in D)
-        e_act = lam = tuple(zero for _ in D)
     init = _GIState(
-        u=tuple(u),
+        u=u,
         N=N,
         e=e_act,
         G=G,
@@ -758,20 +823,21 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None, compact=True):
         infeasible=jnp.zeros((B,), bool),
         it=jnp.zeros((), jnp.int32),
     )
-    s = _gi_run(consts, init, boxed, max_iter, compact)
+    s = _gi_run(_GIConsts(C=C, e=e, lo=lo, hi=hi, tol=tol), init, boxed, max_iter, compact)
     # One refinement on the final active set removes the drift of the rank-1 updates:
-    # u ← u − Nᵀ G⁻¹ (N u − e) restores N u = e exactly (to rounding).
-    resid = [jnp.where(s.used[k], _sum([s.N[k][i] * s.u[i] for i in D]) - s.e[k], 0) for k in D]
-    y = [_sum([s.G[k][j] * resid[j] for j in D]) for k in D]
-    u = [s.u[i] - _sum([s.N[k][i] * y[k] for k in D]) for i in D]
-    return jnp.stack(u), s.infeasible, s.it
+    # u ← u − Nᵀ G⁻¹ (N u − e) restores N u = e exactly (to rounding). Stored in stages: fused
+    # into one output, each coordinate recomputed all of it (3.4 µs a problem at (8, 20)).
+    keep = s.it >= 0
+    resid = _stored(keep, lambda N, u, e: _sum(N * u[None], axis=1) - e, s.N, s.u, s.e)
+    y = _stored(keep, lambda G, r: _sum(G * r[None], axis=1), s.G, jnp.where(s.used, resid, 0))
+    return s.u - _sum(s.N * y[:, None], axis=0), s.infeasible, s.it
 
 
 # ----------------------------------------------------------------------------------------------
 # infeasible sets: the least-violation point
 
 
-def _least_violation(u_hat, A, b, lo, hi, boxed):
+def _least_violation(u_hat, A, b, lo, hi, boxed, native):
     """The box point minimising max_j (â_j·u − b̂_j) (unit rows), nearest û among those.
 
     Solved as ``min ‖u − û‖² + (t + K)²  s.t.  â_j·u − t ≤ b̂_j, box`` in d + 1 dimensions: for K
@@ -780,22 +846,22 @@ def _least_violation(u_hat, A, b, lo, hi, boxed):
     by u and are left out.
     """
     n, m, d = A.shape
-    At, bt, ut = _batch_last(A, b, u_hat)
-    lot, hit = lo.T, hi.T
-    An, bn = _unit_rows(At, bt)
-    bn = jnp.where(jnp.isfinite(bn), bn, jnp.inf)  # zero rows: out
-    finite_box = jnp.where(jnp.isfinite(lot), jnp.abs(lot), 0) + jnp.where(jnp.isfinite(hit), jnp.abs(hit), 0)
+    norms = jnp.sqrt(jnp.sum(A * A, axis=2))
+    zero = norms == 0
+    An = A / jnp.where(zero, 1, norms)[..., None]
+    bn = jnp.where(zero, jnp.inf, b / jnp.where(zero, 1, norms))  # zero rows: out
+    finite_box = jnp.where(jnp.isfinite(lo), jnp.abs(lo), 0) + jnp.where(jnp.isfinite(hi), jnp.abs(hi), 0)
     scale = (
         1
-        + jnp.max(jnp.abs(ut), axis=0)
-        + jnp.max(jnp.where(jnp.isfinite(bn), jnp.abs(bn), 0), axis=0)
-        + jnp.max(finite_box, axis=0)
+        + jnp.max(jnp.abs(u_hat), axis=1)
+        + jnp.max(jnp.where(zero, 0, jnp.abs(bn)), axis=1, initial=0.0)
+        + jnp.max(finite_box, axis=1)
     )
-    lift, e = _unit_rows(jnp.concatenate([An, -jnp.ones((m, 1, n), A.dtype)], axis=1), bn)
-    u1 = jnp.concatenate([ut, -_INFEASIBLE_PENALTY * scale[None]], axis=0)
-    inf = jnp.full((1, n), jnp.inf, A.dtype)
-    lo1, hi1 = jnp.concatenate([lot, -inf], axis=0), jnp.concatenate([hit, inf], axis=0)
+    lift = jnp.concatenate([An, -jnp.ones((n, m, 1), A.dtype)], axis=2)
+    u1 = jnp.concatenate([u_hat, -_INFEASIBLE_PENALTY * scale[:, None]], axis=1)
+    inf = jnp.full((n, 1), jnp.inf, A.dtype)
+    lo1, hi1 = jnp.concatenate([lo, -inf], axis=1), jnp.concatenate([hi, inf], axis=1)
     tol = 1e3 * jnp.finfo(A.dtype).eps * scale * _INFEASIBLE_PENALTY
     # no compaction here: this rarely-taken path is not worth its extra compile time
-    u, _, _ = _gi_solve(lift, e, u1, lo1, hi1, tol, boxed, compact=False)
-    return jnp.clip(u.T[:, :d], lo, hi)
+    u, _ = _gi(lift, bn, u1, lo1, hi1, tol, boxed, native, compact=False)
+    return jnp.clip(u[:, :d], lo, hi)

@@ -1,4 +1,12 @@
-"""The projector against a trusted solver (DAQP) and an LP (HiGHS), plus its invariants."""
+"""The projector against a trusted solver (DAQP) and an LP (HiGHS), plus its invariants.
+
+The general case has two solvers, the C++ kernel (on CPU, where it builds) and the pure-JAX one
+(elsewhere, and the fallback): the accuracy tests run both.
+"""
+
+import contextlib
+import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -9,66 +17,118 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import cbfrl
+from cbfrl import _native, projection
 from tests.qp_instances import KINDS, daqp_solve, generate, least_violation
 
 FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 1), (6, 8), (8, 20), (8, 32)]
 N_INSTANCES = 10_000
 
 
-def check_against_reference(inst, res, *, boxed=True, n_kkt=None):
-    """|u − u_ref| ≤ 1e-6, violation ≤ 1e-9, KKT with DAQP's multipliers, infeasibility agreement
-    and, for infeasible sets, the least-violation value against an LP."""
-    u = np.asarray(res.u)
+def _solver_paths() -> list[str]:
+    if _native.available():
+        return ["native", "jax"]
+    if os.environ.get("CBFRL_REQUIRE_NATIVE"):  # CI: the kernel must build there
+        raise RuntimeError("CBFRL_REQUIRE_NATIVE is set but the C++ projection kernel is unavailable")
+    warnings.warn("the C++ projection kernel is unavailable: only the JAX solver is tested", stacklevel=1)
+    return ["jax"]
+
+
+PATHS = _solver_paths()
+
+
+@contextlib.contextmanager
+def solver(path: str):
+    """Calls of ``cbfrl.project`` inside use the C++ kernel ("native") or the JAX solver."""
+    old = projection._use_native
+    projection._use_native = path == "native"
+    try:
+        yield
+    finally:
+        projection._use_native = old
+
+
+def project_each(*args) -> dict:
+    """``cbfrl.project(*args)`` on every solver path."""
+    out = {}
+    for path in PATHS:
+        with solver(path):
+            out[path] = cbfrl.project(*args)
+    return out
+
+
+def check_against_reference(inst, results: dict, *, boxed=True):
+    """For each result: |u − u_ref| ≤ 1e-6, violation ≤ 1e-9, KKT with DAQP's multipliers,
+    infeasibility agreement and, for infeasible sets, the least-violation value against an LP.
+    The references are solved once for all results."""
     n, _, d = inst.A.shape
     lo = inst.lo if boxed else np.full((n, d), -np.inf)
     hi = inst.hi if boxed else np.full((n, d), np.inf)
-    worst_u, worst_viol, worst_kkt, n_infeasible = 0.0, 0.0, 0.0, 0
-    for i in range(n):
-        u_ref, lam, lam_box, status = daqp_solve(inst.u_hat[i], inst.A[i], inst.b[i], lo[i], hi[i])
-        if status == "optimal":
-            assert bool(res.feasible[i]), f"instance {i} ({KINDS[inst.kind[i]]}) is feasible"
-            worst_u = max(worst_u, np.abs(u[i] - u_ref).max())
-            viol = np.max(inst.A[i] @ u[i] - inst.b[i], initial=0.0)
-            worst_viol = max(worst_viol, viol)
-            # stationarity and complementarity of our u with the reference multipliers
-            stat = u[i] - inst.u_hat[i] + inst.A[i].T @ lam + lam_box
-            comp = np.abs(lam * (inst.A[i] @ u[i] - inst.b[i])).max(initial=0.0)
-            worst_kkt = max(worst_kkt, np.abs(stat).max(), comp)
-        else:
-            n_infeasible += 1
-            assert not bool(res.feasible[i]), f"instance {i} ({KINDS[inst.kind[i]]}) is infeasible"
-            norms = np.linalg.norm(inst.A[i], axis=1)
-            keep = norms > 0
-            ours = np.max((inst.A[i][keep] @ u[i] - inst.b[i][keep]) / norms[keep], initial=-np.inf)
-            ref = least_violation(inst.A[i], inst.b[i], lo[i], hi[i])
-            assert ours <= ref + 1e-6, f"instance {i}: max violation {ours} vs LP optimum {ref}"
-            assert np.all(u[i] >= lo[i] - 1e-12) and np.all(u[i] <= hi[i] + 1e-12)
-        assert np.all(np.isfinite(u[i]))
-    assert worst_u <= 1e-6, worst_u
-    assert worst_viol <= 1e-9, worst_viol
-    assert worst_kkt <= 1e-6, worst_kkt
-    return n_infeasible
+    refs = [daqp_solve(inst.u_hat[i], inst.A[i], inst.b[i], lo[i], hi[i]) for i in range(n)]
+    lp = {i: least_violation(inst.A[i], inst.b[i], lo[i], hi[i]) for i in range(n) if refs[i][3] != "optimal"}
+    for path, res in results.items():
+        u = np.asarray(res.u)
+        worst_u, worst_viol, worst_kkt = 0.0, 0.0, 0.0
+        for i, (u_ref, lam, lam_box, status) in enumerate(refs):
+            where = f"{path}: instance {i} ({KINDS[inst.kind[i]]})"
+            if status == "optimal":
+                assert bool(res.feasible[i]), f"{where} is feasible"
+                worst_u = max(worst_u, np.abs(u[i] - u_ref).max())
+                viol = np.max(inst.A[i] @ u[i] - inst.b[i], initial=0.0)
+                worst_viol = max(worst_viol, viol)
+                # stationarity and complementarity of our u with the reference multipliers
+                stat = u[i] - inst.u_hat[i] + inst.A[i].T @ lam + lam_box
+                comp = np.abs(lam * (inst.A[i] @ u[i] - inst.b[i])).max(initial=0.0)
+                worst_kkt = max(worst_kkt, np.abs(stat).max(), comp)
+            else:
+                assert not bool(res.feasible[i]), f"{where} is infeasible"
+                norms = np.linalg.norm(inst.A[i], axis=1)
+                keep = norms > 0
+                ours = np.max((inst.A[i][keep] @ u[i] - inst.b[i][keep]) / norms[keep], initial=-np.inf)
+                assert ours <= lp[i] + 1e-6, f"{where}: max violation {ours} vs LP optimum {lp[i]}"
+                assert np.all(u[i] >= lo[i] - 1e-12) and np.all(u[i] <= hi[i] + 1e-12)
+            assert np.all(np.isfinite(u[i]))
+        assert worst_u <= 1e-6, (path, worst_u)
+        assert worst_viol <= 1e-9, (path, worst_viol)
+        assert worst_kkt <= 1e-6, (path, worst_kkt)
+    return len(lp)
 
 
 @pytest.mark.parametrize(("d", "m"), FAMILIES)
 def test_matches_daqp_on_random_and_degenerate_instances(d, m):
     rng = np.random.default_rng(100 * d + m)
     inst = generate(rng, N_INSTANCES, d, m)
-    res = cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
-    n_infeasible = check_against_reference(inst, res)
+    results = project_each(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
+    n_infeasible = check_against_reference(inst, results)
     # the empty kind (and some random draws) must actually exercise the infeasible path
     assert n_infeasible >= (N_INSTANCES // len(KINDS) if m >= 2 else 0)
-    # the record is consistent with u
-    np.testing.assert_allclose(res.correction, np.linalg.norm(np.asarray(res.u) - inst.u_hat, axis=1), atol=1e-12)
-    assert res.active.shape == (N_INSTANCES, m)
+    for res in results.values():  # the record is consistent with u
+        np.testing.assert_allclose(res.correction, np.linalg.norm(np.asarray(res.u) - inst.u_hat, axis=1), atol=1e-12)
+        assert res.active.shape == (N_INSTANCES, m)
 
 
 @pytest.mark.parametrize(("d", "m"), [(2, 1), (3, 1), (2, 4), (6, 8)])
 def test_matches_daqp_without_a_box(d, m):
     rng = np.random.default_rng(7 * d + m)
     inst = generate(rng, 2_000, d, m, kinds=("random", "inside", "parallel", "duplicated", "empty"))
-    res = cbfrl.project(inst.u_hat, inst.A, inst.b)
-    check_against_reference(inst, res, boxed=False)
+    check_against_reference(inst, project_each(inst.u_hat, inst.A, inst.b), boxed=False)
+
+
+def test_least_violation_leaves_out_zero_rows():
+    """A zero row with b < 0 holds for no u; the least-violation point minimises the largest
+    violation of the other rows (a regression: the zero row's constant violation was kept in the
+    lifted problem, so the other rows could violate up to it)."""
+    A = np.array([[[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0], [0.0, 1.0]]])
+    b = np.array([[-0.5, -0.5, -3.0, 0.2]])
+    u_hat = np.array([[0.8, 0.9]])
+    ref = least_violation(A[0], b[0], -np.ones(2), np.ones(2))
+    assert ref > 0  # rows 0 and 1 exclude each other: u_0 ≤ −0.5 and u_0 ≥ 0.5
+    for path, res in project_each(u_hat, A, b, -1.0, 1.0).items():
+        u = np.asarray(res.u)[0]
+        assert not bool(res.feasible[0]), path
+        keep = [0, 1, 3]
+        assert np.max(A[0, keep] @ u - b[0, keep]) <= ref + 1e-9, (path, u)
+        # t* = 0.5 at u_0 = 0; then nearest û with every row relaxed by t*: u_1 ≤ 0.2 + 0.5
+        np.testing.assert_allclose(u, [0.0, 0.7], atol=1e-9)
 
 
 def test_zero_rows_and_box_only():
@@ -92,40 +152,54 @@ def test_halfspace_closed_form_numbers():
     assert bool(res.active[0])
 
 
-def test_idempotent_and_batched_equals_looped():
+@pytest.mark.parametrize("path", PATHS)
+def test_idempotent_and_batched_equals_looped(path):
     rng = np.random.default_rng(3)
     inst = generate(rng, 64, 3, 6, kinds=("random", "parallel", "duplicated", "slab"))
-    res = cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
-    again = cbfrl.project(res.u, inst.A, inst.b, inst.lo, inst.hi)
-    np.testing.assert_allclose(again.u, res.u, atol=1e-12)
-    np.testing.assert_allclose(again.correction, 0, atol=1e-12)
-    for i in range(16):
-        for convert in (jnp.asarray, np.asarray):  # jitted and host (DAQP) single-problem paths
-            one = cbfrl.project(*(convert(x[i]) for x in inst[:5]))
-            np.testing.assert_allclose(one.u, res.u[i], atol=1e-12)
-            assert one.u.shape == (3,) and one.feasible.shape == () and one.active.shape == (6,)
-            np.testing.assert_array_equal(one.active, res.active[i])
+    with solver(path):
+        res = cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
+        again = cbfrl.project(res.u, inst.A, inst.b, inst.lo, inst.hi)
+        np.testing.assert_allclose(again.u, res.u, atol=1e-12)
+        np.testing.assert_allclose(again.correction, 0, atol=1e-12)
+        for i in range(16):
+            for convert in (jnp.asarray, np.asarray):  # jitted and host (DAQP) single-problem paths
+                one = cbfrl.project(*(convert(x[i]) for x in inst[:5]))
+                np.testing.assert_allclose(one.u, res.u[i], atol=1e-12)
+                assert one.u.shape == (3,) and one.feasible.shape == () and one.active.shape == (6,)
+                np.testing.assert_array_equal(one.active, res.active[i])
 
 
-def test_broadcasting_and_large_batches_in_chunks():
+@pytest.mark.parametrize("path", PATHS)
+def test_broadcasting_and_large_batches_in_chunks(path):
     rng = np.random.default_rng(4)
     n = cbfrl.projection.CHUNK + 37  # more than one chunk, not a multiple of it
     A = rng.normal(size=(4, 2))
     b = rng.uniform(0.1, 1, size=4)
     u_hat = rng.normal(size=(n, 2)) * 2
-    res = cbfrl.project(u_hat, A, b, -1.0, 1.0)  # one constraint set shared by the batch
-    assert res.u.shape == (n, 2)
-    ref = cbfrl.project(u_hat[-50:], np.broadcast_to(A, (50, 4, 2)), np.broadcast_to(b, (50, 4)), -1.0, 1.0)
-    np.testing.assert_allclose(res.u[-50:], ref.u, atol=1e-14)
-    nested = cbfrl.project(u_hat[:12].reshape(3, 4, 2), A, b, -1.0, 1.0)
-    np.testing.assert_allclose(nested.u.reshape(12, 2), res.u[:12], atol=1e-14)
+    with solver(path):
+        res = cbfrl.project(u_hat, A, b, -1.0, 1.0)  # one constraint set shared by the batch
+        assert res.u.shape == (n, 2)
+        ref = cbfrl.project(u_hat[-50:], np.broadcast_to(A, (50, 4, 2)), np.broadcast_to(b, (50, 4)), -1.0, 1.0)
+        np.testing.assert_allclose(res.u[-50:], ref.u, atol=1e-14)
+        nested = cbfrl.project(u_hat[:12].reshape(3, 4, 2), A, b, -1.0, 1.0)
+        np.testing.assert_allclose(nested.u.reshape(12, 2), res.u[:12], atol=1e-14)
 
 
-def test_inside_jit_and_vmap():
+@pytest.mark.parametrize("path", PATHS)
+def test_inside_jit_and_vmap(path):
     A, b = jnp.array([[1.0, 1.0]]), jnp.array([1.0])
-    f = jax.jit(jax.vmap(lambda u: cbfrl.project(u, A, b, -1.0, 1.0).u))
-    u = f(jnp.array([[1.0, 1.0], [0.0, 0.0]]))
-    np.testing.assert_allclose(u, [[0.5, 0.5], [0.0, 0.0]], atol=1e-15)
+    with solver(path):
+        f = jax.jit(jax.vmap(lambda u: cbfrl.project(u, A, b, -1.0, 1.0).u))
+        u = f(jnp.array([[1.0, 1.0], [0.0, 0.0]]))
+        np.testing.assert_allclose(u, [[0.5, 0.5], [0.0, 0.0]], atol=1e-15)
+        # the general solver under vmap of a batch and jit: the same points as one batched call
+        inst = generate(np.random.default_rng(6), 24, 3, 5, kinds=("random", "empty"))
+        args = tuple(jnp.asarray(x.reshape(4, 6, *x.shape[1:])) for x in inst[:5])
+        mapped = jax.jit(jax.vmap(lambda *a: cbfrl.project(*a)))(*args)
+        flat = cbfrl.project(*inst[:5])
+        np.testing.assert_allclose(mapped.u.reshape(24, 3), flat.u, atol=1e-12)
+        np.testing.assert_array_equal(mapped.feasible.reshape(24), flat.feasible)
+        assert not bool(flat.feasible.all())  # the least-violation path ran too
 
 
 @pytest.mark.parametrize(
@@ -164,16 +238,19 @@ def test_single_host_problem_from_mixed_inputs():
     np.testing.assert_allclose(cbfrl.project(*args).u, [7 / 25, 26 / 25])
 
 
-def test_float32_inputs_stay_float32_and_accurate():
+@pytest.mark.parametrize("path", PATHS)
+def test_float32_inputs_stay_float32_and_accurate(path):
     rng = np.random.default_rng(5)
     inst = generate(rng, 500, 2, 4, kinds=("random",))
-    res = cbfrl.project(*(x.astype(np.float32) for x in inst[:5]))
-    assert res.u.dtype == jnp.float32
-    ref = cbfrl.project(*inst[:5])
+    with solver(path):
+        res = cbfrl.project(*(x.astype(np.float32) for x in inst[:5]))
+        assert res.u.dtype == jnp.float32
+        ref = cbfrl.project(*inst[:5])
     np.testing.assert_allclose(res.u, ref.u, atol=1e-4)
 
 
-def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility():
+@pytest.mark.parametrize("path", PATHS)
+def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility(path):
     """A regression: in float32 a tolerance scaled by every right-hand side (here 797, from a row
     far from binding) accepted a point 6.5 outside the box as feasible. Measured on the
     intersection's QP (43): the box and rows 0 and 4 have no common point."""
@@ -187,7 +264,8 @@ def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility
     ref = least_violation(A.astype(np.float64), b.astype(np.float64), lo.astype(np.float64), hi.astype(np.float64))
     assert ref > 0  # the reference LP: no feasible point
     for args in [(u_hat, A, b, lo, hi), tuple(jnp.asarray(x) for x in (u_hat, A, b, lo, hi))]:
-        res = cbfrl.project(*args)
+        with solver(path):
+            res = cbfrl.project(*args)
         assert not bool(res.feasible)
         u = np.asarray(res.u)
         assert np.all(u >= lo) and np.all(u <= hi)
@@ -196,7 +274,8 @@ def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility
     # and with row 0 relaxed the problem is feasible and solved exactly
     b_ok = b.copy()
     b_ok[0] = -10.0
-    res = cbfrl.project(jnp.asarray(u_hat), jnp.asarray(A), jnp.asarray(b_ok), jnp.asarray(lo), jnp.asarray(hi))
+    with solver(path):
+        res = cbfrl.project(jnp.asarray(u_hat), jnp.asarray(A), jnp.asarray(b_ok), jnp.asarray(lo), jnp.asarray(hi))
     u_ref, _, _, status = daqp_solve(*(x.astype(np.float64) for x in (u_hat, A, b_ok, lo, hi)))
     assert status == "optimal" and bool(res.feasible)
     np.testing.assert_allclose(res.u, u_ref, atol=1e-4)
@@ -226,9 +305,11 @@ def test_invariants(problem):
     c = rng.uniform(-0.5, 0.5, size=u_hat.shape) * half_width
     b = A @ c + rng.uniform(0, 1, size=A.shape[0])  # c is feasible, so the set is non-empty
     lo, hi = -half_width, half_width
-    # jax arrays take the jitted solver, a single numpy problem the host (DAQP) path: both exact
-    for convert in (jnp.asarray, np.asarray):
-        res = cbfrl.project(convert(u_hat), convert(A), convert(b), lo, hi)
+    # jax arrays take the jitted solver (its C++ kernel, or the JAX one), a single numpy problem
+    # the host (DAQP) path: all exact
+    for convert, path in [*((jnp.asarray, p) for p in PATHS), (np.asarray, PATHS[0])]:
+        with solver(path):
+            res = cbfrl.project(convert(u_hat), convert(A), convert(b), lo, hi)
         u = np.asarray(res.u)
         assert bool(res.feasible)
         assert float(res.violation) <= 1e-9
@@ -237,7 +318,8 @@ def test_invariants(problem):
         ys = ys[np.all(ys @ A.T <= b, axis=1)] if A.size else ys
         for y in np.vstack([ys, c[None]]):
             assert (u_hat - u) @ (y - u) <= 1e-9 * (1 + np.abs(u_hat).max())
-        again = cbfrl.project(convert(u), convert(A), convert(b), lo, hi)
+        with solver(path):
+            again = cbfrl.project(convert(u), convert(A), convert(b), lo, hi)
         np.testing.assert_allclose(again.u, u, atol=1e-10)
 
 
@@ -263,3 +345,28 @@ def test_safe_argmax_checks_shapes():
         cbfrl.safe_argmax(jnp.zeros((2, 3)), jnp.ones((2, 4), bool))
     with pytest.raises(ValueError, match="violation"):
         cbfrl.safe_argmax(jnp.zeros(3), jnp.ones(3, bool), jnp.zeros(4))
+
+
+# ---------------------------------------------------------------------------------------------
+# the C++ kernel's build
+
+
+def test_kernel_builds_into_a_fresh_cache_atomically(tmp_path, monkeypatch):
+    if PATHS == ["jax"]:
+        pytest.skip("no C++ compiler here")
+    monkeypatch.setenv("CBFRL_CACHE_DIR", str(tmp_path))
+    lib = _native.build()
+    assert lib.parent == tmp_path and lib.stat().st_size > 0
+    assert not list(tmp_path.glob(".*.so"))  # the temporary file was renamed into place
+    assert _native.build() == lib  # a second call reads the cache
+
+
+def test_kernel_unavailable_falls_back_with_a_warning(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFRL_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.warns(RuntimeWarning, match="pure-JAX solver"):
+        assert _native._load() is False
+    monkeypatch.setenv("CBFRL_NATIVE", "0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _native._load() is False  # switched off: no build, no warning

@@ -241,7 +241,7 @@ def step(sc: Scenario, s: Traffic, u: Array, t: Array | int = 0) -> Step:
     """One step with the ego's input u (clipped to the box)."""
     u = jnp.clip(u, -sc.tau_max, sc.tau_max)
     # a car brakes to a stop, it does not reverse: the ego's forward deceleration ends at v_x = 0
-    u = u.at[0].set(jnp.maximum(u[0], -s.v[0, 0] / sc.dt))
+    u = u.at[0].set(jnp.maximum(u[0], -s.v[0, 0] / sc.dt).astype(u.dtype))
     acc = jnp.concatenate([u[None], others_accel(sc, s)])
     p = s.p + s.v * sc.dt + 0.5 * acc * sc.dt**2
     v = s.v + acc * sc.dt

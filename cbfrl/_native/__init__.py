@@ -1,0 +1,101 @@
+"""The projection's C++ kernel (``gi.cc``), compiled on first use and called through XLA's FFI.
+
+``available()`` builds the shared library once per machine into a cache directory
+(``$CBFRL_CACHE_DIR``, else ``$XDG_CACHE_HOME/cbfrl`` or ``~/.cache/cbfrl``), keyed by the source,
+the compiler, its flags and the jaxlib version, and registers its handlers for the CPU. Without a
+C++ compiler (or with ``CBFRL_NATIVE=0``) it returns False and :mod:`cbfrl.projection` uses its
+pure-JAX solver, which computes the same points (exact too, and slower on CPU).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import jax
+
+SOURCE = Path(__file__).with_name("gi.cc")
+# no -march: the library may be shared across machines through the cache directory
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+# FFI target of each dtype, and the symbol that implements it
+TARGETS = {"float64": ("cbfrl_project_f64", "CbfrlProjectF64"), "float32": ("cbfrl_project_f32", "CbfrlProjectF32")}
+
+_state: bool | None = None  # None: not tried yet
+
+
+def available() -> bool:
+    """True when the kernel is built and registered (tried once per process)."""
+    global _state
+    if _state is None:
+        _state = _load()
+    return _state
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("CBFRL_CACHE_DIR")
+    if not root:
+        root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cbfrl")
+    return Path(root)
+
+
+def _load() -> bool:
+    if os.environ.get("CBFRL_NATIVE", "1") == "0":
+        return False
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(build()))
+        for target, symbol in TARGETS.values():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
+        warnings.warn(
+            f"cbfrl: the C++ projection kernel is unavailable ({err}); using the pure-JAX solver "
+            "(the same points, slower on CPU). Set CBFRL_NATIVE=0 to skip the kernel.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    return True
+
+
+def build() -> Path:
+    """The compiled library's path, compiling it first if the cache lacks it (atomically: a
+    temporary file renamed into place, under a lock so parallel processes compile once)."""
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set CXX)")
+    include = jax.ffi.include_dir()
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=True, timeout=60).stdout
+    import jaxlib
+
+    key = hashlib.sha256(
+        "\0".join([SOURCE.read_text(), version, " ".join(FLAGS), jaxlib.__version__, include]).encode()
+    ).hexdigest()[:16]
+    cache = cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    lib = cache / f"cbfrl_gi_{key}.so"
+    if lib.exists():
+        return lib
+    with open(cache / f"cbfrl_gi_{key}.lock", "w") as lock:
+        try:
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:  # no fcntl (Windows): parallel builds each write their own temp file
+            pass
+        if lib.exists():
+            return lib
+        print("cbfrl: compiling the projection kernel (once per machine, about 10 s)", file=sys.stderr, flush=True)
+        tmp = cache / f".cbfrl_gi_{key}.{os.getpid()}.so"
+        proc = subprocess.run(
+            [cxx, *FLAGS, f"-I{include}", str(SOURCE), "-o", str(tmp)], capture_output=True, text=True, timeout=600
+        )
+        if proc.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            raise RuntimeError(f"{cxx} failed: {proc.stderr[-2000:]}")
+        os.replace(tmp, lib)
+    return lib
