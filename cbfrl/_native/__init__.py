@@ -15,6 +15,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -27,14 +28,16 @@ FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
 TARGETS = {"float64": ("cbfrl_project_f64", "CbfrlProjectF64"), "float32": ("cbfrl_project_f32", "CbfrlProjectF32")}
 
 _state: bool | None = None  # None: not tried yet
+_lock = threading.Lock()  # one build and registration per process, whatever the threads
 
 
 def available() -> bool:
     """True when the kernel is built and registered (tried once per process)."""
     global _state
-    if _state is None:
-        _state = _load()
-    return _state
+    with _lock:
+        if _state is None:
+            _state = _load()
+        return _state
 
 
 def cache_dir() -> Path:
