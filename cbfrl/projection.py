@@ -403,8 +403,7 @@ def _record(u_hat, u, A, b, feasible) -> Projection:
     else:
         residual = norms = b
         worst = jnp.zeros(u.shape[:1], u.dtype)
-    size = reduce(jnp.maximum, [jnp.where(jnp.isfinite(x), jnp.abs(x), 0) for x in columns(u)])
-    tol = 1e3 * jnp.finfo(u.dtype).eps * (1 + size)  # _tolerance, batch-first
+    tol = _tolerance(u.T)
     return Projection(
         u=u,
         correction=jnp.sqrt(reduce(jnp.add, [x * x for x in columns(u - u_hat)])),
@@ -421,7 +420,7 @@ def _tolerance(u):
     far, irrelevant row with a large b would otherwise loosen every decision (in float32, a
     tolerance of 0.1 at |b| = 800)."""
     eps = jnp.finfo(u.dtype).eps
-    return 1e3 * eps * (1 + jnp.max(jnp.where(jnp.isfinite(u), jnp.abs(u), 0), axis=0))
+    return 1e3 * eps * (1 + reduce(jnp.maximum, [jnp.where(jnp.isfinite(x), jnp.abs(x), 0) for x in u]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -779,12 +778,12 @@ def _gi_body(consts: _GIConsts, boxed: bool):
     return body
 
 
-def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None, compact=True):
+def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter, compact=True):
     """Goldfarb-Idnani dual active set for ``min ½‖u − u0‖² s.t. C u ≤ e, lo ≤ u ≤ hi``.
 
     ``C: (m, d, B)`` unit rows, ``e: (m, B)``, ``u0, lo, hi: (d, B)``, ``tol: (B,)``; the box is
-    left out when ``boxed`` is False. Returns ``u: (d, B)``, an infeasibility flag ``(B,)`` and
-    the iteration count.
+    left out when ``boxed`` is False; at most ``max_iter`` steps (:func:`_gi` sets the bound). Returns
+    ``u: (d, B)``, an infeasibility flag ``(B,)`` and the iteration count.
 
     Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). It starts
     at the unconstrained minimiser u0 with no active row. Each iteration either adds the most
@@ -800,10 +799,8 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter=None, compact=True):
     The batch shrinks as it converges (:func:`_gi_run`), so the cost follows the mean number of
     steps rather than the worst problem's.
     """
-    m, d, B = C.shape
+    _, d, B = C.shape
     dtype = C.dtype
-    n_rows = m + 2 * d if boxed else m
-    max_iter = 4 * (n_rows + d) + 8 if max_iter is None else max_iter
     # the unconstrained minimiser with no active row (a box-solution start, its clipped bounds
     # active, took 9.1 steps on average at (8, 20) against 6.9: 3.4 of its bounds were dropped)
     u, used = u0, jnp.zeros((d, B), bool)
