@@ -205,7 +205,9 @@ def _program(run: Run) -> _Program:
             steps = cfg.eval_every * cfg.batch
             row = _control_row(i, b, b.episodes, b.return_sum, b.cost, b.spi_sum, b.spi_windows, b.corrections, steps)
             extra = {"eval_cost": float(b.eval_cost), "infeasible": int(b.infeasible)}
-            return {**row, **extra, "kl": float(b.kl), "kl_coef": float(b.kl_coef)}
+            extra |= {"kl": float(b.kl), "kl_coef": float(b.kl_coef)}
+            extra |= {f"safety/{name}": float(getattr(b, name)) for name in ppo.STEP_FIELDS}
+            return {**row, **extra}
 
         if run.env in locomotion.SPECS:
             init = ppo_host.init(cfg, locomotion.SPECS[run.env], key)

@@ -22,6 +22,22 @@ implementation multiplies by H instead, which quietly turns the step into a plai
 When θᵏ is feasible (c ≥ 0), the projection is onto a convex set that contains Δ = 0, so it
 cannot lengthen the step in the H-norm: ``½ ΔᵀHΔ ≤ ½ Δ½ᵀHΔ½ = δ``, Lemma 4's bound (26) in the
 quadratic model (exact for the KL when H is exact and the metric is "kl").
+
+When θᵏ violates the condition (c < 0) the projection of (C2) can leave the trust region by any
+amount (λ grows with |c|). The step is then the solution of (C2) with the trust region kept,
+``min ½ (Δ − Δ½)ᵀH(Δ − Δ½)  s.t.  c + μ2ᵀΔ ≥ 0,  ½ ΔᵀHΔ ≤ δ``, in closed form. In the whitened
+coordinates z = H^½Δ the reward step lies on the sphere ‖z‖² = 2δ and outside the half-space, so
+the solution lies on the circle where the sphere meets the constraint's hyperplane:
+
+* ``Δ = −(c / μ2ᵀH⁻¹μ2) H⁻¹μ2 + r · w / ‖w‖_H``, ``w = Δ½ − (μ2ᵀΔ½ / μ2ᵀH⁻¹μ2) H⁻¹μ2``,
+  ``r² = 2δ − c² / μ2ᵀH⁻¹μ2`` (the circle's point nearest Δ½);
+* where the hyperplane misses the trust region (``c² > 2δ μ2ᵀH⁻¹μ2``), no step within δ reaches
+  the condition and the step is CPO's recovery (Achiam et al. 2017, §6.3):
+  ``Δ = √(2δ / μ2ᵀH⁻¹μ2) · H⁻¹μ2``, the step of KL δ that most improves it.
+
+Either way ``½ ΔᵀHΔ ≤ δ``, whatever c is. :func:`line_search` then checks the step on the measured
+KL and the measured surrogate and condition, which the quadratic and linear models only
+approximate.
 """
 
 from __future__ import annotations
@@ -80,11 +96,17 @@ class ProjectedStep(NamedTuple):
     reward_step: Array
     """Δ½ = θᵏ⁺½ − θᵏ, the trust-region reward step (7) alone."""
     lam: Array
-    """λ ≥ 0 of (C7): zero when the reward step already satisfies the constraint."""
+    """λ ≥ 0 of (C7), the projection's multiplier (before the trust region is applied): zero when
+    the reward step already satisfies the constraint."""
     kl: Array
-    """½ ΔᵀHΔ, the step's KL divergence in the quadratic model ("kl" metric)."""
+    """½ ΔᵀHΔ, the step's KL divergence in the quadratic model (≤ δ)."""
     constraint: Array
-    """c + μ2ᵀΔ, the linearised constraint after the step (≥ 0 up to CG's accuracy)."""
+    """c + μ2ᵀΔ, the linearised constraint after the step (≥ 0 up to CG's accuracy unless
+    ``case`` is 2)."""
+    case: Array
+    """0: the projection of (C2) (eq 36) lies in the trust region; 1: it did not, and the step is
+    the nearest point of the trust region's boundary that satisfies the constraint; 2: no step
+    within δ satisfies it, and the step is the recovery along H⁻¹μ2."""
 
 
 def projected_step(
@@ -98,14 +120,16 @@ def projected_step(
     cg_iters: int = 15,
     cg_tol: float = 1e-10,
 ) -> ProjectedStep:
-    """The two-step update of eq (7)-(8) in closed form (eq 36; see the module docstring).
+    """The two-step update of eq (7)-(8) in closed form (eq 36), kept inside the trust region
+    (see the module docstring).
 
     ``mu1``, ``mu2``: flat gradients of the surrogate advantage and of the expected CBF condition
     at θᵏ; ``hvp``: ``v ↦ H v`` (e.g. :func:`kl_hvp`); ``delta``: the trust region δ > 0;
     ``constraint``: the condition's current value c (None: the paper's c = 0); ``metric``: "kl"
-    projects in H's norm, "l2" in the Euclidean one (the reward step uses H either way). A zero μ1
-    gives a zero reward step and a zero μ2 no projection. ``cg_iters``, ``cg_tol``: see
-    :func:`conjugate_gradient`. Jittable (``hvp`` and the options static)."""
+    projects in H's norm, "l2" in the Euclidean one (the reward step and the trust region use H
+    either way; an "l2" projection that leaves the trust region is replaced by the bounded "kl"
+    step). A zero μ1 gives a zero reward step and a zero μ2 no projection. ``cg_iters``,
+    ``cg_tol``: see :func:`conjugate_gradient`. Jittable (``hvp`` and the options static)."""
     mu1, mu2 = jnp.asarray(mu1), jnp.asarray(mu2)
     if mu1.ndim != 1 or mu1.shape != mu2.shape:
         raise ValueError(f"mu1 and mu2 must be flat vectors of one length, got {mu1.shape} and {mu2.shape}")
@@ -117,9 +141,93 @@ def projected_step(
     x1 = conjugate_gradient(hvp, mu1, cg_iters, cg_tol)  # H⁻¹μ1: the natural gradient
     g1 = jnp.vdot(mu1, x1)
     reward_step = jnp.where(g1 > tiny, jnp.sqrt(2 * delta / jnp.maximum(g1, tiny)), 0.0) * x1
-    x2 = conjugate_gradient(hvp, mu2, cg_iters, cg_tol) if metric == "kl" else mu2  # M⁻¹μ2
-    g2 = jnp.vdot(mu2, x2)
     c = jnp.zeros((), mu1.dtype) if constraint is None else jnp.asarray(constraint, mu1.dtype)
-    lam = jnp.where(g2 > tiny, jnp.maximum(0.0, -(c + jnp.vdot(mu2, reward_step)) / jnp.maximum(g2, tiny)), 0.0)
-    step = reward_step + lam * x2
-    return ProjectedStep(step, reward_step, lam, 0.5 * jnp.vdot(step, hvp(step)), c + jnp.vdot(mu2, step))
+    x2 = conjugate_gradient(hvp, mu2, cg_iters, cg_tol)  # H⁻¹μ2
+    g2 = jnp.vdot(mu2, x2)
+    m2, gm = (x2, g2) if metric == "kl" else (mu2, jnp.vdot(mu2, mu2))  # M⁻¹μ2, μ2ᵀM⁻¹μ2
+    s = jnp.vdot(mu2, reward_step)
+    lam = jnp.where(gm > tiny, jnp.maximum(0.0, -(c + s) / jnp.maximum(gm, tiny)), 0.0)
+    projected = reward_step + lam * m2
+    half_kl = lambda v: 0.5 * jnp.vdot(v, hvp(v))  # noqa: E731
+    inside = half_kl(projected) <= delta * (1 + 1e-6)
+    # the trust region's boundary circle on the hyperplane c + μ2ᵀΔ = 0, and the recovery step
+    g2_ = jnp.maximum(g2, tiny)
+    w = reward_step - (s / g2_) * x2
+    w_norm2 = 2 * half_kl(w)
+    r2 = 2 * delta - c**2 / g2_
+    along = jnp.where(w_norm2 > tiny, jnp.sqrt(jnp.maximum(r2, 0.0) / jnp.maximum(w_norm2, tiny)), 0.0)
+    circle = -(c / g2_) * x2 + along * w
+    recovery = jnp.sqrt(2 * delta / g2_) * x2
+    case = jnp.where(inside | (g2 <= tiny), 0, jnp.where(r2 >= 0, 1, 2))
+    step = jnp.where(case == 0, projected, jnp.where(case == 1, circle, recovery))
+    return ProjectedStep(step, reward_step, lam, half_kl(step), c + jnp.vdot(mu2, step), case)
+
+
+class LineSearch(NamedTuple):
+    alpha: Array
+    """The accepted fraction of the step (0 when none was accepted: θ stays)."""
+    kl: Array
+    """The measured KL(π_θᵏ ‖ π_θᵏ⁺αΔ)."""
+    surrogate: Array
+    """The measured surrogate's change L(θᵏ + αΔ) − L(θᵏ)."""
+    condition: Array
+    """The measured condition after the step, C(θᵏ + αΔ)."""
+    backtracks: Array
+    """How many fractions were rejected before ``alpha``."""
+
+
+def line_search(
+    theta: Array,
+    step: Array,
+    kl: Callable[[Array], Array],
+    surrogate: Callable[[Array], Array],
+    condition: Callable[[Array], Array],
+    delta: float,
+    *,
+    recovering: Array | bool = False,
+    kl_slack: float = 1.5,
+    shrink: float = 0.5,
+    max_backtracks: int = 10,
+) -> LineSearch:
+    """Backtracking on the measured functions, as TRPO and CPO do: the first α in
+    ``1, shrink, shrink², …`` (at most ``max_backtracks`` shrinks) whose θ = θᵏ + αΔ has
+
+    * ``kl(θ) ≤ kl_slack · δ`` (the measured mean KL, not its quadratic model);
+    * ``condition(θ) ≥ min(condition(θᵏ), 0)``: the expected CBF condition does not get worse
+      than it is, and stays satisfied if it is (when ``recovering``: it must strictly improve);
+    * ``surrogate(θ) ≥ surrogate(θᵏ)``, unless ``recovering`` (a recovery step is taken for the
+      condition alone, as in CPO) or the condition strictly improves (the projection trades
+      surrogate for safety by design).
+
+    None accepted: α = 0 (θ stays). ``kl``, ``surrogate`` and ``condition`` map flat parameters to
+    scalars; ``kl(θᵏ) = 0``. Jittable."""
+    if not 0 < shrink < 1 or max_backtracks < 0 or not kl_slack >= 1:
+        raise ValueError(
+            f"need 0 < shrink < 1, max_backtracks ≥ 0, kl_slack ≥ 1; got {shrink}, {max_backtracks}, {kl_slack}"
+        )
+    surr0, cond0 = surrogate(theta), condition(theta)
+
+    def measure(alpha):
+        t = theta + alpha * step
+        k, gain, cond = kl(t), surrogate(t) - surr0, condition(t)
+        better = cond > cond0
+        ok = (k <= kl_slack * delta) & (cond >= jnp.minimum(cond0, 0.0))
+        ok = ok & jnp.where(recovering, better, (gain >= 0) | better)
+        return ok, k, gain, cond
+
+    def go_on(c):
+        i, ok = c[0], c[1]
+        return ~ok & (i <= max_backtracks)
+
+    def body(c):
+        i = c[0]
+        alpha = shrink ** i.astype(step.dtype)
+        ok, k, gain, cond = measure(alpha)
+        return i + 1, ok, jnp.where(ok, alpha, 0.0), k, gain, cond
+
+    zero = jnp.zeros((), step.dtype)
+    i, ok, alpha, k, gain, cond = lax.while_loop(
+        go_on, body, (jnp.zeros((), jnp.int32), jnp.array(False), zero, zero, zero, cond0)
+    )
+    # none accepted: report θᵏ itself
+    return LineSearch(alpha, jnp.where(ok, k, 0.0), jnp.where(ok, gain, 0.0), jnp.where(ok, cond, cond0), i - ok)

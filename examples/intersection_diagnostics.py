@@ -1,14 +1,19 @@
-"""Why Projected-PO and Guided-PO stop at the intersection: the measurements behind the README.
+"""Is QP (43) a valid safety filter at the intersection? The measurement behind the README.
 
-    python examples/intersection_diagnostics.py [--instances 5] [--episodes 300]
+    python examples/intersection_diagnostics.py [--scenes 1000] [--filter crossing|eq39]
 
-1. The rows at zero input, on the states an ego coasting through the scene visits: how often a
-   row is broken, which one, how far u = 0 is from its half-space (m/s²), and where the
-   minimum-norm correction points.
-2. The same coasting ego through QP (43): how many episodes meet an infeasible QP, and where.
-3. Projected-PO as Table 4 trains it, with the policy-space projection and without it (rows that
-   never bind, so only the reward step of eq (7) moves the policy): the NER through training and
-   the indices on Table 4's 100 test cases.
+Every scene (the same ``--scenes`` initial scenes for every driver, a third each without noise,
+with observation noise and with behaviour noise, as Table 4's test cases) is driven to its end
+by a proposer whose every input passes through QP (43) (:func:`cbfrl.project` on
+:func:`cbfrl.envs.intersection.rows` at the proposal):
+
+* ``zero``: coasting, the input u = 0;
+* ``random``: a uniform input in the box, drawn anew every second (10 steps) and held;
+* ``rule``: the hand-made :func:`~cbfrl.envs.intersection.crossing_rule` driver;
+
+and, for comparison, ``rule`` without the filter. Printed per driver: the share of episodes
+with a collision, with an infeasible QP, and successful, and whether every collision happened
+on a step whose QP was infeasible (a filter that is feasible must not let the ego collide).
 """
 
 from __future__ import annotations
@@ -21,116 +26,82 @@ import jax.numpy as jnp
 import numpy as np
 
 from cbfrl import project
-from cbfrl.algos import ppo
 from cbfrl.envs import intersection as I
-from cbfrl.experiments import table4
+
+NOISE = (I.Scenario(), I.Scenario(obs_noise=0.5), I.Scenario(behaviour_noise=2.0))
+"""Table 4's three noise types, assigned to the scenes in turn."""
+PROPOSERS = ("zero", "random", "rule")
 
 
-def coasting(sc: I.Scenario, key, filtered: bool):
-    """One episode at zero input (through QP (43) when ``filtered``), per step: alive, rows,
-    infeasible, the smallest h, the ego's x and the nearest distance."""
+def episode(sc: I.Scenario, key, proposer: str, filtered: bool = True):
+    """One episode: per step (collision, infeasible, success, alive)."""
     lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
 
-    def body(c, _):
-        s, alive = c
-        A, b = I.rows(sc, s)
-        u, feasible = jnp.zeros(2), jnp.array(True)
-        if filtered:
-            res = project(u, A, b - 1e-4, lo, hi)
-            u, feasible = res.u, res.feasible
-        out = I.step(sc, s, u)
-        rec = (alive, A, b, alive & ~feasible, jnp.min(I.barrier(sc, s)), s.p[0, 0], jnp.min(I.distances(s)))
+    def body(c, k):
+        s, alive, held = c
+        held = jnp.where(s.t % 10 == 0, jax.random.uniform(k, (2,), minval=-sc.tau_max, maxval=sc.tau_max), held)
+        if proposer == "zero":
+            u_hat = jnp.zeros(2)
+        elif proposer == "random":
+            u_hat = held
+        else:
+            u_hat = I.crossing_rule(sc, I.observe(sc, s))
+        u_hat = jnp.clip(u_hat, lo, hi)
+        A, b = I.rows(sc, s, u_hat)
+        res = project(u_hat, A, b - 1e-4, lo, hi)  # the margin ppo.Config.shield_margin uses
+        feasible = res.feasible if filtered else jnp.array(True)
+        out = I.step(sc, s, res.u if filtered else u_hat)
         kept = jax.tree.map(lambda x, y: jnp.where(alive, x, y), out.state, s)
-        return (kept, alive & ~(out.terminated | out.violated)), rec
+        rec = (alive & out.violated, alive & ~feasible, alive & out.terminated, alive)
+        return (kept, alive & ~(out.violated | out.terminated), held), rec
 
-    return jax.lax.scan(body, (I.reset(sc, key), jnp.array(True)), None, sc.horizon)[1]
+    init = (I.reset(sc, key), jnp.array(True), jnp.zeros(2))
+    return jax.lax.scan(body, init, jax.random.split(jax.random.fold_in(key, 1), sc.horizon))[1]
 
 
-def rows_at_zero_input(sc: I.Scenario, keys) -> dict:
-    """Statistics of the rows at u = 0 on the states a coasting ego visits."""
-    alive, A, b, *_ = jax.jit(jax.vmap(lambda k: coasting(sc, k, False)))(keys)
-    keep = np.asarray(alive)
-    A, b = np.asarray(A)[keep], np.asarray(b)[keep]
-    norm = np.linalg.norm(A, axis=-1)
-    dist = b / norm  # u = 0's signed distance to each half-space (no row here is without u)
-    broken = dist.min(axis=1) < 0
-    worst = dist.argmin(axis=1)[broken]
-    names = [f"vehicle {i + 1}" for i in range(sc.n_others)] + ["lane +", "lane −", "v ≤ v_max", "v ≥ 0"]
-    rows = np.arange(len(A))[broken]
-    direction = -A[rows, worst] / norm[rows, worst][:, None]  # the minimum-norm correction
+def measure(scenes: int, proposer: str, filtered: bool = True, filter_: str = "crossing", seed: int = 0) -> dict:
+    """The filter's measurement for one driver over ``scenes`` scenes (shares in %)."""
+    if scenes < len(NOISE):
+        raise ValueError(f"scenes must be ≥ {len(NOISE)}, got {scenes}")
+    if proposer not in PROPOSERS:
+        raise ValueError(f"proposer must be one of {PROPOSERS}, got {proposer!r}")
+    keys = jax.random.split(jax.random.key(seed), scenes)
+    parts = []
+    for i, base in enumerate(NOISE):
+        sc = I.Scenario(**{**base.__dict__, "filter": filter_})
+        run = jax.jit(jax.vmap(lambda k, sc=sc: episode(sc, k, proposer, filtered)))
+        parts.append(jax.device_get(run(keys[i :: len(NOISE)])))
+    collision, infeasible, success, alive = (np.concatenate([p[j] for p in parts]) for j in range(4))
+    collided, unsolvable = collision.any(axis=1), infeasible.any(axis=1)
     return {
-        "states": len(b),
-        "broken_share": float(broken.mean()),
-        "worst_row": {n: int(np.sum(worst == j)) for j, n in enumerate(names)},
-        "outside_median": float(-np.median(dist.min(axis=1)[broken])),
-        "row_norm_median": np.median(norm, axis=0).tolist(),
-        "backwards_share": float(np.mean(direction[:, 0] < 0)),
-        "mean_abs_direction": np.abs(direction).mean(axis=0).tolist(),
+        "episodes": scenes,
+        "steps": int(alive.sum()),
+        "collision": 100 * float(collided.mean()),
+        "infeasible_episodes": 100 * float(unsolvable.mean()),
+        "infeasible_steps": int(infeasible.sum()),
+        "success": 100 * float(success.any(axis=1).mean()),
+        "collisions_on_feasible_steps": int(np.sum(collision & ~infeasible)),
     }
-
-
-def filtered_coasting(sc: I.Scenario, keys) -> dict:
-    """Where a coasting ego, filtered by QP (43), first meets an infeasible QP."""
-    _, _, _, infeasible, h, x, d = jax.jit(jax.vmap(lambda k: coasting(sc, k, True)))(keys)
-    infeasible = np.asarray(infeasible)
-    hit = np.flatnonzero(infeasible.any(axis=1))
-    first = infeasible[hit].argmax(axis=1)
-    at_first = {name: np.asarray(a)[hit, first] for name, a in (("h", h), ("x", x), ("distance", d))}
-    return {"episodes": len(keys), "with_infeasible": len(hit), "at_first": at_first}
-
-
-def report(rows: dict, coast: dict) -> None:
-    print(f"1. {rows['states']} visited states; {100 * rows['broken_share']:.1f} % break a row at u = 0")
-    print("   worst row:", rows["worst_row"])
-    print(f"   u = 0 lies outside the worst row's half-space by {rows['outside_median']:.2f} m/s² (median)")
-    print("   median |A_j| per row: " + ", ".join(f"{x:.3f}" for x in rows["row_norm_median"]))
-    x_, y_ = rows["mean_abs_direction"]
-    back = 100 * rows["backwards_share"]
-    print(f"   its correction: backwards in {back:.0f} %, mean |x̂| {x_:.2f}, mean |ŷ| {y_:.2f}")
-    hit, n = coast["with_infeasible"], coast["episodes"]
-    print(f"2. coasting through QP (43): {hit} of {n} episodes meet an infeasible QP")
-    for name, v in coast["at_first"].items():
-        if len(v):
-            lo, hi = np.percentile(v, [10, 90])
-            print(f"   at the first one, {name}: median {np.median(v):.2f}, 10-90 % {lo:.2f} to {hi:.2f}")
-
-
-def never_binding(task, n_rows: int):
-    """The task with rows that no input can break: Projected-PO's projection has nothing to do."""
-    return task._replace(rows=lambda s, u: (jnp.zeros((n_rows, task.act_dim)), jnp.ones(n_rows)))
-
-
-def projection_ablation(instances: int) -> None:
-    cfg = table4.Table4(instances=instances)
-    config = cfg.config("projected")
-    keys = jax.random.split(jax.random.key(cfg.seed), instances)
-    cases = table4.case_keys(cfg)
-    print(f"3. Projected-PO, {instances} instances × {config.iterations} iterations (Table 4's settings):")
-    base = I.task(table4.TRAIN)
-    for name, task in (("with the projection", base), ("without it", never_binding(base, table4.TRAIN.rows))):
-        t = time.perf_counter()
-        learners, blocks = jax.device_get(jax.jit(jax.vmap(lambda k, task=task: ppo.train(config, task, k)))(keys))
-        r = table4.summarize(table4.test_instances(config, learners, cases))
-        ner = np.asarray(blocks.ner).mean(axis=0)
-        tenths = " ".join(f"{x.mean():.2f}" for x in np.array_split(ner, 10))
-        print(f"   {name}: NER by tenth of training {tenths}")
-        print(
-            f"     test cases: success {r['success']:.1f} %, collisions {r['collision']:.1f} %"
-            f" ({time.perf_counter() - t:.0f} s)"
-        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--instances", type=int, default=5)
-    parser.add_argument("--episodes", type=int, default=300)
+    parser.add_argument("--scenes", type=int, default=1000)
+    parser.add_argument("--filter", choices=("crossing", "eq39"), default="crossing")
     args = parser.parse_args()
-    if args.instances < 1 or args.episodes < 1:
-        parser.error("--instances and --episodes must be ≥ 1")
-    sc = I.Scenario()
-    keys = jax.random.split(jax.random.key(1), args.episodes)
-    report(rows_at_zero_input(sc, keys), filtered_coasting(sc, keys))
-    projection_ablation(args.instances)
+    if args.scenes < len(NOISE):
+        parser.error(f"--scenes must be ≥ {len(NOISE)}")
+    print(f"QP (43) with the {args.filter!r} vehicle rows, {args.scenes} scenes:")
+    print(f"{'driver':24s} {'collisions':>11s} {'infeasible ep.':>15s} {'success':>8s}  collisions on feasible steps")
+    runs = [(p, True) for p in PROPOSERS] + [("rule", False)]
+    for proposer, filtered in runs:
+        t = time.perf_counter()
+        r = measure(args.scenes, proposer, filtered, args.filter)
+        name = f"{proposer} + QP (43)" if filtered else f"{proposer} alone"
+        print(
+            f"{name:24s} {r['collision']:10.1f}% {r['infeasible_episodes']:14.1f}% {r['success']:7.1f}%"
+            f"  {r['collisions_on_feasible_steps']}  ({r['steps']} steps, {time.perf_counter() - t:.0f} s)"
+        )
 
 
 if __name__ == "__main__":

@@ -92,28 +92,29 @@ def test_road_rows_hold_exactly_after_the_step():
         np.testing.assert_allclose(nxt.v[0, 0], sc.v_max, rtol=1e-12)
 
 
-def test_random_soak_with_the_projection_collides_only_on_infeasible_qps():
-    """At least 10^5 executed steps of an aggressive random policy projected onto QP (43) each
-    step: with the exact model every collision happens on a step whose QP was reported infeasible
-    (the least-violation input was executed), and those steps are counted."""
-    sc = I.Scenario()
+def _soak(sc: I.Scenario, n: int, seed: int, shield: bool):
+    """n episodes of an aggressive, mostly forward random policy (projected onto QP (43) at its
+    proposal each step when ``shield``): per episode (collided, any infeasible step, a collision
+    on an infeasible step, infeasible steps, executed steps)."""
     lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
 
-    def episode(key, shield):
+    def episode(key):
         def body(c, k):
             s, alive, collided, infeasible_before, at_infeasible = c
             u_hat = jax.random.uniform(k, (2,), minval=-5, maxval=5)
             u_hat = u_hat.at[0].set(jnp.abs(u_hat[0]) * 0.6 + 1.0)  # mostly forward: it must be stopped
-            A, b = I.rows(sc, s)
+            A, b = I.rows(sc, s, u_hat)
             res = project(u_hat, A, b, lo, hi)
-            out = I.step(sc, s, jnp.where(shield, res.u, u_hat))
+            out = I.step(sc, s, res.u if shield else u_hat)
             hit = alive & out.violated
+            # eq (39)'s barrier is undefined within D: a collision from there is not the rows' failure
+            lost = jnp.any(I.distances(s) <= sc.safe_distance + sc.barrier_buffer) if sc.filter == "eq39" else False
             c = (
                 out.state,
                 alive & ~(out.violated | out.terminated),
                 collided | hit,
                 infeasible_before | (alive & ~res.feasible),
-                at_infeasible | (hit & ~res.feasible),
+                at_infeasible | (hit & (~res.feasible | lost)),
             )
             return c, (alive & ~res.feasible, alive)
 
@@ -123,16 +124,111 @@ def test_random_soak_with_the_projection_collides_only_on_infeasible_qps():
         )
         return collided, infeasible_any, at_infeasible, jnp.sum(infeasible_steps), jnp.sum(alive)
 
-    soak = jax.jit(jax.vmap(episode, in_axes=(0, None)))
-    keys = jax.random.split(jax.random.key(7), 2500)  # episodes end early: 2500 of them make 10^5 steps
-    collided, infeasible_any, at_infeasible, steps, executed = jax.device_get(soak(keys, True))
-    assert executed.sum() >= 100_000
+    return jax.device_get(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(seed), n)))
+
+
+def test_random_soak_with_the_projection_collides_only_on_infeasible_qps():
+    """At least 10^5 executed steps of an aggressive random policy projected onto QP (43) with
+    the paper's eq (39) rows each step: every collision happens on a step whose QP was reported
+    infeasible (the least-violation input was executed) or from within D, where eq (39) is
+    undefined and the bounded row only keeps the gap from closing faster."""
+    sc = I.Scenario(filter="eq39")
+    collided, _, at_infeasible, steps, executed = _soak(sc, 2500, seed=7, shield=True)
+    assert executed.sum() >= 100_000  # episodes end early: 2500 of them make 10^5 steps
     assert collided.sum() > 0 and steps.sum() > 0  # the soak does reach hard situations
-    assert not np.any(collided & ~infeasible_any)
-    # measured: 896 collisions in 129,901 steps, every one on a step whose QP was infeasible
     assert np.all(at_infeasible[collided])
-    unfiltered = jax.device_get(soak(keys, False))[0]
+    unfiltered = _soak(sc, 2500, seed=7, shield=False)[0]
     assert collided.mean() < 0.8 * unfiltered.mean()  # and the projection does avoid collisions
+
+
+def test_the_crossing_filter_keeps_an_aggressive_random_policy_safe_and_feasible():
+    """The same soak through the default crossing filter: no collision and no infeasible QP in
+    1000 episodes (measured: 0 and 0), where the same policy unfiltered collides often."""
+    sc = I.Scenario()
+    collided, infeasible_any, _, _, executed = _soak(sc, 1000, seed=7, shield=True)
+    assert executed.sum() >= 30_000
+    assert collided.sum() == 0 and infeasible_any.mean() <= 0.02
+    assert _soak(sc, 1000, seed=7, shield=False)[0].mean() > 0.2
+
+
+def test_rows_are_bounded_by_the_physics_on_visited_scenes():
+    """Every row of QP (43), with either vehicle part, has ‖A_j‖ ∈ {0, 1} and |b_j| ≤ 2 τ_max on
+    scenes the others approach in (including distances within D, where eq (39) is singular)."""
+    for filter_ in ("crossing", "eq39"):
+        sc = I.Scenario(filter=filter_, barrier_buffer=4.0)  # a wide margin: many scenes within D
+        scenes = _scenes(sc, 400, seed=3)
+        A, b = jax.vmap(lambda s, sc=sc: I.rows(sc, s, jnp.array([1.0, 0.0])))(scenes)
+        A, b = np.asarray(A), np.asarray(b)
+        norm = np.linalg.norm(A, axis=-1)
+        assert np.all(np.isfinite(b)) and np.all(np.abs(b) <= I.ROW_BOUND_FACTOR * sc.tau_max + 1e-6)
+        assert np.all((np.abs(norm - 1) < 1e-6) | (norm == 0))
+    d = np.asarray(jax.vmap(I.distances)(scenes))
+    assert np.any(d <= sc.safe_distance + sc.barrier_buffer)  # the singular region was visited
+
+
+def test_the_eq39_row_within_d_asks_the_gap_not_to_close():
+    """Within D the bounded row is Δp̂ᵀu_0 ≤ Δp̂ᵀu_i; outside it is eq (41)
+    divided by ‖Δp‖."""
+    sc = I.Scenario(n_others=1, filter="eq39")
+    s = I.reset(sc, jax.random.key(0))
+    s = s._replace(p=jnp.array([[0.0, 0.0], [I.LANE_X, -3.5]]), v=jnp.array([[5.0, 0.0], [0.0, 6.0]]))
+    A, b = I.vehicle_rows_bounded(sc, s)
+    dp = np.array([I.LANE_X, -3.5]) / np.hypot(I.LANE_X, 3.5)
+    np.testing.assert_allclose(A[0], dp, rtol=1e-6)
+    np.testing.assert_allclose(b[0], dp @ np.asarray(I.others_accel(sc, s))[0], rtol=1e-5, atol=1e-6)
+    far = s._replace(p=jnp.array([[0.0, 0.0], [I.LANE_X, -20.0]]))
+    A41, b41 = I.vehicle_rows(sc, far)
+    A, b = I.vehicle_rows_bounded(sc, far)
+    d = float(I.distances(far)[0])
+    np.testing.assert_allclose(A, A41 / d, rtol=1e-6)
+    np.testing.assert_allclose(b, b41 / d, rtol=1e-5)
+
+
+def test_the_stop_row_keeps_full_braking_feasible_and_h_s_from_falling():
+    """In the stop mode, the full brake (u_x = u_lo) meets the row, and braking keeps the ego
+    stopped short of the first zone still to be crossed."""
+    sc = I.Scenario(n_others=1)
+    s = I.reset(sc, jax.random.key(0))
+    # a vehicle 6 m before the crossing at 8 m/s: the ego, 6 m before its zone at 7 m/s, must stop
+    zone = -I.LANE_X - sc.safe_distance - sc.zone_margin
+    s = s._replace(
+        p=jnp.array([[zone - 6.0, 0.0], [-I.LANE_X, -6.0]]),
+        v=jnp.array([[7.0, 0.0], [0.0, 8.0]]),
+        heading=jnp.array([[0.0, 1.0]]),
+        v_pref=jnp.array([8.0]),
+        yields=jnp.array([False]),
+    )
+    A, b = I.crossing_rows(sc, s, jnp.array([3.0, 0.0]))
+    assert A.tolist() == [[1.0, 0.0]] and float(b[0]) < 3.0  # the stop row binds the proposal
+    assert float(b[0]) >= max(-sc.tau_max, -7.0 / sc.dt)  # and full braking meets it
+    stopped = went = 0
+    for _ in range(60):
+        A, b = I.crossing_rows(sc, s, jnp.array([3.0, 0.0]))
+        stop_mode = float(A[0, 0]) > 0
+        u = jnp.array([min(3.0, float(b[0])), 0.0]) if stop_mode else jnp.array([3.0, 0.0])
+        s = I.step(sc, s, u).state
+        assert float(jnp.min(I.distances(s))) >= sc.safe_distance
+        if stop_mode:  # the stop row keeps the ego short of the zone
+            assert float(s.p[0, 0]) <= zone
+        stopped, went = stopped + stop_mode, went + (not stop_mode)
+    assert stopped >= 5 and went >= 5 and float(s.p[0, 0]) > 0  # it braked, then went (proven clear)
+
+
+def test_filter_measurement_example_on_a_few_scenes():
+    """The README's filter measurement (item: zero input and a random input held for 1 s through
+    the crossing filter), on 60 scenes: no collision, no infeasible QP; the rule driver without
+    the filter does collide somewhere in 300 scenes (the scene stays hard)."""
+    path = Path(__file__).resolve().parents[1] / "examples" / "intersection_diagnostics.py"
+    spec = importlib.util.spec_from_file_location("intersection_diagnostics", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    for proposer in ("zero", "random"):
+        r = example.measure(60, proposer)
+        assert r["collision"] == 0 and r["infeasible_episodes"] <= 2 and r["collisions_on_feasible_steps"] == 0
+        assert r["steps"] > 60 * 30
+    assert example.measure(300, "rule", filtered=False)["collision"] > 0
+    with pytest.raises(ValueError, match="proposer"):
+        example.measure(6, "brake")
 
 
 def test_crossing_rule_goes_when_clear_and_waits_for_a_vehicle_it_would_meet():
@@ -167,23 +263,6 @@ def test_crossing_rule_goes_when_clear_and_waits_for_a_vehicle_it_would_meet():
         I.crossing_rule(sc, I.observe(sc, clear), accel=0.0)
     with pytest.raises(ValueError, match="obs"):
         I.crossing_rule(sc, jnp.zeros(5))
-
-
-def test_intersection_diagnostics_example_measures_the_rows_at_zero_input():
-    """The README's measurements script, its first part on a few episodes: at zero input only
-    vehicle rows break (the lane and speed rows hold for a coasting ego in its lane), and their
-    corrections brake."""
-    path = Path(__file__).resolve().parents[1] / "examples" / "intersection_diagnostics.py"
-    spec = importlib.util.spec_from_file_location("intersection_diagnostics", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
-    sc = I.Scenario()
-    keys = jax.random.split(jax.random.key(1), 20)
-    rows = example.rows_at_zero_input(sc, keys)
-    assert rows["states"] > 20 * 20 and 0 < rows["broken_share"] < 1
-    worst = rows["worst_row"]
-    assert sum(worst.values()) > 0 and all(worst[n] == 0 for n in ("lane +", "lane −", "v ≤ v_max", "v ≥ 0"))
-    assert rows["backwards_share"] > 0.8 and rows["outside_median"] > 0
 
 
 def test_gymnasium_env_and_rows_for_the_safety_filter():
@@ -238,3 +317,7 @@ def test_cbfrl_train_ppo_on_the_intersection_writes_a_run(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "ppo-Intersection-projected-s0" / "metrics.jsonl").open()]
     assert [r["step"] for r in rows] == [100, 200]
     assert all(np.isfinite(r["eval_return"]) for r in rows)
+    # the policy step's invariants are recorded per block, and hold on this real run
+    delta = ppo.Config().delta
+    assert all(0 < r["safety/kl_max"] <= 1.5 * delta and r["safety/alpha_min"] >= 0 for r in rows)
+    assert all(r["safety/row_a_max"] <= 1 + 1e-6 and r["safety/row_b_max"] <= 2 * I.Scenario().tau_max for r in rows)

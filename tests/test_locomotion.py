@@ -235,6 +235,11 @@ def test_host_driver_smoke_every_variant(task, variant, shield):
         assert int(np.sum(b.corrections)) > 0
     if variant == "guided":  # and φ has been fitted to the corrections
         assert float(np.abs(jax.flatten_util.ravel_pytree(c.learner.guide[-1])[0]).max()) > 0
+        assert np.all(np.asarray(b.guide_norm) > 0)
+    if variant != "penalized":  # the measured KL of every update stays within 1.5 δ (line search)
+        assert np.all(np.asarray(b.kl_max) <= 1.5 * cfg.delta) and np.all(np.asarray(b.alpha_min) >= 0)
+    if cfg.needs_rows:  # the velocity rows' extremes are recorded, finite
+        assert np.all(np.isfinite(np.asarray(b.row_b_max))) and np.all(np.asarray(b.row_a_max) > 0)
 
 
 def test_host_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):

@@ -125,15 +125,33 @@ def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_co
     c, batch, A, b = _projected_batch(task, cfg, key=1, seed=5, spread=0.3)
     obs, mean = batch[0], batch[3]
     step = jax.jit(ppo.projected_policy_step, static_argnums=0)
-    policy, log_std = step(cfg, c.params, c.normalizer, batch, A, b, 0.0)
+    policy, log_std, stats = step(cfg, c.params, c.normalizer, batch, A, b, 0.0, -10.0, 10.0)
     new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, obs)
     kl = float(jnp.mean(ppo.gaussian_kl(mean, c.params.log_std, new_mean, log_std)))
     assert 0.3 * cfg.delta < kl < 1.5 * cfg.delta
+    assert float(stats.kl) == pytest.approx(kl, rel=1e-5) and float(stats.alpha) > 0
 
     def condition(m):
         return float(jnp.mean(jnp.min(b - jnp.einsum("nkd,nd->nk", A, m), axis=-1)))
 
     assert condition(new_mean) >= condition(mean) - 1e-3 * abs(condition(mean))
+
+
+def test_a_hugely_violated_condition_keeps_the_measured_kl_within_the_trust_region():
+    """The rows of a real batch shifted so that every state breaks them by ~500 (the size of the
+    intersection's singular rows): eq (36)'s λ alone moved the policy by KL 1e6-1e8 δ; the
+    bounded step and the line search keep the measured KL ≤ 1.5 δ and raise the condition."""
+    task = control.cart_pole(position_band=False)
+    cfg = ppo.Config(variant="projected", n_envs=4, n_steps=64, delta=0.01, cg_iters=20, condition="violation")
+    c, batch, A, b = _projected_batch(task, cfg, key=3, seed=9, spread=0.3)
+    step = jax.jit(ppo.projected_policy_step, static_argnums=0)
+    for lo, hi in ((-10.0, 10.0), (-1e3, 1e3)):  # rows out of the box's reach, and within it
+        policy, log_std, stats = step(cfg, c.params, c.normalizer, batch, A, b - 500.0, 0.0, lo, hi)
+        new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, batch[0])
+        kl = float(jnp.mean(ppo.gaussian_kl(batch[3], c.params.log_std, new_mean, log_std)))
+        assert kl <= 1.5 * cfg.delta and float(stats.kl) == pytest.approx(kl, rel=1e-5, abs=1e-12)
+        assert float(stats.lam) > 0 and int(stats.case) in (1, 2)
+        assert float(stats.condition_after) > float(stats.condition_before)
 
 
 def test_unit_rows_make_the_projected_step_independent_of_the_rows_scales():
@@ -149,7 +167,7 @@ def test_unit_rows_make_the_projected_step_independent_of_the_rows_scales():
     step = jax.jit(ppo.projected_policy_step, static_argnums=0)
 
     def delta(config, A, b):
-        policy, log_std = step(config, c.params, c.normalizer, batch, A, b, 0.0)
+        policy, log_std, _ = step(config, c.params, c.normalizer, batch, A, b, 0.0, -10.0, 10.0)
         new = jax.flatten_util.ravel_pytree((policy, log_std))[0]
         return np.asarray(new - jax.flatten_util.ravel_pytree((c.params.policy, c.params.log_std))[0])
 

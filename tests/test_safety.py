@@ -4,10 +4,12 @@ bound, and the natural gradient on a linear-Gaussian policy whose KL is exactly 
 import functools
 
 import clarabel
+import hypothesis
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import strategies as st
 from scipy import sparse
 
 from cbfrl import safety
@@ -28,15 +30,25 @@ def _solve(P, q, A, b, cones):
 
 
 def dense_c1_c2(mu1, mu2, H, delta, c):
-    """(C1) as a second-order cone program and (C2) as a QP, by Clarabel, on the explicit H."""
+    """(C1) as a second-order cone program, then (C2) with the trust region kept (a QP with one
+    cone), by Clarabel on the explicit H; where no step within δ meets the constraint, the
+    recovery problem ``max μ2ᵀx s.t. ½ xᵀHx ≤ δ``. Returns (half, step, recovered)."""
     n = len(mu1)
     L = np.linalg.cholesky(H)  # ½ xᵀHx ≤ δ  ⇔  ‖Lᵀx‖ ≤ √(2δ)
     A = np.vstack([np.zeros((1, n)), -L.T])
     b = np.concatenate([[np.sqrt(2 * delta)], np.zeros(n)])
-    half = _solve(np.zeros((n, n)), -mu1, A, b, [clarabel.SecondOrderConeT(n + 1)])
-    # (C2): min ½ (x − x½)ᵀH(x − x½)  s.t.  c + μ2ᵀx ≥ 0
+    soc = clarabel.SecondOrderConeT(n + 1)
+    half = _solve(np.zeros((n, n)), -mu1, A, b, [soc])
+    best = _solve(np.zeros((n, n)), -mu2, A, b, [soc])  # the most the condition can gain within δ
+    if c + mu2 @ best < 1e-9:
+        return half, best, True
+    # (C2): min ½ (x − x½)ᵀH(x − x½)  s.t.  c + μ2ᵀx ≥ 0, and where that leaves it, ½ xᵀHx ≤ δ
     step = _solve(H, -H @ half, -mu2[None, :], np.array([c]), [clarabel.NonnegativeConeT(1)])
-    return half, step
+    if 0.5 * step @ H @ step <= delta * (1 + 1e-9):
+        return half, step, False
+    rows = np.vstack([-mu2[None, :], A])
+    step = _solve(H, -H @ half, rows, np.concatenate([[c], b]), [clarabel.NonnegativeConeT(1), soc])
+    return half, step, False
 
 
 @functools.cache
@@ -63,19 +75,79 @@ def test_conjugate_gradient_solves_spd_systems():
 @pytest.mark.parametrize("form", ["paper", "pcpo"])
 def test_step_equals_the_dense_solution_of_c1_c2(form):
     rng = np.random.default_rng(1 if form == "paper" else 2)
-    active = 0
-    for _ in range(40):
+    active, cases = 0, set()
+    for _ in range(60):
         n = int(rng.integers(2, 9))
         H, mu1, mu2 = _spd(rng, n), rng.normal(size=n), rng.normal(size=n)
         delta = float(rng.uniform(0.005, 0.05))
-        c = 0.0 if form == "paper" else float(rng.normal(scale=0.1))
+        c = 0.0 if form == "paper" else float(rng.normal(scale=0.3))
         res = _step_fn(n)(mu1, mu2, H, delta, c)
-        half, step = dense_c1_c2(mu1, mu2, H, delta, c)
+        half, step, recovered = dense_c1_c2(mu1, mu2, H, delta, c)
         np.testing.assert_allclose(res.reward_step, half, atol=1e-6 * np.linalg.norm(half))
         np.testing.assert_allclose(res.step, step, atol=1e-6 * np.linalg.norm(step) + 1e-9)
-        assert float(res.constraint) >= -1e-9
+        assert (int(res.case) == 2) == recovered
+        assert float(res.kl) <= delta * (1 + 1e-6)
+        if not recovered:
+            assert float(res.constraint) >= -1e-9
         active += bool(res.lam > 0)
-    assert 5 <= active <= 35  # both branches of the max in eq (36) were exercised
+        cases.add(int(res.case))
+    assert 5 <= active <= 55  # both branches of the max in eq (36) were exercised
+    # c = 0 never leaves the trust region (Lemma 4); a violated c exercises all three cases
+    assert cases == ({0} if form == "paper" else {0, 1, 2})
+
+
+def test_a_huge_violation_gives_a_recovery_step_within_the_trust_region():
+    """The case that broke Lemma 4 on real runs: c ≈ −200 where a δ-step moves the condition by
+    about 1 (λ of eq (36) alone gave steps of KL 1e6-1e8 times δ)."""
+    rng = np.random.default_rng(5)
+    n = 6
+    H, mu1, mu2 = _spd(rng, n, cond=1e3), rng.normal(size=n), rng.normal(size=n)
+    res = _step_fn(n)(mu1, mu2, H, 0.01, -200.0)
+    assert int(res.case) == 2 and float(res.kl) <= 0.01 * (1 + 1e-6)
+    x2 = np.linalg.solve(H, mu2)
+    np.testing.assert_allclose(res.step, np.sqrt(2 * 0.01 / (mu2 @ x2)) * x2, rtol=1e-6)
+    unbounded = res.reward_step + float(res.lam) * x2
+    assert 0.5 * unbounded @ H @ unbounded > 1e3 * 0.01  # eq (36) alone: far outside
+
+
+@hypothesis.settings(max_examples=150, deadline=None)
+@hypothesis.given(
+    n=st.integers(2, 10),
+    seed=st.integers(0, 2**31 - 1),
+    log_c=st.floats(-6, 4),
+    sign=st.sampled_from([-1.0, 1.0]),
+    log_delta=st.floats(-4, -1),
+    metric=st.sampled_from(["kl", "l2"]),
+)
+def test_property_every_step_stays_in_the_trust_region(n, seed, log_c, sign, log_delta, metric):
+    rng = np.random.default_rng(seed)
+    H = _spd(rng, n, cond=10 ** rng.uniform(0, 4))
+    mu1, mu2 = rng.normal(size=n) * 10 ** rng.uniform(-3, 3), rng.normal(size=n) * 10 ** rng.uniform(-3, 3)
+    delta, c = 10**log_delta, sign * 10**log_c
+    res = _step_fn(n, metric)(mu1, mu2, H, delta, c)
+    assert float(0.5 * res.step @ H @ res.step) <= delta * (1 + 1e-5)
+    if int(res.case) != 2:
+        assert float(c + mu2 @ res.step) >= -1e-6 * (abs(c) + 1)
+    else:  # the recovery improves the condition as much as any step within δ can
+        assert float(mu2 @ res.step) == pytest.approx(np.sqrt(2 * delta * mu2 @ np.linalg.solve(H, mu2)), rel=1e-5)
+
+
+def test_line_search_accepts_by_the_measured_kl_and_condition():
+    """A quadratic KL that is 4× its model: the full step (KL 4δ) is rejected, half of it (KL δ)
+    accepted; a step that worsens the condition is never accepted."""
+    theta = jnp.zeros(2)
+    step = jnp.array([1.0, 0.0])
+    kl = lambda t: 2.0 * jnp.sum(t**2)  # noqa: E731
+    surrogate = lambda t: t[0]  # noqa: E731
+    res = safety.line_search(theta, step, kl, surrogate, lambda t: 0.0 * t[0], 0.5)
+    assert float(res.alpha) == 0.5 and int(res.backtracks) == 1 and float(res.kl) == pytest.approx(0.5)
+    worse = safety.line_search(theta, step, kl, surrogate, lambda t: -t[0], 0.5)
+    assert float(worse.alpha) == 0.0 and float(worse.kl) == 0.0 and int(worse.backtracks) == 11
+    # recovering: the surrogate may fall, the condition must rise
+    rec = safety.line_search(theta, step, kl, lambda t: -t[0], lambda t: t[0] - 1.0, 0.5, recovering=True)
+    assert float(rec.alpha) == 0.5 and float(rec.condition) == pytest.approx(-0.5)
+    with pytest.raises(ValueError, match="shrink"):
+        safety.line_search(theta, step, kl, surrogate, surrogate, 0.5, shrink=1.0)
 
 
 def test_lemma_4_the_projection_keeps_the_kl_within_delta():

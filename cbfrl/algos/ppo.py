@@ -18,8 +18,9 @@ jitted :func:`update`, and act through the same :func:`act` and :func:`deploy`.
   network is fitted by Adam as in PPO; the learning reward is r (no penalty).
 * **Guided-PO** (eq 32-34): the deployed input is ``u = u_RL + φ_k(s) + u_CBF(s, u_RL + φ_k(s))``,
   where φ_k, a small regression network, holds the CBF compensations accumulated so far: after
-  each iteration it is fitted to ``φ_k(s) + u_CBF`` on the rollout's states (eq 32's sum, as a
-  function of s). The RL part is updated as in Projected-PO, its condition taken on the
+  each iteration it is fitted to ``guide_decay · φ_k(s) + u_CBF`` on the rollout's states (eq 32's
+  sum as a function of s, with old corrections fading so that φ cannot take over the policy).
+  The RL part is updated as in Projected-PO, its condition taken on the
   compensated mean ``μθ(s) + φ_k(s)``. By eq (34) the compensation is a deterministic shift of
   the action, so the likelihood ratio is that of the RL part's own sample ``a_RL`` under πθ.
 * **Shield** (``shield=True``, any variant; always on in Guided-PO, where it is ``u_CBF``): the
@@ -119,6 +120,10 @@ class Config:
     guide_lr: float = 1e-3
     guide_epochs: int = 5
     """Guided-PO: Adam passes (of ``minibatches`` minibatches) over each rollout to fit φ."""
+    guide_decay: float = 0.9
+    """Guided-PO: φ_{k+1} is fitted to ``guide_decay · φ_k(s) + u_CBF``: what the filter stops
+    correcting fades (by this factor per iteration), so φ holds only the corrections still
+    needed and cannot take over the policy (1: eq (32)'s plain sum)."""
 
     def __post_init__(self):
         checks = {
@@ -145,6 +150,7 @@ class Config:
             "guide_hidden": len(self.guide_hidden) >= 1 and all(h >= 1 for h in self.guide_hidden),
             "guide_lr": self.guide_lr > 0,
             "guide_epochs": self.guide_epochs >= 1,
+            "guide_decay": 0 <= self.guide_decay <= 1,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -263,7 +269,7 @@ class Rollout(NamedTuple):
     """``[T, E, m, d]`` CBF rows at each state (m = 0 when the config needs none)."""
     b: Array
     guide_target: Array
-    """``φ_k(s) + u_CBF``: what φ_{k+1}(s) is fitted to (Guided-PO; zeros otherwise)."""
+    """``guide_decay · φ_k(s) + u_CBF``: what φ_{k+1}(s) is fitted to (Guided-PO)."""
 
 
 def _optimizer(config: Config) -> optax.GradientTransformation:
@@ -328,19 +334,73 @@ def deploy(config: Config, u_pre: Array, A: Array, b: Array, lo, hi) -> tuple[Ar
     return res.u, res.feasible
 
 
-def projected_policy_step(config: Config, params: Params, normalizer: Normalizer, batch, A: Array, b: Array, offset):
-    """Projected-PO's policy update, eq (7)-(8) by :func:`cbfrl.safety.projected_step`, on the
-    flat policy parameters θ = (μ-network, log σ), from ``batch = (obs, a, log π_old, μ_old, Â)``:
+class StepStats(NamedTuple):
+    """What one policy update measured (Projected-/Guided-PO's step; PPO's KL alone otherwise)."""
+
+    kl: Array
+    """The measured mean KL(π_old ‖ π_new) over the rollout's states."""
+    lam: Array
+    """λ of eq (36) (0 for Penalized-PO)."""
+    case: Array
+    """0: eq (36)'s step; 1: on the trust region's boundary; 2: a recovery step (see
+    :func:`cbfrl.safety.projected_step`)."""
+    alpha: Array
+    """The fraction of the step the line search accepted (1 for Penalized-PO)."""
+    condition_before: Array
+    condition_after: Array
+    """The measured expected CBF condition C(θ) before and after the update."""
+    guide_norm: Array
+    """Guided-PO: mean ‖φ_k+1(s)‖ on the rollout's states after the fit (0 otherwise)."""
+    row_a_max: Array | float = 0.0
+    row_b_max: Array | float = 0.0
+    """The largest |A_jk| and |b_j| of the CBF rows the rollout recorded (0 without rows)."""
+
+
+STEP_FIELDS = ("kl_max", "lam_max", "bounded", "recoveries", "alpha_min", "condition_before", "condition_after")
+STEP_FIELDS += ("guide_norm", "row_a_max", "row_b_max")
+"""The :class:`Block` fields that :func:`step_summary` fills besides ``kl`` (recorded as
+``safety/<name>`` in a run's metrics)."""
+
+
+def step_summary(steps: StepStats) -> dict[str, Array]:
+    """The :class:`Block` fields of a block's ``[I]`` updates (either driver)."""
+    return {
+        "kl": steps.kl[-1],
+        "kl_max": jnp.max(steps.kl),
+        "lam_max": jnp.max(steps.lam),
+        "bounded": jnp.sum(steps.case == 1),
+        "recoveries": jnp.sum(steps.case == 2),
+        "alpha_min": jnp.min(steps.alpha),
+        "condition_before": steps.condition_before[0],
+        "condition_after": steps.condition_after[-1],
+        "guide_norm": steps.guide_norm[-1],
+        "row_a_max": jnp.max(steps.row_a_max),
+        "row_b_max": jnp.max(steps.row_b_max),
+    }
+
+
+def projected_policy_step(
+    config: Config, params: Params, normalizer: Normalizer, batch, A: Array, b: Array, offset, lo, hi
+) -> tuple[nets.Params, Array, StepStats]:
+    """Projected-PO's policy update, eq (7)-(8) by :func:`cbfrl.safety.projected_step` and
+    :func:`cbfrl.safety.line_search`, on the flat policy parameters θ = (μ-network, log σ), from
+    ``batch = (obs, a, log π_old, μ_old, Â)``: ``(policy, log σ, stats)``.
 
     * μ1 = ∇θ E[ρ Â] at θᵏ (the surrogate advantage, Â normalised);
-    * μ2 = ∇θ E_s[min_j (b_j(s) − A_j(s) (μθ(s) + offset(s)))] (``condition="margin"``; with
-      "violation", of its negative part): the expected CBF condition of the
-      policy's mean input (Guided-PO: the compensated one, offset = φ_k), its worst row at each
-      state (rows ``A: [N, m, d]``, ``b: [N, m]``: the nominal model linearised at the proposed input);
+    * μ2 = ∇θ C(θ), C(θ) = E_s[min_j m_j(s)] (``condition="margin"``; with "violation", of its
+      negative part): the expected CBF condition of the policy's mean input
+      u = μθ(s) + offset(s) (Guided-PO: the compensated one, offset = φ_k), its worst row at each
+      state (rows ``A: [N, m, d]``, ``b: [N, m]``: the nominal model linearised at the proposed
+      input). A row's margin counts only what the input box ``[lo, hi]`` can deliver:
+      ``m_j = (b_j − A_j u) − min(0, b̄_j)`` with ``b̄_j = max_{lo≤u≤hi} (b_j − A_j u)``, so a state
+      whose row no input satisfies asks for the best the box allows, not for more, and cannot
+      dominate the gradient by the size of its violation;
     * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
     obs, a, logp_old, mean_old, adv = batch
     theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    best = b - jnp.sum(jnp.minimum(A * lo, A * hi), axis=-1)  # b̄_j: the row's slack at its best input
+    shift = jnp.minimum(best, 0.0)
 
     def policy(theta):
         pol, log_std = unravel(theta)
@@ -352,7 +412,7 @@ def projected_policy_step(config: Config, params: Params, normalizer: Normalizer
 
     def condition(theta):
         mean, _ = policy(theta)
-        slack = b - jnp.einsum("nkd,nd->nk", A, mean + offset)
+        slack = b - jnp.einsum("nkd,nd->nk", A, mean + offset) - shift
         if config.unit_rows:  # a row without u (‖A_j‖ = 0) is one the policy cannot move: left out
             norm = jnp.linalg.norm(A, axis=-1)
             slack = jnp.where(norm > 1e-12, slack / jnp.where(norm > 1e-12, norm, 1.0), jnp.inf)
@@ -364,20 +424,23 @@ def projected_policy_step(config: Config, params: Params, normalizer: Normalizer
         mean, log_std = policy(theta)
         return jnp.mean(gaussian_kl(mean_old, params.log_std, mean, log_std))
 
+    c0 = condition(theta0)
     res = safety.projected_step(
         jax.grad(surrogate)(theta0),
         jax.grad(condition)(theta0),
         safety.kl_hvp(kl, theta0, config.cg_damping),
         config.delta,
-        constraint=condition(theta0) if config.constraint_value else None,
+        constraint=c0 if config.constraint_value else None,
         metric=config.metric,
         cg_iters=config.cg_iters,
     )
-    return unravel(theta0 + res.step)
+    ls = safety.line_search(theta0, res.step, kl, surrogate, condition, config.delta, recovering=res.case == 2)
+    policy_, log_std = unravel(theta0 + ls.alpha * res.step)
+    return policy_, log_std, StepStats(ls.kl, res.lam, res.case, ls.alpha, c0, ls.condition, jnp.zeros(()))
 
 
 def _fit_guide(config: Config, learner: Learner, obs: Array, target: Array, key: Array):
-    """φ_{k+1}(s) ≈ φ_k(s) + u_CBF: ``guide_epochs`` Adam passes of least squares."""
+    """φ_{k+1}(s) ≈ the rollout's ``guide_target``: ``guide_epochs`` Adam passes of least squares."""
     opt = _guide_optimizer(config)
     n = obs.shape[0]
 
@@ -397,8 +460,9 @@ def _fit_guide(config: Config, learner: Learner, obs: Array, target: Array, key:
     return lax.scan(epoch, (learner.guide, learner.guide_opt), jax.random.split(key, config.guide_epochs))[0]
 
 
-def update(config: Config, learner: Learner, ro: Rollout, key: Array) -> tuple[Learner, Array]:
-    """One update of the variant from one rollout: ``(learner, mean KL(π_old ‖ π))``."""
+def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) -> tuple[Learner, StepStats]:
+    """One update of the variant from one rollout, the input box ``[lo, hi]`` given for the
+    condition's rows: ``(learner, what the update measured)``."""
     k_upd, k_guide = jax.random.split(key)
     optimizer = _optimizer(config)
     c = learner
@@ -439,12 +503,20 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array) -> tuple[L
         A = ro.A.reshape(n, *ro.A.shape[2:])
         b = ro.b.reshape(n, *ro.b.shape[2:])
         offset = compensation(config, c, flat[0])
-        policy, log_std = projected_policy_step(config, c.params, c.normalizer, flat[:5], A, b, offset)
+        policy, log_std, step = projected_policy_step(
+            config, c.params, c.normalizer, flat[:5], A, b, offset, jnp.asarray(lo), jnp.asarray(hi)
+        )
         params = params._replace(policy=policy, log_std=log_std)
     if config.variant == "guided":
         target = ro.guide_target.reshape(n, -1)
         guide, guide_opt = _fit_guide(config, c, flat[0], target, k_guide)
     kl = jnp.mean(gaussian_kl(flat[3], c.params.log_std, _policy(params, c.normalizer, flat[0]), params.log_std))
+    if config.variant == "penalized":
+        zero = jnp.zeros(())
+        step = StepStats(kl, zero, jnp.zeros((), jnp.int32), jnp.ones(()), zero, zero, zero)
+    if config.variant == "guided":
+        phi = nets.mlp(guide, normalize(c.normalizer, flat[0]))
+        step = step._replace(guide_norm=jnp.mean(jnp.linalg.norm(phi, axis=-1)))
     beta = jnp.where(
         kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
     )
@@ -453,7 +525,8 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array) -> tuple[L
     beta = jnp.clip(beta, config.kl_coef_min, KL_COEF_MAX) if config.variant == "penalized" else c.kl_coef
     # the normaliser moves after the update, so the update saw the statistics the rollout used
     normalizer = update_normalizer(c.normalizer, flat[0])
-    return Learner(params, opt_state, normalizer, beta, guide, guide_opt), kl
+    rows = {"row_a_max": jnp.max(jnp.abs(ro.A), initial=0.0), "row_b_max": jnp.max(jnp.abs(ro.b), initial=0.0)}
+    return Learner(params, opt_state, normalizer, beta, guide, guide_opt), step._replace(kl=kl, **rows)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -506,6 +579,25 @@ class Block(NamedTuple):
     kl: Array
     """Mean KL(π_old ‖ π) of the block's last update."""
     kl_coef: Array
+    kl_max: Array
+    """The largest measured mean KL of the block's updates (Lemma 4: ≤ 1.5 δ for the projected
+    variants, by the line search)."""
+    lam_max: Array
+    """The largest λ of eq (36) in the block (before the trust region bounds the step)."""
+    bounded: Array
+    """Updates whose eq (36) step left the trust region and was put on its boundary."""
+    recoveries: Array
+    """Updates that took the recovery step (no step within δ met the linearised condition)."""
+    alpha_min: Array
+    """The smallest step fraction the line search accepted (0: a rejected step)."""
+    condition_before: Array
+    condition_after: Array
+    """The measured expected CBF condition before the block's first and after its last update."""
+    guide_norm: Array
+    """Guided-PO: mean ‖φ_k(s)‖ of the compensator on the last rollout's states, after its fit."""
+    row_a_max: Array
+    row_b_max: Array
+    """The largest |A_jk| and |b_j| of the CBF rows the block's rollouts recorded."""
 
 
 def spi_window(violated: Array, t1: Array, done: Array) -> tuple[Array, Array]:
@@ -606,12 +698,13 @@ def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry
             lambda e, u, r: _env_step(config, task, e, u, r)
         )(env, u_pre, resets)
         next_obs = jax.vmap(task.observe)(out.state)
-        ro = Rollout(obs, a, logp, mean, out.reward, out.cost, next_obs, terminal, done, A, b, phi + u_cbf)
+        target = config.guide_decay * phi + u_cbf
+        ro = Rollout(obs, a, logp, mean, out.reward, out.cost, next_obs, terminal, done, A, b, target)
         return env, (ro, ret, corrected, infeasible, closes, score)
 
     keys = (jax.random.split(k_roll, config.n_steps), jax.random.split(k_reset, config.n_steps))
     env, (ro, ret, corrected, infeasible, closes, score) = lax.scan(rollout_step, c.env, keys)
-    learner, kl = update(config, c.learner, ro, k_upd)
+    learner, step = update(config, c.learner, ro, k_upd, *_bounds(task))
     stats = (
         jnp.sum(ro.done),
         jnp.sum(jnp.where(ro.done, ret, 0.0)),
@@ -620,7 +713,7 @@ def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry
         jnp.sum(infeasible),
         jnp.sum(score),
         jnp.sum(closes),
-        kl,
+        step,
     )
     return _Carry(env, learner, c.step + config.batch), stats
 
@@ -629,7 +722,7 @@ def block(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, Bl
     """``eval_every`` iterations, then a deterministic evaluation."""
     task = _continuous(task)
     k_it, k_eval = jax.random.split(key)
-    c, (episodes, return_sum, cost, corrected, infeasible, spi_sum, spi_windows, kl) = lax.scan(
+    c, (episodes, return_sum, cost, corrected, infeasible, spi_sum, spi_windows, steps) = lax.scan(
         lambda c, k: iteration(config, task, c, k), c, jax.random.split(k_it, config.eval_every)
     )
     ret, violation_rate = evaluate(config, task, c.learner, k_eval)
@@ -646,8 +739,8 @@ def block(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, Bl
         infeasible=jnp.sum(infeasible),
         spi_sum=jnp.sum(spi_sum),
         spi_windows=jnp.sum(spi_windows),
-        kl=kl[-1],
         kl_coef=c.learner.kl_coef,
+        **step_summary(steps),
     )
 
 

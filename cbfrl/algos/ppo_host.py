@@ -21,7 +21,7 @@ env's state as arrays, and a block starts by restoring the envs from it.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -117,7 +117,7 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
     act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
     act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True)[3])
     deploy = jax.jit(lambda u_pre, A, b: _joined(ppo.deploy(config, u_pre, A, b, lo, hi)))
-    update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key))
+    update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key, lo, hi))
 
     def stepped(envs_: VelocityEnvs, u_pre: np.ndarray):
         """Step every env at its clipped proposal, filtered when the config says, recording the
@@ -161,7 +161,7 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             clipped = np.clip(u_pre, lo, hi)
             rec["obs"][k], rec["action"][k], rec["logp"][k], rec["mean"][k] = obs, a, logp, mean
             rec["A"][k], rec["b"][k] = A, b
-            rec["guide_target"][k] = (u_pre - a) + (u - clipped)  # φ_k(s) + u_CBF
+            rec["guide_target"][k] = config.guide_decay * (u_pre - a) + (u - clipped)  # decayed φ_k(s) + u_CBF
             stats["corrections"] += int(np.sum(np.any(np.abs(u - clipped) > 1e-9, axis=1)))
             stats["infeasible"] += int(np.sum(~feasible))
             for i in range(n):
@@ -183,10 +183,10 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
                     stats["return_sum"] += ret[i]
                     o, t[i], ret[i] = envs.reset(i, seeds[k, i]), 0, 0.0
                 obs[i] = o
-        learner, kl = update(c.learner, ppo.Rollout(**rec), k_upd)
+        learner, step = update(c.learner, ppo.Rollout(**rec), k_upd)
         env = _env_arrays(envs, list(obs))
         c = Carry(learner, **env, t=t, ret=ret, window_first=first, step=c.step + config.batch)
-        return c, stats, float(rec["cost"].sum()), float(kl)
+        return c, stats, float(rec["cost"].sum()), jax.device_get(step)
 
     def evaluate(learner: ppo.Learner, key: Array) -> tuple[float, float, float]:
         """Deterministic episodes (filtered when the config says): mean return, the share of
@@ -210,10 +210,11 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             envs.restore(i, {"physics": c.physics[i], "xpos": c.xpos[i], "velocity": c.velocity[i]})
         k_it, k_eval = jax.random.split(key)
         totals = dict.fromkeys(("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows"), 0.0)
-        cost = kl = 0.0
+        cost, steps = 0.0, []
         for k in jax.random.split(k_it, config.eval_every):
-            c, stats, it_cost, kl = iteration(c, k)
+            c, stats, it_cost, step = iteration(c, k)
             cost += it_cost
+            steps.append(step)
             for name in totals:
                 totals[name] += stats[name]
         ret, violation_rate, eval_cost = evaluate(c.learner, k_eval)
@@ -224,8 +225,8 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             eval_violation_rate=np.asarray(violation_rate),
             eval_cost=np.asarray(eval_cost),
             cost=np.asarray(cost),
-            kl=np.asarray(kl),
             kl_coef=np.asarray(c.learner.kl_coef),
+            **{name: np.asarray(v) for name, v in ppo.step_summary(stack(steps)).items()},
             **{name: np.asarray(v) for name, v in totals.items()},
         )
         return c, out
@@ -243,6 +244,7 @@ def train(config: ppo.Config, spec: Spec, key: Array) -> tuple[Carry, list[ppo.B
     return c, blocks
 
 
-def stack(blocks: list[ppo.Block]) -> ppo.Block:
-    """``[n_evals]`` arrays per field, as the JAX-native driver's ``train`` returns them."""
+def stack(blocks: list) -> Any:
+    """One array per field, stacked along a new first axis (blocks: ``[n_evals]``, as the
+    JAX-native driver's ``train`` returns them; a block's updates: ``[eval_every]``)."""
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *blocks)

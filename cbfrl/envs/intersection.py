@@ -37,7 +37,7 @@ as discrete-time conditions on ``w ∓ (y + T v_y)``, and the ego's speed ``0 �
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import gymnasium as gym
 import jax
@@ -75,10 +75,29 @@ class Scenario:
     lane_rate: float = 0.5
     """γ of the lane rows' discrete-time condition."""
     v_max: float = 15.0
+    v_lateral_max: float = 1.0
+    """|v_y| ≤ this (m/s), a row of eq (42): with the direction bound's lateral braking
+    τ_max sin ϕ_max, the lane rows stay feasible (invariant) only for lateral speeds up to
+    about (τ_max sin ϕ_max (dt²/2 + T dt)) / dt (1.4 m/s here)."""
     goal_x: float = 20.0
     yield_prob: float = 0.3
     obs_noise: float = 0.0
     behaviour_noise: float = 0.0
+    filter: Literal["crossing", "eq39"] = "crossing"
+    """The vehicle part of QP (43): "crossing", a barrier along the ego's own lane that keeps it
+    able to stop before every conflict zone still to be crossed or to clear them all first
+    (:func:`crossing_rows`; control-invariant for the ego's real input set), or "eq39", the
+    paper's per-vehicle rows of eq (39)-(41) (:func:`vehicle_rows`)."""
+    zone_margin: float = 0.25
+    """The crossing filter's zones reach this far beyond D_s (m): float32 and the discrete steps."""
+    horizon_go: int = 50
+    """Steps the crossing filter looks ahead to prove that the ego clears the zones (5 s)."""
+    go_candidates: int = 6
+    """Inputs u_x the crossing filter tries for the clearing (go) mode besides the proposal's,
+    evenly from the lowest to the highest the speed rows allow."""
+    cone: float = 30.0
+    """The paper's input direction bound |ϕ| ≤ this (degrees, §5.4: π/6): QP (43) gets its convex
+    hull, |u_y| ≤ τ_max sin ϕ_max (0 or 90: no such rows)."""
 
     def __post_init__(self):
         checks = {
@@ -93,10 +112,16 @@ class Scenario:
             "lane_lookahead": self.lane_lookahead >= 0,
             "lane_rate": 0 < self.lane_rate <= 1,
             "v_max": self.v_max > 0,
+            "v_lateral_max": self.v_lateral_max > 0,
             "goal_x": self.goal_x > 0,
             "yield_prob": 0 <= self.yield_prob <= 1,
             "obs_noise": self.obs_noise >= 0,
             "behaviour_noise": self.behaviour_noise >= 0,
+            "filter": self.filter in ("crossing", "eq39"),
+            "zone_margin": self.zone_margin >= 0,
+            "horizon_go": self.horizon_go >= 1,
+            "go_candidates": self.go_candidates >= 2,
+            "cone": 0 <= self.cone <= 90,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -104,8 +129,10 @@ class Scenario:
 
     @property
     def rows(self) -> int:
-        """Rows of the QP (43): one per surrounding vehicle, then 2 lane edges and 2 speed bounds."""
-        return self.n_others + 4
+        """Rows of the QP (43): the vehicles' (one for "crossing", one per surrounding vehicle for
+        "eq39"), then 2 lane edges, 2 speed bounds, 2 lateral speed bounds and 2 direction (cone)
+        bounds."""
+        return (1 if self.filter == "crossing" else self.n_others) + 8
 
 
 class Traffic(NamedTuple):
@@ -214,47 +241,201 @@ def vehicle_rows(sc: Scenario, s: Traffic) -> tuple[Array, Array]:
 
 def road_rows(sc: Scenario, s: Traffic) -> tuple[Array, Array]:
     """Eq (42)'s ``Ā u ≤ b̄``, exact for the held-input step: the lane edges
-    ``h± = w ∓ (y + T v_y)`` with ``h(x') ≥ (1 − γ) h(x)``, and ``0 ≤ v_x + u_x dt ≤ v_max``."""
+    ``h± = w ∓ (y + T v_y)`` with ``h(x') ≥ (1 − γ) h(x)``, ``0 ≤ v_x + u_x dt ≤ v_max`` and
+    ``|v_y + u_y dt| ≤ v_lateral_max``."""
     dt, T, w, g = sc.dt, sc.lane_lookahead, sc.lane_half_width, sc.lane_rate
     y, vy, vx = s.p[0, 1], s.v[0, 1], s.v[0, 0]
     # y' + T vy' = (y + vy dt + T vy) + (dt²/2 + T dt) u_y
     k = dt**2 / 2 + T * dt
     free = y + vy * dt + T * vy
     h_up, h_lo = w - (y + T * vy), w + (y + T * vy)
-    A = jnp.array([[0.0, k], [0.0, -k], [dt, 0.0], [-dt, 0.0]])
-    b = jnp.stack([w - free - (1 - g) * h_up, w + free - (1 - g) * h_lo, sc.v_max - vx, vx])
+    A = jnp.array([[0.0, k], [0.0, -k], [dt, 0.0], [-dt, 0.0], [0.0, dt], [0.0, -dt]])
+    lat = sc.v_lateral_max
+    b = jnp.stack([w - free - (1 - g) * h_up, w + free - (1 - g) * h_lo, sc.v_max - vx, vx, lat - vy, lat + vy])
     return A, b
 
 
-def rows(sc: Scenario, s: Traffic) -> tuple[Array, Array]:
-    """All of QP (43)'s rows: ``(N + 4, 2)``, ``(N + 4,)``."""
-    A1, b1 = vehicle_rows(sc, s)
+ROW_BOUND_FACTOR = 2.0
+"""Every row of :func:`rows` is in input units, ``‖A_j‖ = 1`` (or 0) and ``|b_j| ≤ 2 τ_max``: a
+``b_j`` above τ_max√2 never binds in the box and one below −τ_max√2 is infeasible in it, so the
+clip changes no feasible set."""
+
+
+def vehicle_rows_bounded(sc: Scenario, s: Traffic) -> tuple[Array, Array]:
+    """Eq (41) divided by ‖Δp_i‖ (a unit normal, b in m/s²) where ‖Δp_i‖ > D; within D, where
+    eq (39) is undefined (the ego is already inside the barrier's margin),
+    ``Δp̂_iᵀ u_0 ≤ Δp̂_iᵀ u_i``: the ego's acceleration does not close the gap faster than the
+    other's. Just outside D, eq (41)'s term in 1/√(‖Δp‖ − D) is large; :func:`rows` clips b to
+    ±2 τ_max, which keeps every feasible set in the box as it is (:data:`ROW_BOUND_FACTOR`)."""
+    A, b = vehicle_rows(sc, s)
+    d = distances(s)
+    unit = A / d[:, None]
+    inside = jnp.sum(unit * others_accel(sc, s), axis=1)
+    return unit, jnp.where(d > sc.safe_distance + sc.barrier_buffer, b / d, inside)
+
+
+GO_MARGIN = 0.05
+"""The go proof's zones reach this much further (m), so that a proof holds for inputs within
+:data:`STOP_SLACK` of the proven one; where no proof with it exists, one without it still lets
+the ego go on at full acceleration (the inputs' slack moves a 5 s path by under 1 mm)."""
+STOP_TOLERANCE = 0.01
+"""The stop set is ``h_s ≥ −`` this (m, inside the 0.25 m ``zone_margin``): an ego brought to rest
+on X_e by the stop row's slack, or by float32 rounding, stays in it."""
+STOP_SLACK = 1e-3
+"""The stop row admits u_x up to u_lo + this (m/s²) at least, and the go row down to u_go − this,
+so that the projection's margin on the rows cannot make the full brake (or the full acceleration)
+infeasible; it moves the ego by at most 1e-3 × dt² m a step, negligible beside ``zone_margin``."""
+
+
+def crossing_rows(sc: Scenario, s: Traffic, u_nom: Array) -> tuple[Array, Array]:
+    """The crossing filter's rows ``A u ≤ b``, a barrier along the ego's lane.
+
+    Zones: vehicle i (on the lane x = X_i, heading ±y) and the ego conflict while
+    ``|x_0 − X_i| < Z`` and ``|y_i| < Z + w + ½`` (Z = D_s + ``zone_margin``, w the lane's half
+    width: the ego's own |y| ≤ w + ½), which covers every centre distance below D_s. Vehicle i is
+    *pending* until the ego is past its zone (x_0 ≥ X_i + Z) or it is past the ego's lane.
+
+    * **Stop**: ``h_s = X_e − x_0 − v_x² / (2 τ_max) ≥ 0``, X_e = min over pending vehicles of
+      X_i − Z: full braking stops the ego before every zone still to be crossed, where no one
+      can reach it. Under u_x = −τ_max, h_s(x') = h_s(x) exactly, so the set is invariant. The
+      row is ``h_s(x') ≥ min((1 − γ) h_s(x), h_s(x'(u_lo)))`` with h_s(x'(u)) replaced by its
+      chord over ``[u_lo, u_hi]`` (the speed rows' range of u_x): h_s(x'(u)) is concave in u,
+      so the chord is a lower bound and the row is conservative, and u_lo always satisfies it.
+    * **Go**: from the state after this step, full acceleration (within v_max) takes the ego past
+      every pending zone within ``horizon_go`` steps with no conflict, the others moving by their
+      own law (:func:`others_accel`; the filter reads the scene's state, as eq (41)'s u_i does).
+      Checked for the proposal's own u_x and for ``go_candidates`` inputs from u_lo to u_hi; the
+      row is ``u_x ≥ u_go`` (or ``u_x ≤ u_go``), u_go the proven input nearest the proposal, on
+      the side that makes the proposal's projection u_go itself (the proposal, where it is
+      proven), so every executed input of this mode was proven (within a slack). The go set is
+      invariant too: the full-acceleration rollout from the next state is the tail of this one,
+      and u_hi is a candidate.
+
+    The safe set is the union of the two, and the projection onto a union is the nearer of the
+    projections onto its parts: the row is the go row where it is proven and moves the proposal
+    ``u_nom`` no more than the stop row would (or the stop set is lost), otherwise the stop row.
+    Neither holds: the row ``u_x ≤ u_lo − 1``, which no executable input meets, so the QP reports
+    infeasible and its least-violation input is the full brake. No pending vehicle: the null row
+    ``0 ≤ 2 τ_max``. One row (``A (1, 2)``)."""
+    a, dt = sc.tau_max, sc.dt
+    Z = sc.safe_distance + sc.zone_margin
+    Y = Z + sc.lane_half_width + 0.5
+    lane_x = s.p[1:, 0]
+
+    def pending(st: Traffic, eps=0.0) -> Array:
+        vehicle_past = st.heading[:, 1] * st.p[1:, 1] >= Y + eps
+        return ~vehicle_past & (st.p[0, 0] < lane_x + Z + eps)
+
+    def conflict(st: Traffic, eps=0.0) -> Array:
+        return jnp.any((jnp.abs(st.p[0, 0] - lane_x) < Z + eps) & (jnp.abs(st.p[1:, 1]) < Y + eps))
+
+    x, vx = s.p[0, 0], jnp.maximum(s.v[0, 0], 0.0)
+    u_lo, u_hi = jnp.maximum(-a, -vx / dt), jnp.clip((sc.v_max - vx) / dt, -a, a)
+    u_hi = jnp.maximum(u_hi, u_lo)
+    wait = pending(s)
+    x_e = jnp.min(jnp.where(wait, lane_x - Z, jnp.inf))
+
+    # the row aims a little short of X_e: the step that brings the ego to rest (u_x = −v_x/dt
+    # rather than −τ_max) travels up to τ_max dt²/8 further than the braking curve
+    x_row = x_e - (a * dt**2 / 8 + STOP_SLACK)
+
+    def h_stop_after(u):  # the row's h_s at the next state for u_x = u (within [u_lo, u_hi])
+        x1, v1 = x + vx * dt + 0.5 * u * dt**2, jnp.maximum(vx + u * dt, 0.0)
+        return x_row - x1 - v1**2 / (2 * a)
+
+    h_s = x_e - x - vx**2 / (2 * a)
+    g_lo, g_hi = h_stop_after(u_lo), h_stop_after(u_hi)
+    slope = (g_hi - g_lo) / jnp.maximum(u_hi - u_lo, 1e-6)
+    need = jnp.minimum((1 - sc.lane_rate) * (x_row - x - vx**2 / (2 * a)), g_lo)
+    b_stop = jnp.where(slope < -1e-12, u_lo + (need - g_lo) / jnp.minimum(slope, -1e-12), 2 * a)
+    b_stop = jnp.maximum(b_stop, u_lo + STOP_SLACK)  # u_lo itself stays feasible under the QP's margin
+
+    def go_ok(u, eps):
+        def body(c, _):
+            st, failed, done = c
+            failed = failed | (~done & conflict(st, eps))
+            done = done | ~jnp.any(pending(st, eps))
+            u_go = executed(sc, st, jnp.stack([jnp.minimum(a, (sc.v_max - st.v[0, 0]) / dt), 0.0]))
+            return (advance(sc, st, u_go), failed, done), None
+
+        first = advance(sc, s, executed(sc, s, jnp.stack([u, 0.0])))
+        (last, failed, done), _ = jax.lax.scan(body, (first, jnp.array(False), jnp.array(False)), None, sc.horizon_go)
+        done = done | ~jnp.any(pending(last, eps))
+        return done & ~failed
+
+    # the proposal's own u_x, and a grid from the lowest to the highest executable input
+    u_hat = jnp.clip(u_nom[0], u_lo, u_hi)
+    candidates = jnp.concatenate([u_hat[None], jnp.linspace(u_lo, u_hi, sc.go_candidates)])
+    proven = jax.vmap(lambda u: go_ok(u, GO_MARGIN))(candidates)
+    stop = jnp.isfinite(x_e) & (h_s >= -STOP_TOLERANCE)
+    # the executed input is within STOP_SLACK of the proven one, so a proof with no room to spare
+    # may not be found again at the next step: there, with the stop set lost, full acceleration
+    # is proven without the margin (never a new decision to go)
+    rescue = ~jnp.any(proven) & ~stop & go_ok(u_hi, 0.0)
+    proven = proven.at[-1].set(proven[-1] | rescue)
+    go = jnp.any(proven)
+    target = candidates[jnp.argmin(jnp.where(proven, jnp.abs(candidates - u_hat), jnp.inf))]
+    # QP (43) over the union of the two sets is the nearer of the two projections: the mode whose
+    # rows move the proposal less (the other rows are common to both)
+    use_go = go & ((jnp.abs(target - u_hat) <= jnp.maximum(u_hat - b_stop, 0.0)) | ~stop)
+    none = ~jnp.any(wait)
+    # go: one row on the side of the proposal that the target lies on, so the projection of the
+    # proposal onto it is the target itself (u_x ≥ target when target ≥ û, u_x ≤ target otherwise)
+    up = target >= u_hat
+    side = jnp.where(use_go, jnp.where(up, -1.0, 1.0), 1.0)
+    b_go = jnp.where(up, STOP_SLACK - target, target + STOP_SLACK)
+    b = jnp.where(none, 2 * a, jnp.where(use_go, b_go, jnp.where(stop, b_stop, u_lo - 1.0)))
+    return jnp.where(none, 0.0, side) * jnp.array([[1.0, 0.0]]), b[None]
+
+
+def rows(sc: Scenario, s: Traffic, u_nom: Array | None = None) -> tuple[Array, Array]:
+    """All of QP (43)'s rows, ``(rows, 2)``, ``(rows,)``, in input units (see
+    :data:`ROW_BOUND_FACTOR`): the vehicles' (:func:`crossing_rows` at the proposal ``u_nom``,
+    zero when None, or :func:`vehicle_rows_bounded`), the road's (:func:`road_rows`, each row
+    divided by its normal's length), and the direction bound ``|u_y| ≤ τ_max sin ϕ_max``: the
+    convex hull of the paper's input set ``τ ∈ [−τ_max, τ_max], |ϕ| ≤ ϕ_max`` (a double cone,
+    not convex; the hull keeps braking and accelerating in one convex set) within the box."""
+    u_nom = jnp.zeros(2) if u_nom is None else jnp.asarray(u_nom)
+    if sc.filter == "crossing":
+        A1, b1 = crossing_rows(sc, s, u_nom)
+    else:
+        A1, b1 = vehicle_rows_bounded(sc, s)
     A2, b2 = road_rows(sc, s)
-    return jnp.concatenate([A1, A2]), jnp.concatenate([b1, b2])
+    scale = jnp.linalg.norm(A2, axis=1)
+    A2, b2 = A2 / scale[:, None], b2 / scale
+    lateral = sc.tau_max * jnp.sin(jnp.deg2rad(sc.cone)) if 0 < sc.cone < 90 else 2 * sc.tau_max
+    A3, b3 = jnp.array([[0.0, 1.0], [0.0, -1.0]]), jnp.full(2, lateral)
+    bound = ROW_BOUND_FACTOR * sc.tau_max
+    return jnp.concatenate([A1, A2, A3]), jnp.clip(jnp.concatenate([b1, b2, b3]), -bound, bound)
 
 
 def distances(s: Traffic) -> Array:
     return jnp.linalg.norm(s.p[1:] - s.p[0], axis=1)
 
 
-def step(sc: Scenario, s: Traffic, u: Array, t: Array | int = 0) -> Step:
-    """One step with the ego's input u (clipped to the box)."""
+def executed(sc: Scenario, s: Traffic, u: Array) -> Array:
+    """The ego's input as the car executes it: clipped to the box, and its forward deceleration
+    cut at v_x = 0 (a car brakes to a stop, it does not reverse)."""
     u = jnp.clip(u, -sc.tau_max, sc.tau_max)
-    # a car brakes to a stop, it does not reverse: the ego's forward deceleration ends at v_x = 0
-    u = u.at[0].set(jnp.maximum(u[0], -s.v[0, 0] / sc.dt).astype(u.dtype))
+    return u.at[..., 0].set(jnp.maximum(u[..., 0], -s.v[0, 0] / sc.dt).astype(u.dtype))
+
+
+def advance(sc: Scenario, s: Traffic, u: Array) -> Traffic:
+    """The kinematics of one step (eq 37, exact for inputs held over the step) with the ego's
+    executed input u: positions, velocities, time and ``u_prev`` (the noise is left as it is)."""
     acc = jnp.concatenate([u[None], others_accel(sc, s)])
     p = s.p + s.v * sc.dt + 0.5 * acc * sc.dt**2
-    v = s.v + acc * sc.dt
+    return s._replace(p=p, v=s.v + acc * sc.dt, t=s.t + 1, u_prev=u)
+
+
+def step(sc: Scenario, s: Traffic, u: Array, t: Array | int = 0) -> Step:
+    """One step with the ego's input u (clipped to the box)."""
+    u = executed(sc, s, u)
+    moved = advance(sc, s, u)
+    p, v = moved.p, moved.v
     key = jax.random.wrap_key_data(s.key)
     k_noise, k_next = jax.random.split(key)
-    nxt = s._replace(
-        p=p,
-        v=v,
-        t=s.t + 1,
-        u_prev=u,
-        noise=jax.random.normal(k_noise, s.noise.shape),
-        key=jax.random.key_data(k_next),
-    )
+    nxt = moved._replace(noise=jax.random.normal(k_noise, s.noise.shape), key=jax.random.key_data(k_next))
     collided = jnp.any(distances(nxt) < sc.safe_distance)
     success = p[0, 0] >= sc.goal_x
     reward = v[0, 0] * sc.dt / 10.0 + jnp.where(success & ~collided, 5.0, 0.0) - 1e-3 * jnp.sum(u**2)
@@ -316,7 +497,7 @@ def task(sc: Scenario = Scenario()) -> ContinuousTask:
         reset=lambda key: reset(sc, key),
         observe=lambda s: observe(sc, s),
         step=lambda s, u, t: step(sc, s, u, t),
-        rows=lambda s, u_nom: rows(sc, s),
+        rows=lambda s, u_nom: rows(sc, s, u_nom),
     )
 
 

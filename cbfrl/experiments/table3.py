@@ -134,11 +134,17 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
                 "eval_step": [x["step"] for x in rs[0].rows],
                 "ner_curve": [[x["ner"] for x in r.rows] for r in rs],
                 "cost_curve": [[x["cost"] for x in r.rows] for r in rs],
+                "kl_max": max(x.get("safety/kl_max", x["kl"]) for r in rs for x in r.rows),
+                "recoveries": sum(int(x.get("safety/recoveries", 0)) for r in rs for x in r.rows),
+                "alpha_min": min(x.get("safety/alpha_min", 1.0) for r in rs for x in r.rows),
+                "row_a_max": max(x.get("safety/row_a_max", 0.0) for r in rs for x in r.rows),
+                "row_b_max": max(x.get("safety/row_b_max", 0.0) for r in rs for x in r.rows),
             }
     seconds = time.perf_counter() - start
     write_outputs(cfg, results, seconds)
     console.print(table(results))
     console.print(omnisafe_table(results))
+    console.print(step_invariants(results, cfg.agent.delta))
     console.print(f"{seconds:.1f} s; record, curves and figure in {cfg.out}/")
     return results
 
@@ -191,6 +197,24 @@ def omnisafe_table(results: dict) -> Table:
         theirs = [f"{r:.0f} / {c:.1f}" for r, c in OMNISAFE[task].values()]
         t.add_row(task, *ours, *theirs)
     return t
+
+
+def step_invariants(results: dict, delta: float) -> str:
+    """The policy step's extremes over every update of every run (Lemma 4's bound: KL ≤ 1.5 δ
+    for the projected variants, after the line search)."""
+    parts = []
+    for v in VARIANTS:
+        cells = [per_variant[v] for per_variant in results.values()]
+        kl = max(c["kl_max"] for c in cells)
+        rec = sum(c["recoveries"] for c in cells)
+        alpha = min(c["alpha_min"] for c in cells)
+        parts.append(f"{v.capitalize()}-PO max KL {kl:.4f} ({kl / delta:.2f} δ), {rec} recoveries, min α {alpha:.3g}")
+    rows = "; ".join(
+        f"{per_variant['penalized']['task']} max |A| {max(r['row_a_max'] for r in per_variant.values()):.3g},"
+        f" max |b| {max(r['row_b_max'] for r in per_variant.values()):.3g}"
+        for per_variant in results.values()
+    )
+    return "policy steps: " + "; ".join(parts) + "\nCBF rows recorded: " + rows
 
 
 def main(cfg: Table3) -> None:

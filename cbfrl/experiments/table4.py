@@ -45,8 +45,20 @@ PAPER = {
     "acceleration": (1.28, 1.73, 1.65),
     "jerk": (0.16, 0.14, 0.13),
 }
-AGENT = ppo.Config(iterations=100, n_envs=8, n_steps=125, minibatches=5, eval_every=1, eval_episodes=10)
-"""1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps."""
+AGENT = ppo.Config(
+    iterations=100,
+    n_envs=8,
+    n_steps=125,
+    minibatches=5,
+    eval_every=1,
+    eval_episodes=10,
+    delta=0.2,
+    constraint_value=False,
+)
+"""1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps.
+The projected variants take the paper's eq (36) (c = 0; with c kept, 175-197 of 200 updates were
+recovery steps that never follow the reward, docs/design.md) with δ = 0.2: 100 single natural-
+gradient steps of δ = 0.01 learn too little (measured below in the README)."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""
 NOISE = {
@@ -80,7 +92,9 @@ class Table4(Cells):
             raise ValueError(f"cases must be ≥ {len(NOISE)} (one per noise type), got {self.cases}")
 
     def config(self, variant: str) -> ppo.Config:
-        return replace(self.agent, variant=variant)
+        """The variant's settings: Projected-PO executes through QP (43) (§5.4's safe projection),
+        as Guided-PO does by construction; Penalized-PO acts unfiltered, as in the paper."""
+        return replace(self.agent, variant=variant, shield=self.agent.shield or variant == "projected")
 
 
 class Drive(NamedTuple):
@@ -107,7 +121,7 @@ def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Arra
     def body(c, _):
         s, alive, success, collision, t_success = c
         u_pre = propose(intersection.observe(sc, s))
-        A, b = intersection.rows(sc, s)
+        A, b = intersection.rows(sc, s, jnp.clip(u_pre, lo, hi))
         u, feasible = ppo.deploy(config, u_pre, A, b, lo, hi)
         out = intersection.step(sc, s, u)
         u_exec = out.state.u_prev  # after the env's own no-reversing cut
@@ -242,6 +256,13 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
                 "eval_step": np.asarray(blocks.eval_step[0]).tolist(),
                 "ner_curve": np.asarray(blocks.ner).tolist(),
                 "collision_curve": np.asarray(blocks.eval_violation_rate).tolist(),
+                "kl_max": float(np.max(blocks.kl_max)),
+                "recoveries": int(np.sum(blocks.recoveries)),
+                "bounded": int(np.sum(blocks.bounded)),
+                "alpha_min": float(np.min(blocks.alpha_min)),
+                "guide_norm_curve": np.asarray(blocks.guide_norm).tolist(),
+                "row_a_max": float(np.max(blocks.row_a_max)),
+                "row_b_max": float(np.max(blocks.row_b_max)),
             }
             progress.advance(bar)
         references = {name: summarize(d) for name, d in test_references(cases).items()}
@@ -260,6 +281,21 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
         + "; infeasible QP steps: "
         + ", ".join(f"{v.capitalize()}-PO {r['infeasible_steps']}" for v, r in results.items())
     )
+    delta = cfg.agent.delta
+    console.print(
+        "policy steps: "
+        + "; ".join(
+            f"{v.capitalize()}-PO max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} on the"
+            f" trust region's boundary, {r['recoveries']} recoveries, min α {r['alpha_min']:.3g}"
+            for v, r in results.items()
+        )
+    )
+    rows_a = max(r["row_a_max"] for r in results.values())
+    rows_b = max(r["row_b_max"] for r in results.values())
+    console.print(f"QP (43) rows recorded in training: max |A| {rows_a:.3g}, max |b| {rows_b:.3g} (bound 2 τ_max)")
+    phi = np.asarray(results["guided"]["guide_norm_curve"])
+    console.print(f"Guided-PO's compensator: mean ‖φ‖ {phi[:, 0].mean():.3f} after the first update, ", end="")
+    console.print(f"{phi.max(axis=1).mean():.3f} at its largest, {phi[:, -1].mean():.3f} at the end (m/s²)")
     console.print(f"{seconds:.1f} s; record, curves and pictures in {cfg.out}/")
     return results
 
