@@ -37,8 +37,9 @@ FAMILIES = [(1, 1), (2, 4), (2, 16), (6, 8), (8, 20)]
 
 
 def intersection_instances(n: int, seed: int = 0) -> Instances:
-    """QP (43) of the intersection at n visited scenes (d = 2, m = 3 vehicles + 4 road rows), the
-    feasible ones: each scene is a reset advanced by 0-40 random-input steps, û a random input."""
+    """QP (43) of the intersection at n visited scenes (d = 2, m = 9: the crossing filter's row,
+    then the lane, speed, lateral speed and direction rows), the feasible ones: each scene is a
+    reset advanced by 0-40 random-input steps, û a random input (the rows taken at it)."""
     sc = intersection.Scenario()
 
     def one(key):
@@ -52,14 +53,14 @@ def intersection_instances(n: int, seed: int = 0) -> Instances:
             return jax.tree.map(lambda a, b: jax.numpy.where(i < length, a, b), nxt, s), None
 
         s = jax.lax.scan(body, s, (jax.random.split(k_steps, 40), jax.numpy.arange(40)))[0]
-        A, b = intersection.rows(sc, s)
-        return jax.random.uniform(k_u, (2,), minval=-sc.tau_max, maxval=sc.tau_max), A, b
+        u_hat = jax.random.uniform(k_u, (2,), minval=-sc.tau_max, maxval=sc.tau_max)
+        A, b = intersection.rows(sc, s, u_hat)
+        return u_hat, A, b
 
     pool = 4 * n
     u_hat, A, b = (np.asarray(x) for x in jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(seed), pool)))
     box = np.full((pool, 2), sc.tau_max)
-    # feasible ones only, so that every reference solves the same problem (random driving makes
-    # about half of the scenes infeasible)
+    # feasible ones only, so that every reference solves the same problem
     keep = np.flatnonzero(np.asarray(cbfrl.project(u_hat, A, b, -box, box).feasible))[:n]
     if len(keep) < n:
         raise RuntimeError(f"only {len(keep)} of {pool} intersection scenes are feasible; need {n}")

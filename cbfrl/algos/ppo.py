@@ -120,7 +120,7 @@ class Config:
     guide_lr: float = 1e-3
     guide_epochs: int = 5
     """Guided-PO: Adam passes (of ``minibatches`` minibatches) over each rollout to fit φ."""
-    guide_decay: float = 0.9
+    guide_decay: float = 0.5
     """Guided-PO: φ_{k+1} is fitted to ``guide_decay · φ_k(s) + u_CBF``: what the filter stops
     correcting fades (by this factor per iteration), so φ holds only the corrections still
     needed and cannot take over the policy (1: eq (32)'s plain sum)."""

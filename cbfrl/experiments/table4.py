@@ -4,15 +4,16 @@ unsignalized intersection, 10 independent instances each, tested on 100 fixed ca
 ``cbfrl reproduce table4 [--instances 10] [--out DIR]``. Each variant trains its instances as one
 jitted run vmapped over their seeds (:func:`cbfrl.algos.ppo.train`), evaluating every 1000 steps;
 then every trained instance drives the same 100 test cases (initial scenes and noise types:
-none, observation noise, behaviour noise, in turn), deployed as it was trained (Guided-PO with
-its compensator and the QP (43) filter; the others with the policy alone). The table reports the
+none, observation noise, behaviour noise, in turn), deployed as it was trained (Projected-PO
+through the QP (43) filter, Guided-PO with its compensator and the filter, Penalized-PO with the
+policy alone, as in the paper). The table reports the
 indices over all instances × cases: pass time of the successful episodes, success rate, mean
 acceleration ‖u‖ and mean |ϕ| ("jerk", rad); collisions and infeasible-QP steps are counted
 separately. The same cases are then driven by hand-made drivers (:data:`REFERENCES`), with and
 without the filter, to show what QP (43) allows without learning. Written to ``OUT``:
 ``record.json`` (the variants' and the drivers' indices), ``curves.csv``, ``trajectories.png``
-(test cases with the safety distance drawn) and ``episode.gif`` (one case with and without the
-projection).
+(test cases with the safety distance drawn) and ``episode.gif`` (one case, Projected-PO's policy
+without and with the filter).
 """
 
 from __future__ import annotations
@@ -53,12 +54,10 @@ AGENT = ppo.Config(
     eval_every=1,
     eval_episodes=10,
     delta=0.2,
-    constraint_value=False,
 )
 """1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps.
-The projected variants take the paper's eq (36) (c = 0; with c kept, 175-197 of 200 updates were
-recovery steps that never follow the reward, docs/design.md) with δ = 0.2: 100 single natural-
-gradient steps of δ = 0.01 learn too little (measured below in the README)."""
+δ = 0.2: 100 single natural-gradient steps of δ = 0.01 move the policy too little (measured in the
+README, with the paper's c = 0 form of eq (36) beside the default, PCPO's)."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""
 NOISE = {
@@ -266,13 +265,14 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
             }
             progress.advance(bar)
         references = {name: summarize(d) for name, d in test_references(cases).items()}
-        # the pictures: Projected-PO's first instance with and without the projection
+        # the pictures: Projected-PO's first instance without the filter and (as trained) with it
         learner0 = jax.tree.map(lambda x: x[0], trained["projected"][0])
-        with_filter = test_instances(
-            replace(cfg.config("projected"), shield=True), jax.tree.map(lambda x: x[None], learner0), cases
+        alone = test_instances(
+            replace(cfg.config("projected"), shield=False), jax.tree.map(lambda x: x[None], learner0), cases
         )
+        with_filter = jax.tree.map(lambda x: x[:1], drives["projected"])
     seconds = time.perf_counter() - start
-    write_outputs(cfg, results, references, drives, with_filter, seconds)
+    write_outputs(cfg, results, references, drives, (alone, with_filter), seconds)
     console.print(table(results))
     console.print(reference_table(references))
     console.print(
@@ -301,7 +301,7 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
 
 
 def write_outputs(
-    cfg: Table4, results: dict, references: dict, drives: dict, with_filter: dict, seconds: float
+    cfg: Table4, results: dict, references: dict, drives: dict, gif: tuple[dict, dict], seconds: float
 ) -> None:
     cfg_dict = asdict(cfg)
     cfg_dict["out"] = str(cfg.out)
@@ -322,7 +322,7 @@ def write_outputs(
     }
     plots.learning_curves(panels, cfg.out / "curves.png", xlabel="environment step", ylabel={k: k for k in panels})
     trajectories(drives["guided"]["none"], cfg.out / "trajectories.png", "Guided-PO, instance 0, noise-free cases")
-    episode_gif(drives["projected"], with_filter, cfg.out / "episode.gif")
+    episode_gif(*gif, cfg.out / "episode.gif")
 
 
 def _road(ax) -> None:
@@ -370,7 +370,8 @@ def trajectories(drive_: Drive, path: Path, title: str, n: int = 6) -> None:
 
 def episode_gif(plain: dict[str, Drive], filtered: dict[str, Drive], path: Path) -> None:
     """One test case side by side: Projected-PO's policy alone, and the same policy through the
-    QP (43) filter. The case is the first noise-free one where the policy alone collides."""
+    QP (43) filter (as trained). The case is the first noise-free one where the policy alone
+    collides."""
     import matplotlib
 
     matplotlib.use("Agg")
