@@ -193,11 +193,14 @@ def line_search(
     ``1, shrink, shrink², …`` (at most ``max_backtracks`` shrinks) whose θ = θᵏ + αΔ has
 
     * ``kl(θ) ≤ kl_slack · δ`` (the measured mean KL, not its quadratic model);
-    * ``condition(θ) ≥ min(condition(θᵏ), 0)``: the expected CBF condition does not get worse
-      than it is, and stays satisfied if it is (when ``recovering``: it must strictly improve);
-    * ``surrogate(θ) ≥ surrogate(θᵏ)``, unless ``recovering`` (a recovery step is taken for the
-      condition alone, as in CPO) or the condition strictly improves (the projection trades
-      surrogate for safety by design).
+    * not both worse: ``surrogate(θ) ≥ surrogate(θᵏ)`` or ``condition(θ) > condition(θᵏ)`` (the
+      projection trades surrogate for safety by design, and a step that costs some condition
+      for reward is left to the next projection, which keeps the condition's current value);
+    * when ``recovering``: ``condition(θ) > condition(θᵏ)`` (a recovery step is taken for the
+      condition alone, as in CPO).
+
+    (Also requiring ``condition(θ) ≥ min(condition(θᵏ), 0)``, CPO's rule, rejected nearly every
+    step towards hopping on Hopper: its Projected- and Guided-PO stood still, NER 0.15.)
 
     None accepted: α = 0 (θ stays). ``kl``, ``surrogate`` and ``condition`` map flat parameters to
     scalars; ``kl(θᵏ) = 0``. Jittable."""
@@ -211,8 +214,7 @@ def line_search(
         t = theta + alpha * step
         k, gain, cond = kl(t), surrogate(t) - surr0, condition(t)
         better = cond > cond0
-        ok = (k <= kl_slack * delta) & (cond >= jnp.minimum(cond0, 0.0))
-        ok = ok & jnp.where(recovering, better, (gain >= 0) | better)
+        ok = (k <= kl_slack * delta) & jnp.where(recovering, better, (gain >= 0) | better)
         return ok, k, gain, cond
 
     def go_on(c):

@@ -282,6 +282,10 @@ def test_gymnasium_env_and_rows_for_the_safety_filter():
         env.step(np.array([np.nan, 0.0]))
     with pytest.raises(ValueError, match="n_others"):
         I.Scenario(n_others=0)
+    with pytest.raises(ValueError, match="u_nom"):
+        I.rows(I.Scenario(), env.safety_state(), jnp.zeros(3))
+    with pytest.raises(ValueError, match="filter"):
+        I.Scenario(filter="cbf")
 
 
 def test_ppo_runs_on_the_intersection_and_guided_po_filters():

@@ -134,15 +134,17 @@ def test_property_every_step_stays_in_the_trust_region(n, seed, log_c, sign, log
 
 def test_line_search_accepts_by_the_measured_kl_and_condition():
     """A quadratic KL that is 4× its model: the full step (KL 4δ) is rejected, half of it (KL δ)
-    accepted; a step that worsens the condition is never accepted."""
+    accepted; a step that worsens both the surrogate and the condition is never accepted."""
     theta = jnp.zeros(2)
     step = jnp.array([1.0, 0.0])
     kl = lambda t: 2.0 * jnp.sum(t**2)  # noqa: E731
     surrogate = lambda t: t[0]  # noqa: E731
     res = safety.line_search(theta, step, kl, surrogate, lambda t: 0.0 * t[0], 0.5)
     assert float(res.alpha) == 0.5 and int(res.backtracks) == 1 and float(res.kl) == pytest.approx(0.5)
-    worse = safety.line_search(theta, step, kl, surrogate, lambda t: -t[0], 0.5)
+    worse = safety.line_search(theta, step, kl, lambda t: -t[0], lambda t: -t[0], 0.5)
     assert float(worse.alpha) == 0.0 and float(worse.kl) == 0.0 and int(worse.backtracks) == 11
+    traded = safety.line_search(theta, step, kl, surrogate, lambda t: -t[0], 0.5)  # reward for condition
+    assert float(traded.alpha) == 0.5 and float(traded.condition) == pytest.approx(-0.5)
     # recovering: the surrogate may fall, the condition must rise
     rec = safety.line_search(theta, step, kl, lambda t: -t[0], lambda t: t[0] - 1.0, 0.5, recovering=True)
     assert float(rec.alpha) == 0.5 and float(rec.condition) == pytest.approx(-0.5)

@@ -298,7 +298,9 @@ def crossing_rows(sc: Scenario, s: Traffic, u_nom: Array) -> tuple[Array, Array]
     * **Stop**: ``h_s = X_e − x_0 − v_x² / (2 τ_max) ≥ 0``, X_e = min over pending vehicles of
       X_i − Z: full braking stops the ego before every zone still to be crossed, where no one
       can reach it. Under u_x = −τ_max, h_s(x') = h_s(x) exactly, so the set is invariant. The
-      row is ``h_s(x') ≥ min((1 − γ) h_s(x), h_s(x'(u_lo)))`` with h_s(x'(u)) replaced by its
+      row is ``h_s(x') ≥ min((1 − γ) h_s(x), h_s(x'(u_lo)))`` (γ = ``lane_rate``), aimed
+      τ_max dt²/8 short of X_e (the step that brings the ego to rest travels that much further
+      than the braking curve), with h_s(x'(u)) replaced by its
       chord over ``[u_lo, u_hi]`` (the speed rows' range of u_x): h_s(x'(u)) is concave in u,
       so the chord is a lower bound and the row is conservative, and u_lo always satisfies it.
     * **Go**: from the state after this step, full acceleration (within v_max) takes the ego past
@@ -396,6 +398,8 @@ def rows(sc: Scenario, s: Traffic, u_nom: Array | None = None) -> tuple[Array, A
     convex hull of the paper's input set ``τ ∈ [−τ_max, τ_max], |ϕ| ≤ ϕ_max`` (a double cone,
     not convex; the hull keeps braking and accelerating in one convex set) within the box."""
     u_nom = jnp.zeros(2) if u_nom is None else jnp.asarray(u_nom)
+    if u_nom.shape != (2,):
+        raise ValueError(f"u_nom must be one proposed input of shape (2,), got {u_nom.shape}")
     if sc.filter == "crossing":
         A1, b1 = crossing_rows(sc, s, u_nom)
     else:
