@@ -208,7 +208,8 @@ def step_invariants(results: dict, delta: float) -> str:
         kl = max(c["kl_max"] for c in cells)
         rec = sum(c["recoveries"] for c in cells)
         alpha = min(c["alpha_min"] for c in cells)
-        parts.append(f"{v.capitalize()}-PO max KL {kl:.4f} ({kl / delta:.2f} δ), {rec} recoveries, min α {alpha:.3g}")
+        ratio = f" ({kl / delta:.2f} δ)" if v != "penalized" else ""  # PPO's KL is not bounded by δ
+        parts.append(f"{v.capitalize()}-PO max KL {kl:.4f}{ratio}, {rec} recoveries, min α {alpha:.3g}")
     rows = "; ".join(
         f"{per_variant['penalized']['task']} max |A| {max(r['row_a_max'] for r in per_variant.values()):.3g},"
         f" max |b| {max(r['row_b_max'] for r in per_variant.values()):.3g}"

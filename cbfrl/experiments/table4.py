@@ -288,6 +288,7 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
             f"{v.capitalize()}-PO max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} on the"
             f" trust region's boundary, {r['recoveries']} recoveries, min α {r['alpha_min']:.3g}"
             for v, r in results.items()
+            if v != "penalized"  # PPO's KL is not bounded by δ
         )
     )
     rows_a = max(r["row_a_max"] for r in results.values())
