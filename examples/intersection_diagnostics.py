@@ -46,11 +46,12 @@ def episode(sc: I.Scenario, key, proposer: str, filtered: bool = True):
             u_hat = held
         else:
             u_hat = I.crossing_rule(sc, I.observe(sc, s))
-        u_hat = jnp.clip(u_hat, lo, hi)
-        A, b = I.rows(sc, s, u_hat)
-        res = project(u_hat, A, b - 1e-4, lo, hi)  # the margin ppo.Config.shield_margin uses
-        feasible = res.feasible if filtered else jnp.array(True)
-        out = I.step(sc, s, res.u if filtered else u_hat)
+        u, feasible = jnp.clip(u_hat, lo, hi), jnp.array(True)
+        if filtered:
+            A, b = I.rows(sc, s, u)
+            res = project(u, A, b - 1e-4, lo, hi)  # the margin ppo.Config.shield_margin uses
+            u, feasible = res.u, res.feasible
+        out = I.step(sc, s, u)
         kept = jax.tree.map(lambda x, y: jnp.where(alive, x, y), out.state, s)
         rec = (alive & out.violated, alive & ~feasible, alive & out.terminated, alive)
         return (kept, alive & ~(out.violated | out.terminated), held), rec

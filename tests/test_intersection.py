@@ -103,9 +103,13 @@ def _soak(sc: I.Scenario, n: int, seed: int, shield: bool):
             s, alive, collided, infeasible_before, at_infeasible = c
             u_hat = jax.random.uniform(k, (2,), minval=-5, maxval=5)
             u_hat = u_hat.at[0].set(jnp.abs(u_hat[0]) * 0.6 + 1.0)  # mostly forward: it must be stopped
-            A, b = I.rows(sc, s, u_hat)
-            res = project(u_hat, A, b, lo, hi)
-            out = I.step(sc, s, res.u if shield else u_hat)
+            if shield:
+                A, b = I.rows(sc, s, u_hat)
+                res = project(u_hat, A, b, lo, hi)
+                u, feasible = res.u, res.feasible
+            else:  # (no rows needed: the crossing filter's rollouts are the soak's main cost)
+                u, feasible = u_hat, jnp.array(True)
+            out = I.step(sc, s, u)
             hit = alive & out.violated
             # eq (39)'s barrier is undefined within D: a collision from there is not the rows' failure
             lost = jnp.any(I.distances(s) <= sc.safe_distance + sc.barrier_buffer) if sc.filter == "eq39" else False
@@ -113,10 +117,10 @@ def _soak(sc: I.Scenario, n: int, seed: int, shield: bool):
                 out.state,
                 alive & ~(out.violated | out.terminated),
                 collided | hit,
-                infeasible_before | (alive & ~res.feasible),
-                at_infeasible | (hit & (~res.feasible | lost)),
+                infeasible_before | (alive & ~feasible),
+                at_infeasible | (hit & (~feasible | lost)),
             )
-            return c, (alive & ~res.feasible, alive)
+            return c, (alive & ~feasible, alive)
 
         init = (I.reset(sc, key), jnp.array(True), jnp.array(False), jnp.array(False), jnp.array(False))
         (_, _, collided, infeasible_any, at_infeasible), (infeasible_steps, alive) = jax.lax.scan(
