@@ -356,8 +356,18 @@ class StepStats(NamedTuple):
     """The largest |A_jk| and |b_j| of the CBF rows the rollout recorded (0 without rows)."""
 
 
-STEP_FIELDS = ("kl_max", "lam_max", "bounded", "recoveries", "alpha_min", "condition_before", "condition_after")
-STEP_FIELDS += ("guide_norm", "row_a_max", "row_b_max")
+STEP_FIELDS = (
+    "kl_max",
+    "lam_max",
+    "bounded",
+    "recoveries",
+    "alpha_min",
+    "condition_before",
+    "condition_after",
+    "guide_norm",
+    "row_a_max",
+    "row_b_max",
+)
 """The :class:`Block` fields that :func:`step_summary` fills besides ``kl`` (recorded as
 ``safety/<name>`` in a run's metrics)."""
 
