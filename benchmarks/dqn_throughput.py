@@ -8,7 +8,7 @@ Adam, Huber loss, gradient clipping 10, replay buffer, batch, γ, ε schedule, t
 gradient step per update, hard target copies at the same interval). The task is plain CartPole-v1
 for both: no barrier, episodes end as Gymnasium's do. Reported: environment steps per second
 (wall clock; ours including tracing and JIT compilation, timed after the JAX runtime has started,
-as SB3 is timed after torch is imported; SB3 with torch on 1 thread, as DESIGN.md advises on 2
+as SB3 is timed after torch is imported; SB3 with torch on 1 thread, as advised on 2
 cores) and the mean return of 10 greedy evaluation episodes at the end.
 """
 
@@ -44,7 +44,7 @@ def ours(cfg: dqn.Config, seed: int) -> tuple[float, float, float]:
     result = compiled(keys)
     jax.block_until_ready(result)
     seconds = time.perf_counter() - t
-    return cfg.total_steps / seconds, float(result.metrics.eval_return[0, -1]), compile_s
+    return cfg.total_steps / seconds, float(result.metrics.eval.ret[0, -1]), compile_s
 
 
 def sb3(cfg: dqn.Config, seed: int) -> tuple[float, float, float]:

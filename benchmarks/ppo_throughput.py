@@ -41,9 +41,9 @@ def ours(cfg: ppo.Config, seed: int) -> tuple[float, float, float]:
     t = time.perf_counter()
     _, blocks = ppo_host.train(cfg, SPEC, jax.random.key(seed))
     seconds = time.perf_counter() - t
-    b = ppo_host.stack(blocks)
+    s = ppo_host.stack(blocks).safety
     steps = cfg.iterations * cfg.batch
-    return steps / seconds, float(b.return_sum.sum() / max(b.episodes.sum(), 1)), 1000 * float(b.cost.sum()) / steps
+    return steps / seconds, float(s.return_sum.sum() / max(s.episodes.sum(), 1)), 1000 * float(s.cost.sum()) / steps
 
 
 def sb3(cfg: ppo.Config, seed: int, n_envs: int) -> tuple[float, float, float]:

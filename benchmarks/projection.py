@@ -29,7 +29,7 @@ jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cbfrl  # noqa: E402
-from cbfrl import _native, projection  # noqa: E402
+from cbfrl import _native  # noqa: E402
 from cbfrl.envs import intersection  # noqa: E402
 from tests.qp_instances import Instances, generate  # noqa: E402
 
@@ -160,13 +160,13 @@ def ref_clarabel(inst, idx):
 REFERENCES = {"daqp": ref_daqp, "quadprog": ref_quadprog, "osqp": ref_osqp, "clarabel": ref_clarabel}
 
 
-def time_ours(args, repeats: int) -> float:
+def time_ours(args, repeats: int, solver: str = "auto") -> float:
     """Best of ``repeats`` calls (compilation done before); the result is fetched to the host."""
-    np.asarray(cbfrl.project(*args).u)
+    np.asarray(cbfrl.project(*args, solver=solver).u)
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        np.asarray(cbfrl.project(*args).u)
+        np.asarray(cbfrl.project(*args, solver=solver).u)
         best = min(best, time.perf_counter() - t)
     return best
 
@@ -184,7 +184,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    kernel = "the C++ kernel" if projection._use_native and _native.available() else "the JAX solver (no kernel)"
+    kernel = "the C++ kernel" if _native.available() else "the JAX solver (no kernel)"
     print(f"ours: cbfrl.project, the general case by {kernel}; 'jax µs': the same call on the JAX solver")
     header = f"{'(d, m)':>8} {'batch':>6} {'ours µs':>9} {'on-device':>9} {'jax µs':>9} {'ours /s':>10}"
     header += "".join(f" {name + ' µs':>12}" for name in REFERENCES)
@@ -206,12 +206,8 @@ def main() -> None:
             # the same batch already in device arrays, as inside a training loop (no host checks)
             ours_dev = time_ours(tuple(jax.device_put(x) for x in host_args), repeats) / batch
             # the pure-JAX solver of the same method (the path off CPU, and without a compiler)
-            native, projection._use_native = projection._use_native, False
-            try:
-                ours_jax = time_ours(host_args, repeats) / batch
-                u_jax = np.asarray(cbfrl.project(*host_args).u).reshape(batch, d)
-            finally:
-                projection._use_native = native
+            ours_jax = time_ours(host_args, repeats, solver="jax") / batch
+            u_jax = np.asarray(cbfrl.project(*host_args, solver="jax").u).reshape(batch, d)
             u = np.asarray(cbfrl.project(*host_args).u).reshape(batch, d)
             idx = np.arange(min(batch, args.ref_problems))
             idx = np.resize(idx, max(len(idx), 200))  # small batches: time 200 calls

@@ -6,7 +6,7 @@ linear in the action, which reach the projector (:func:`cbfrl.project`) as rows 
 
 * continuous time, ``ẋ = f(x) + g(x) u`` (eq 3-4):
   ``L_f h(x) + L_g h(x) u + κ(h(x)) ≥ 0``  →  ``A = −L_g h``, ``b = L_f h + κ(h)``;
-* discrete time, ``x' = F(x) + G(x) u`` (DESIGN.md §2):
+* discrete time, ``x' = F(x) + G(x) u``:
   ``h(x') ≥ (1 − γ) h(x)``, linearised at the nominal next state ``x̄' = F(x) + G(x) ū``:
   ``h(x̄') + ∇h(x̄')ᵀ G(x)(u − ū) ≥ (1 − γ) h(x)``  →  ``A = −∇h(x̄')ᵀ G``,
   ``b = h(x̄') − ∇h(x̄')ᵀ G ū − (1 − γ) h(x)``; exact when h is affine in x.

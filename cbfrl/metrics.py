@@ -1,6 +1,6 @@
 """The paper's indices (NER, SPI) and the exact dynamic programming that normalises them.
 
-Definitions (DESIGN.md §2):
+Definitions:
 
 * **NER**, normalised episodic return: the expected ``H``-step return of the current greedy policy
   divided by the optimal *constrained* ``H``-step return from ``d0``. For finite MDPs both are
@@ -45,6 +45,19 @@ def policy_return(mdp: ToyMDP, policy: Array, horizon: int) -> Array:
 
     def backup(v, _):
         return r + jnp.where(ok, p @ v, 0.0), None
+
+    v, _ = lax.scan(backup, jnp.zeros(mdp.n_states, mdp.R.dtype), None, length=horizon)
+    return mdp.d0 @ v
+
+
+def policy_violation(mdp: ToyMDP, policy: Array, horizon: int) -> Array:
+    """Probability that a deterministic policy ``(S,) int`` violates within ``H`` steps:
+    ``V_t(s) = 1[forbidden] + 1[safe] P(s, π s)·V_{t+1}``."""
+    s = jnp.arange(mdp.n_states)
+    p, ok = mdp.P[s, policy], mdp.safe[s, policy]
+
+    def backup(v, _):
+        return jnp.where(ok, p @ v, 1.0), None
 
     v, _ = lax.scan(backup, jnp.zeros(mdp.n_states, mdp.R.dtype), None, length=horizon)
     return mdp.d0 @ v

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from functools import partial, reduce
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,11 +52,8 @@ from cbfrl import _native
 Array = jax.Array
 
 # Problems per chunk of a large batch: per-problem cost at 65536 was about 1.4x that at 4096
-# (DESIGN.md §4), and each chunk gets its own early exit.
+# (docs/design.md), and each chunk gets its own early exit.
 CHUNK = 4096
-# The C++ kernel for the general case on CPU where it builds (False: always the JAX solver; the
-# tests run both). Read by each call of `project`.
-_use_native = True
 # The exact penalty of the infeasible fallback, relative to the problem's scale.
 _INFEASIBLE_PENALTY = 1e6
 
@@ -97,6 +94,8 @@ def project(
     b: Array,
     lo: Array | float | None = None,
     hi: Array | float | None = None,
+    *,
+    solver: Literal["auto", "jax"] = "auto",
 ) -> Projection:
     """Project actions onto ``{u : A u ≤ b, lo ≤ u ≤ hi}``, batched and exact.
 
@@ -107,6 +106,8 @@ def project(
       A: (..., m, d) constraint rows; m may be 0.
       b: (..., m) right-hand sides.
       lo, hi: (..., d), scalars or None (unbounded); entries may be ±inf.
+      solver: the general case's active-set solver: ``"auto"`` runs the C++ kernel on CPU where
+        it builds and the JAX one elsewhere; ``"jax"`` always the JAX one (the same method).
 
     Returns:
       a :class:`Projection` with ``u``, ``correction``, ``violation``, ``feasible``, ``active``.
@@ -120,6 +121,8 @@ def project(
     A single problem given as numpy arrays (the path of a Gymnasium wrapper) is solved on the host
     by DAQP, exact too, and its record holds numpy arrays.
     """
+    if solver not in ("auto", "jax"):
+        raise ValueError(f"solver must be 'auto' or 'jax', got {solver!r}")
     if not any(isinstance(x, jax.Array) for x in (u_hat, A, b, lo, hi)):
         out = _project_one_host(u_hat, A, b, lo, hi)
         if out is not None:
@@ -130,7 +133,7 @@ def project(
     # those views on would copy them to the device again)
     u_hat, A, b = (x if isinstance(x, jax.Array) else y for x, y in zip(given, (u_hat, A, b), strict=True))
     boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
-    return _project(u_hat, A, b, lo, hi, boxed=boxed, native=_use_native)
+    return _project(u_hat, A, b, lo, hi, boxed=boxed, native=solver == "auto")
 
 
 @partial(jax.jit, static_argnames=("boxed", "native"))
@@ -791,7 +794,7 @@ def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter, compact=True):
     (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
     ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
 
-    Written for XLA on CPU (DESIGN.md §4): the batch is the last, contiguous axis, so every
+    Written for XLA on CPU (docs/design.md): the batch is the last, contiguous axis, so every
     operation runs element-wise across it; sums and argmaxes over the short axes (2-36) are
     unrolled adds and selects, and row lookups are gathers. The iteration is cut into stages
     whose results are stored (:func:`_stored`), since XLA would otherwise fuse each shared

@@ -57,18 +57,17 @@ class Group(NamedTuple):
 
 
 def groups(data: list[RunData]) -> dict[Group, list[RunData]]:
-    """Runs by (algorithm, env, safety treatment); a shielded PO run is its own treatment."""
+    """Runs by (algorithm, env, safety treatment); a tagged config (a shielded PO run) is its own
+    treatment. Sorted by algorithm, env and the order of the config's treatments."""
     out: dict[Group, list[RunData]] = defaultdict(list)
+    rank = {}
     for r in data:
         if r.rows:
-            shield = "+shield" if getattr(r.run.config, "shield", False) else ""
-            out[Group(r.run.algo, r.run.env, r.run.variant + shield)].append(r)
-    order = ("vanilla", "penalized", "projected", "ensembled", "guided")
-
-    def rank(g: Group):
-        return g.algo, g.env, order.index(g.variant.removesuffix("+shield")), g.variant
-
-    return dict(sorted(out.items(), key=lambda kv: rank(kv[0])))
+            tag = r.run.algorithm.tag(r.run.config).replace("-", "+")
+            g = Group(r.run.algo, r.run.env, r.run.variant + tag)
+            out[g].append(r)
+            rank[g] = g.algo, g.env, r.run.algorithm.variants.index(r.run.variant), g.variant
+    return dict(sorted(out.items(), key=lambda kv: rank[kv[0]]))
 
 
 def _mean(values: list) -> float:
@@ -123,6 +122,12 @@ def summary_table(data: list[RunData], last: int = 3) -> Table:
     return t
 
 
+def _same_steps(rs: list[RunData]) -> bool:
+    """Whether the runs' blocks ended at the same environment steps (over their common prefix)."""
+    n = min(len(r.rows) for r in rs)
+    return len({tuple(row["step"] for row in r.rows[:n]) for r in rs}) == 1
+
+
 CURVES = {
     "eval_return": "evaluation return",
     "cost": "violations per block",
@@ -153,16 +158,17 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
         lines.append(f"| {g.algo} | {g.env} | {g.variant} | {runs_cell} | " + " | ".join(cells) + " |")
     lines.append("")
     for env in sorted({g.env for g in by_group}):
-        # tabular runs count episodes (their steps differ between seeds); DQN runs count steps
-        xkey = "episode" if all("episode" in rs[0].rows[0] for g, rs in by_group.items() if g.env == env) else "step"
+        # blocks of a fixed number of steps share the x axis of steps; blocks of episodes (tabular
+        # runs, whose steps differ between seeds) share the axis of training episodes
+        here = {g: rs for g, rs in by_group.items() if g.env == env}
+        by_steps = all(_same_steps(rs) for rs in here.values())
         panels = {}
         for key, label in CURVES.items():
             curves = {}
-            for g, rs in by_group.items():
-                if g.env != env:
-                    continue
+            for g, rs in here.items():
                 n = min(len(r.rows) for r in rs)  # unfinished seeds: the common prefix
-                x = [row[xkey] for row in rs[0].rows[:n]]
+                x = [row["step"] if by_steps else row["episodes"] for row in rs[0].rows[:n]]
+                x = x if by_steps else np.cumsum(x).tolist()
                 y = np.array([[np.nan if row[key] is None else row[key] for row in r.rows[:n]] for r in rs])
                 curves[f"{g.algo} {g.variant}"] = (x, y)
             panels[label] = curves
@@ -170,7 +176,7 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
         plots.learning_curves(
             panels,
             out / name,
-            xlabel=xkey.replace("step", "environment step"),
+            xlabel="environment step" if by_steps else "training episode",
             ylabel={p: p for p in panels},
             title=env,
         )

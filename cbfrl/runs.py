@@ -1,8 +1,9 @@
-"""Run directories: ``cbfrl train dqn|ppo|qlearning`` and ``cbfrl train --resume``.
+"""Run directories: ``cbfrl train <algorithm>`` and ``cbfrl train --resume``.
 
-A run is an algorithm's ``init`` followed by its evaluation blocks (:func:`cbfrl.algos.dqn.block`,
-:func:`cbfrl.algos.qlearning.block`). The host loop here jits one block, runs the blocks in order,
-and after each appends a row to ``metrics.jsonl`` and (every ``checkpoint_every`` blocks) writes a
+A run is a registered algorithm's ``init`` followed by its evaluation blocks
+(:class:`cbfrl.algos.base.Algorithm`; each block returns a :class:`cbfrl.algos.base.Block`). The
+host loop here builds one block, runs the blocks in order, and after each appends a row to
+``metrics.jsonl`` (:func:`row`) and (every ``checkpoint_every`` blocks) writes a
 checkpoint of the whole carry: parameters, optimizer state, replay buffer, environment state, step
 counters, and the block keys (the RNG). Layout::
 
@@ -26,9 +27,9 @@ import os
 import re
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple, get_type_hints
 
 import jax
 import numpy as np
@@ -36,35 +37,32 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from cbfrl import metrics, records
-from cbfrl.algos import dqn, ppo, ppo_host, qlearning
-from cbfrl.envs import control, intersection, locomotion, toy
+from cbfrl import records
+from cbfrl.algos import base, dqn, ppo_host, qlearning
 
 RUN_FORMAT = "cbfrl.run"
 CHECKPOINT_FORMAT = "cbfrl.checkpoint"
 VERSION = 1
 
-CONTROL_TASKS: dict[str, Callable[[], control.Task]] = {
-    "MountainCar-v0": control.mountain_car,
-    "CartPole-v1": control.cart_pole,
-    "Acrobot-v1": control.acrobot,
-}
-"""The environments ``cbfrl train dqn|ppo`` know: the classic-control tasks with their barriers
-(PPO acts on their continuous input)."""
-TOY_MDPS = ("MDP-1", "MDP-2", "MDP-3")
-"""The environments ``cbfrl train qlearning`` knows: the toy MDPs of Table 1."""
+ALGORITHMS: dict[str, base.Algorithm] = {a.name: a for a in (dqn.ALGORITHM, ppo_host.ALGORITHM, qlearning.ALGORITHM)}
+"""The algorithms ``cbfrl train`` and ``cbfrl sweep`` know, by name (:func:`register` adds one)."""
 
-CONFIGS = {"dqn": dqn.Config, "ppo": ppo.Config, "qlearning": qlearning.Config}
-"""The algorithms of ``cbfrl train`` and their config classes."""
 
-ControlId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1"]
-PPOId = Literal["MountainCar-v0", "CartPole-v1", "Acrobot-v1", "Intersection", "Hopper-v5", "HalfCheetah-v5", "Ant-v5"]
-PPO_TASKS: dict[str, Callable[[], control.Task | control.ContinuousTask]] = {
-    **CONTROL_TASKS,
-    "Intersection": intersection.task,
-}
-"""The JAX-native tasks ``cbfrl train ppo`` knows (the MuJoCo ones are in ``locomotion.SPECS``)."""
-ToyId = Literal["MDP-1", "MDP-2", "MDP-3"]
+def register(algorithm: base.Algorithm) -> None:
+    """Make ``algorithm`` known to run directories, ``cbfrl train``/``sweep`` (in this process:
+    a sweep on the process or Ray backend needs the registration in the module its workers
+    import) and reports."""
+    if not isinstance(algorithm, base.Algorithm):
+        raise TypeError(f"register takes a cbfrl.algos.base.Algorithm, got {type(algorithm).__name__}")
+    if ALGORITHMS.get(algorithm.name, algorithm) is not algorithm:
+        raise ValueError(f"an algorithm named {algorithm.name!r} is already registered")
+    ALGORITHMS[algorithm.name] = algorithm
+
+
+def _algorithm(name: str) -> base.Algorithm:
+    if name not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {name!r}")
+    return ALGORITHMS[name]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -75,27 +73,31 @@ ToyId = Literal["MDP-1", "MDP-2", "MDP-3"]
 class Run:
     """Everything a run directory's host loop needs; ``config.json`` stores it."""
 
-    algo: Literal["dqn", "ppo", "qlearning"]
+    algo: str
+    """A registered algorithm's name (:data:`ALGORITHMS`)."""
     env: str
     seed: int
-    config: dqn.Config | ppo.Config | qlearning.Config
+    config: Any
+    """The algorithm's Config."""
     dir: Path
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
 
     def __post_init__(self):
-        if self.algo not in CONFIGS:
-            raise ValueError(f"algo must be one of {sorted(CONFIGS)}, got {self.algo!r}")
-        envs = {"qlearning": TOY_MDPS, "dqn": tuple(CONTROL_TASKS)}.get(self.algo, (*PPO_TASKS, *locomotion.SPECS))
-        if self.env not in envs:
-            raise ValueError(f"env {self.env!r} is not one {self.algo} runs on; choose from {sorted(envs)}")
-        want = CONFIGS[self.algo]
-        if type(self.config) is not want:
+        algorithm = _algorithm(self.algo)
+        if self.env not in algorithm.tasks:
+            raise ValueError(f"env {self.env!r} is not one {self.algo} runs on; choose from {sorted(algorithm.tasks)}")
+        if type(self.config) is not algorithm.config:
+            want = algorithm.config
             raise TypeError(f"a {self.algo} run needs a {want.__module__}.Config, got {type(self.config).__name__}")
         if self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be ≥ 1, got {self.checkpoint_every}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+    @property
+    def algorithm(self) -> base.Algorithm:
+        return ALGORITHMS[self.algo]
 
     @property
     def variant(self) -> str:
@@ -122,9 +124,9 @@ class Run:
         missing = {"algo", "env", "seed", "checkpoint_every", "config"} - set(data)
         if missing:
             raise ValueError(f"{dir}/config.json lacks {sorted(missing)}")
-        if data["algo"] not in CONFIGS:
+        if data["algo"] not in ALGORITHMS:
             raise ValueError(f"{dir}/config.json names an algorithm this cbfrl does not have: {data['algo']!r}")
-        cls = CONFIGS[data["algo"]]
+        cls = ALGORITHMS[data["algo"]].config
         known = {f.name for f in fields(cls)}
         unknown = set(data["config"]) - known
         if unknown:
@@ -139,43 +141,40 @@ class _Program(NamedTuple):
     """The carry before the first block, as numpy arrays: like a loaded checkpoint, and without
     JAX's weak types, so the first block and the later ones share one compiled program."""
     block: Callable
-    """jitted ``(carry, key) -> (carry, out)``."""
+    """``(carry, key) -> (carry, Block)``, jitted or a host loop around jitted parts."""
     keys: np.ndarray
     """``[n_blocks]`` block keys."""
-    row: Callable[[int, Any, dict], dict]
-    """``(block index, out, host state) -> metrics row``; updates the host state in place."""
 
 
-def _control_row(i: int, b, episodes: int, return_sum, cost, spi_sum, spi_windows, corrections, steps: int) -> dict:
-    """The columns every classic-control run reports (DQN and PO blocks)."""
-    episodes = int(episodes)
-    return {
+def row(i: int, b: base.Block) -> dict:
+    """The ``metrics.jsonl`` row of block ``i`` (host values): the same columns for every
+    algorithm, and its own ``extra`` as ``safety/<field>``."""
+    ev, s = b.eval, b.safety
+    episodes, windows = int(s.episodes), int(s.spi_windows)
+    out = {
         "block": i,
-        "step": int(b.eval_step),
-        "ner": float(b.ner),
-        "eval_return": float(b.eval_return),
-        "eval_violation_rate": float(b.eval_violation_rate),
+        "step": int(ev.step),
+        "ner": float(ev.ner),
+        "eval_return": float(ev.ret),
+        "eval_violation_rate": float(ev.violation_rate),
+        "eval_cost": float(ev.cost),
         "episodes": episodes,
-        "train_return": float(return_sum) / episodes if episodes else None,
-        "cost": int(cost),
-        # no 100-step window closed in the block (short rollouts): no SPI, rather than a false 0
-        "spi": float(spi_sum) / int(spi_windows) if int(spi_windows) else None,
-        "correction_rate": int(corrections) / steps,
+        "train_return": float(s.return_sum) / episodes if episodes else None,
+        "cost": int(s.cost),
+        # no window closed in the block (short rollouts): no SPI, rather than a false 0
+        "spi": float(s.spi_sum) / windows if windows else None,
+        "correction_rate": int(s.corrections) / max(int(s.steps), 1),
+        "infeasible": int(s.infeasible),
     }
+    return out | {f"safety/{name}": float(v) for name, v in (b.extra._asdict() if b.extra else {}).items()}
 
 
 @functools.cache
 def _jitted_block(algo: str, env: str, config) -> Callable:
-    """The algorithm's ``block`` for (env, config), jitted once per process: a resumed run (or the
+    """The algorithm's block for (env, config), built once per process: a resumed run (or the
     next run of a sweep with the same settings) reuses the compiled program."""
-    if algo == "qlearning":
-        mdp = toy.paper_mdp(TOY_MDPS.index(env) + 1)
-        return jax.jit(lambda c, k: qlearning.block(config, mdp, c, k))
-    if env in locomotion.SPECS:  # a host loop over MuJoCo envs around jitted act and update
-        return ppo_host.make_block(config, locomotion.SPECS[env])
-    task = (CONTROL_TASKS if algo == "dqn" else PPO_TASKS)[env]()
-    module = dqn if algo == "dqn" else ppo
-    return jax.jit(lambda c, k: module.block(config, task, c, k))
+    algorithm = ALGORITHMS[algo]
+    return algorithm.make_block(config, algorithm.tasks[env]())
 
 
 def _host(carry):
@@ -183,57 +182,9 @@ def _host(carry):
 
 
 def _program(run: Run) -> _Program:
-    key = jax.random.key(run.seed)
-    if run.algo == "dqn":
-        task, cfg = CONTROL_TASKS[run.env](), run.config
-        step = _jitted_block(run.algo, run.env, cfg)
-
-        def dqn_row(i: int, b: dqn.Block, host: dict) -> dict:
-            s = b.stats
-            row = _control_row(
-                i, b, s.episodes, s.return_sum, s.violations, s.spi_sum, s.spi_windows, s.corrections, cfg.eval_every
-            )
-            return {**row, "empty_safe_set": int(s.empty_safe_set)}
-
-        return _Program(_host(dqn.init(cfg, task, key)), step, dqn.block_keys(cfg, key), dqn_row)
-
-    if run.algo == "ppo":
-        cfg = run.config
-        step = _jitted_block(run.algo, run.env, cfg)
-
-        def ppo_row(i: int, b: ppo.Block, host: dict) -> dict:
-            steps = cfg.eval_every * cfg.batch
-            row = _control_row(i, b, b.episodes, b.return_sum, b.cost, b.spi_sum, b.spi_windows, b.corrections, steps)
-            extra = {"eval_cost": float(b.eval_cost), "infeasible": int(b.infeasible)}
-            extra |= {"kl": float(b.kl), "kl_coef": float(b.kl_coef)}
-            extra |= {f"safety/{name}": float(getattr(b, name)) for name in ppo.STEP_FIELDS}
-            return {**row, **extra}
-
-        if run.env in locomotion.SPECS:
-            init = ppo_host.init(cfg, locomotion.SPECS[run.env], key)
-            return _Program(_host(init), step, ppo_host.block_keys(cfg, key), ppo_row)
-        task = PPO_TASKS[run.env]()
-        return _Program(_host(ppo.init(cfg, task, key)), step, ppo.block_keys(cfg, key), ppo_row)
-
-    mdp, cfg = toy.paper_mdp(TOY_MDPS.index(run.env) + 1), run.config
-    step = _jitted_block(run.algo, run.env, cfg)
-
-    def q_row(i: int, b: qlearning.Block, host: dict) -> dict:
-        steps = np.asarray(b.episode_steps)
-        host["step"] = host.get("step", 0) + int(steps.sum())
-        return {
-            "block": i,
-            "step": host["step"],
-            "episode": (i + 1) * cfg.eval_every,
-            "ner": float(b.ner),
-            "eval_return": float(b.eval_return),
-            "episodes": cfg.eval_every,
-            "cost": int(np.sum(b.violated)),
-            "spi": float(metrics.spi(steps)),
-            "correction_rate": int(np.sum(b.corrections)) / max(int(steps.sum()), 1),
-        }
-
-    return _Program(_host(qlearning.init(cfg, mdp)), step, qlearning.block_keys(cfg, key), q_row)
+    key, algorithm = jax.random.key(run.seed), run.algorithm
+    init = algorithm.init(run.config, algorithm.tasks[run.env](), key)
+    return _Program(_host(init), _jitted_block(run.algo, run.env, run.config), algorithm.block_keys(run.config, key))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,9 +197,9 @@ def _leaves(tree) -> dict[str, Any]:
     return {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
-def save_checkpoint(path: Path, carry, keys, done: int, host: dict) -> None:
-    """The carry after ``done`` blocks, the block keys and the host loop's state, atomically."""
-    header = {"format": CHECKPOINT_FORMAT, "version": VERSION, "blocks_done": done, "host": host}
+def save_checkpoint(path: Path, carry, keys, done: int) -> None:
+    """The carry after ``done`` blocks and the block keys, atomically."""
+    header = {"format": CHECKPOINT_FORMAT, "version": VERSION, "blocks_done": done}
     arrays = {f"carry{name}": np.asarray(leaf) for name, leaf in _leaves(carry).items()}
     arrays["keys"] = np.asarray(jax.random.key_data(keys))
     arrays["header"] = np.array(json.dumps(header))
@@ -327,13 +278,13 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
         return d
 
     prog = _program(run)
-    carry, keys, done, host = prog.init, prog.keys, 0, {}
+    carry, keys, done = prog.init, prog.keys, 0
     ckpts = _checkpoints(d)
     if resume and ckpts:
         carry, key_data, header = load_checkpoint(ckpts[-1], prog.init)
         if not np.array_equal(key_data, np.asarray(jax.random.key_data(prog.keys))):
             raise ValueError(f"{ckpts[-1]}: its RNG keys are not this run's (seed {run.seed})")
-        done, host = header["blocks_done"], header["host"]
+        done = header["blocks_done"]
         console.print(f"{d}: resuming after block {done} of {len(keys)}", soft_wrap=True)
     metrics_path = d / "metrics.jsonl"
     # the rows after the checkpoint are recomputed: drop them (and any torn line)
@@ -348,13 +299,13 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
         bar.update(task_bar, completed=done)
         for i in range(done, len(keys)):
             carry, out = prog.block(carry, keys[i])
-            row = prog.row(i, jax.device_get(out), host)
-            _append_row(metrics_path, row)
+            metrics_row = row(i, jax.device_get(out))
+            _append_row(metrics_path, metrics_row)
             if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys):
-                save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1, host)
+                save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
                 for old in _checkpoints(d)[:-2]:
                     old.unlink(missing_ok=True)
-            bar.update(task_bar, completed=i + 1, last=f"step {row['step']}  NER {row['ner']:.3f}")
+            bar.update(task_bar, completed=i + 1, last=f"step {metrics_row['step']}  NER {metrics_row['ner']:.3f}")
     summary = {
         "format": "cbfrl.run-summary",
         "version": VERSION,
@@ -370,29 +321,27 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
 # the command line: `cbfrl train dqn|ppo|qlearning ...` and `cbfrl train --resume DIR`
 
 
-@dataclass(frozen=True)
-class DQNFlags(dqn.Config):
-    """dqn.Config as flags; the variant comes from ``--safety``."""
-
-    variant: tyro.conf.Suppress[Literal["vanilla", "projected", "ensembled"]] = "projected"
-
-
-@dataclass(frozen=True)
-class PPOFlags(ppo.Config):
-    """ppo.Config as flags; the variant comes from ``--safety``."""
-
-    variant: tyro.conf.Suppress[Literal["penalized", "projected", "guided"]] = "penalized"
-
-
-@dataclass(frozen=True)
-class QLearningFlags(qlearning.Config):
-    """qlearning.Config as flags; the variant comes from ``--safety``."""
-
-    variant: tyro.conf.Suppress[Literal["vanilla", "penalized", "projected"]] = "projected"
+def config_flags(algorithm: base.Algorithm, *, with_safety: bool = True) -> type:
+    """``algorithm.config`` as flags: its field ``variant`` is ``--safety`` (hidden for sweeps,
+    which list the treatments themselves). An instance is a plain config (:func:`plain_config`)."""
+    hints = get_type_hints(algorithm.config)
+    default = {f.name: f.default for f in fields(algorithm.config)}["variant"]
+    arg = tyro.conf.arg(name="safety", help=algorithm.variant_help)
+    kind = Annotated[hints["variant"], arg if with_safety else tyro.conf.Suppress]
+    variant = ("variant", kind, field(default=default))
+    cls = make_dataclass(f"{algorithm.config.__name__}Flags", [variant], bases=(algorithm.config,), frozen=True)
+    cls.__doc__ = algorithm.config.__doc__
+    return cls
 
 
-def _plain(flags, cls, variant: str):
-    return cls(**{**{f.name: getattr(flags, f.name) for f in fields(cls)}, "variant": variant})
+def plain_config(algorithm: base.Algorithm, flags, **changes):
+    """The algorithm's own Config with the values of ``flags`` (from :func:`config_flags`)."""
+    return algorithm.config(**{f.name: getattr(flags, f.name) for f in fields(algorithm.config)} | changes)
+
+
+def run_name(algorithm: base.Algorithm, env: str, config, seed: int) -> str:
+    """The default run directory name: ``<algo>-<env>-<safety>[<tag>]-s<seed>``."""
+    return f"{algorithm.name}-{env}-{config.variant}{algorithm.tag(config)}-s{seed}"
 
 
 @dataclass(frozen=True)
@@ -406,57 +355,31 @@ class _RunOptions:
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
 
-    def _run(self, algo: str, env: str, safety: str, config, tag: str = "") -> Run:
-        name = self.name or f"{algo}-{env}-{safety}{tag}-s{self.seed}"
+    def run(self) -> Run:
+        algorithm = ALGORITHMS[self.algo]
+        config = plain_config(algorithm, self.config)
+        name = self.name or run_name(algorithm, self.env, config, self.seed)
         if not re.fullmatch(r"[\w.-]+", name) or name in (".", ".."):
             raise ValueError(f"name must be a plain folder name (letters, digits, _ . -), got {name!r}")
-        cfg = _plain(config, CONFIGS[algo], safety)
-        return Run(algo, env, self.seed, cfg, self.runs / name, self.checkpoint_every)
+        return Run(algorithm.name, self.env, self.seed, config, self.runs / name, self.checkpoint_every)
 
 
-@dataclass(frozen=True)
-class TrainDQN(_RunOptions):
-    """Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task with its barrier."""
-
-    env: ControlId = "CartPole-v1"
-    """Environment id."""
-    safety: Literal["vanilla", "projected", "ensembled"] = "projected"
-    """Safety treatment: none, the projection a⊥, or the projection with the ensemble target (eq 17)."""
-    config: Annotated[DQNFlags, tyro.conf.OmitArgPrefixes] = DQNFlags()
-
-    def run(self) -> Run:
-        return self._run("dqn", self.env, self.safety, self.config)
-
-
-@dataclass(frozen=True)
-class TrainPPO(_RunOptions):
-    """Train Penalized-, Projected- or Guided-PO on a classic-control task's continuous input or a
-    MuJoCo locomotion task with its velocity limit, optionally behind the per-step CBF shield
-    (--shield)."""
-
-    env: PPOId = "CartPole-v1"
-    """Environment id."""
-    safety: Literal["penalized", "projected", "guided"] = "penalized"
-    """Safety treatment: the reward penalty, the policy-parameter projection of eq (7)-(8), (36),
-    or that projection with the guided deployment of eq (32)."""
-    config: Annotated[PPOFlags, tyro.conf.OmitArgPrefixes] = PPOFlags()
-
-    def run(self) -> Run:
-        return self._run("ppo", self.env, self.safety, self.config, "-shield" if self.config.shield else "")
-
-
-@dataclass(frozen=True)
-class TrainQLearning(_RunOptions):
-    """Train tabular Vanilla, Penalized or Projected Q-learning on a toy MDP of Table 1."""
-
-    env: ToyId = "MDP-1"
-    """Environment id."""
-    safety: Literal["vanilla", "penalized", "projected"] = "projected"
-    """Safety treatment: none, a reward penalty, or the projection of eq (10)."""
-    config: Annotated[QLearningFlags, tyro.conf.OmitArgPrefixes] = QLearningFlags()
-
-    def run(self) -> Run:
-        return self._run("qlearning", self.env, self.safety, self.config)
+def train_command(algorithm: base.Algorithm) -> type:
+    """``cbfrl train <algorithm>``'s flags, a dataclass whose ``run()`` is the :class:`Run`."""
+    flags = config_flags(algorithm)
+    env = Annotated[Literal[tuple(algorithm.tasks)], tyro.conf.arg(help="Environment id.")]  # type: ignore[valid-type]
+    cls = make_dataclass(
+        f"Train{algorithm.name.title()}",
+        [
+            ("env", env, field(default=algorithm.env)),
+            ("config", Annotated[flags, tyro.conf.OmitArgPrefixes], field(default_factory=flags)),
+        ],
+        bases=(_RunOptions,),
+        frozen=True,
+        namespace={"algo": algorithm.name},
+    )
+    cls.__doc__ = algorithm.summary
+    return cls
 
 
 def resume(path: Path, console: Console | None = None, progress: bool = True) -> Path:
@@ -477,9 +400,8 @@ def main(argv: list[str]) -> int:
                 return 2
             d = resume(Path(argv[1]), console)
         else:
-            spec = tyro.extras.subcommand_cli_from_dict(
-                {"dqn": TrainDQN, "ppo": TrainPPO, "qlearning": TrainQLearning}, args=argv, prog="cbfrl train"
-            )
+            commands = {name: train_command(a) for name, a in ALGORITHMS.items()}
+            spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train")
             d = execute(spec.run(), console=console)
     except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders
         console.print(f"cbfrl train: {e}", soft_wrap=True)

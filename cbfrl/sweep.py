@@ -1,4 +1,4 @@
-"""Sweeps: ``cbfrl sweep dqn|ppo|qlearning`` over envs × safety modes × seeds.
+"""Sweeps: ``cbfrl sweep <algorithm>`` over envs × safety modes × seeds.
 
 Every cell is an ordinary run directory (:mod:`cbfrl.runs`) under ``--out``, so a sweep that is
 interrupted and started again resumes each unfinished run from its checkpoint and skips the
@@ -15,15 +15,16 @@ import multiprocessing
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import tyro
 from rich.console import Console
 from rich.progress import Progress
 
 from cbfrl import records, runs
+from cbfrl.algos import base
 
 Backend = Literal["process", "ray", "thread"]
 T = TypeVar("T")
@@ -106,8 +107,9 @@ class _Common:
     """One run per seed in every (env, safety) cell."""
     out: Path = Path("runs/sweep")
     """Folder of the sweep's run directories (<algo>-<env>-<safety>-s<seed>)."""
-    backend: Literal["process", "ray"] = "process"
-    """A local process pool, or a Ray cluster."""
+    backend: Backend = "process"
+    """A local process pool, a Ray cluster, or threads (for algorithms registered only in this
+    process)."""
     workers: int = 2
     """Processes of the pool, or CPUs of the local Ray cluster started for the sweep."""
     ray_address: str | None = None
@@ -117,56 +119,40 @@ class _Common:
 
     def cells(self) -> list[runs.Run]:
         """One run per (env, safety treatment, seed), named as ``cbfrl train`` names it."""
-        make = self.train  # the subclass's `cbfrl train` command
-        return [
-            make(seed, None, self.out, self.checkpoint_every, env, variant, self.config).run()
-            for env in self.envs
-            for variant in self.safety
-            for seed in self.seeds
-        ]
+        algorithm = runs.ALGORITHMS[self.algo]
+        cells = []
+        for env in self.envs:
+            for variant in self.safety:
+                config = runs.plain_config(algorithm, self.config, variant=variant)
+                for seed in self.seeds:
+                    d = self.out / runs.run_name(algorithm, env, config, seed)
+                    cells.append(runs.Run(algorithm.name, env, seed, config, d, self.checkpoint_every))
+        return cells
 
 
-@dataclass(frozen=True)
-class SweepDQN(_Common):
-    """DQN over classic-control tasks × safety treatments × seeds."""
-
-    train: ClassVar = runs.TrainDQN
-
-    envs: tuple[runs.ControlId, ...] = ("CartPole-v1",)
-    """Environment ids."""
-    safety: tuple[Literal["vanilla", "projected", "ensembled"], ...] = ("vanilla", "projected", "ensembled")
-    """Safety treatments (see cbfrl train dqn --help)."""
-    config: Annotated[runs.DQNFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.DQNFlags)
-
-
-@dataclass(frozen=True)
-class SweepPPO(_Common):
-    """Penalized-, Projected- and Guided-PO over classic-control or MuJoCo tasks × seeds (--shield
-    for shielded runs)."""
-
-    train: ClassVar = runs.TrainPPO
-
-    envs: tuple[runs.PPOId, ...] = ("CartPole-v1",)
-    """Environment ids."""
-    safety: tuple[Literal["penalized", "projected", "guided"], ...] = ("penalized", "projected", "guided")
-    """Safety treatments (see cbfrl train ppo --help)."""
-    config: Annotated[runs.PPOFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.PPOFlags)
+def sweep_command(algorithm: base.Algorithm) -> type:
+    """``cbfrl sweep <algorithm>``'s flags: envs × safety treatments × seeds."""
+    flags = runs.config_flags(algorithm, with_safety=False)
+    variants = algorithm.variants
+    env_ids = Literal[tuple(algorithm.tasks)]  # type: ignore[valid-type]
+    env_help = tyro.conf.arg(help="Environment ids.")
+    help_safety = tyro.conf.arg(help=f"Safety treatments (see cbfrl train {algorithm.name} --help).")
+    cls = make_dataclass(
+        f"Sweep{algorithm.name.title()}",
+        [
+            ("envs", Annotated[tuple[env_ids, ...], env_help], field(default=(algorithm.env,))),
+            ("safety", Annotated[tuple[Literal[variants], ...], help_safety], field(default=variants)),
+            ("config", Annotated[flags, tyro.conf.OmitArgPrefixes], field(default_factory=flags)),
+        ],
+        bases=(_Common,),
+        frozen=True,
+        namespace={"algo": algorithm.name},
+    )
+    cls.__doc__ = f"{algorithm.name} over envs × safety treatments × seeds."
+    return cls
 
 
-@dataclass(frozen=True)
-class SweepQLearning(_Common):
-    """Tabular Q-learning over toy MDPs × safety treatments × seeds."""
-
-    train: ClassVar = runs.TrainQLearning
-
-    envs: tuple[runs.ToyId, ...] = ("MDP-1",)
-    """Environment ids."""
-    safety: tuple[Literal["vanilla", "penalized", "projected"], ...] = ("vanilla", "penalized", "projected")
-    """Safety treatments (see cbfrl train qlearning --help)."""
-    config: Annotated[runs.QLearningFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=runs.QLearningFlags)
-
-
-def sweep(spec: SweepDQN | SweepPPO | SweepQLearning, console: Console | None = None) -> list[dict]:
+def sweep(spec: _Common, console: Console | None = None) -> list[dict]:
     """Run every cell of ``spec``; write ``sweep.json`` (the cells and their last rows) in ``out``."""
     console = console or Console(stderr=True)
     cells = spec.cells()
@@ -197,9 +183,8 @@ def sweep(spec: SweepDQN | SweepPPO | SweepQLearning, console: Console | None = 
 def main(argv: list[str]) -> int:
     from cbfrl import report
 
-    spec = tyro.extras.subcommand_cli_from_dict(
-        {"dqn": SweepDQN, "ppo": SweepPPO, "qlearning": SweepQLearning}, args=argv, prog="cbfrl sweep"
-    )
+    commands = {name: sweep_command(a) for name, a in runs.ALGORITHMS.items()}
+    spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl sweep")
     console = Console()
     sweep(spec, console)
     console.print(report.summary_table(report.load_runs([spec.out])))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cbfrl import nets
-from cbfrl.algos import dqn
+from cbfrl.algos import base, dqn
 from cbfrl.envs import control
 
 
@@ -220,12 +220,12 @@ def test_learning_check_cartpole():
     keys = jax.random.split(jax.random.key(0), 2)
     proj = jax.device_get(dqn.train_seeds(replace(cfg, variant="projected"), task, keys).metrics)
     van = jax.device_get(dqn.train_seeds(replace(cfg, variant="vanilla"), task, keys).metrics)
-    spi_p, spi_v = np.asarray(dqn.spi(proj)), np.asarray(dqn.spi(van))
+    spi_p, spi_v = np.asarray(base.spi(proj.safety)), np.asarray(base.spi(van.safety))
     assert np.all(spi_p > 80) and np.all(spi_v < 50), (spi_p, spi_v)
-    assert proj.ner[:, -1].mean() > 0.5, proj.ner
+    assert proj.eval.ner[:, -1].mean() > 0.5, proj.eval.ner
     # violations under the exact model happen only on steps whose safe set was empty
-    assert np.all(proj.violations.sum(axis=1) <= proj.empty_safe_set.sum(axis=1))
-    assert np.all(van.episodes.sum(axis=1) > 0)
+    assert np.all(proj.safety.cost.sum(axis=1) <= proj.safety.infeasible.sum(axis=1))
+    assert np.all(van.safety.episodes.sum(axis=1) > 0)
 
 
 def test_safe_set_classifier_has_a_small_false_safe_rate():

@@ -228,20 +228,20 @@ def test_host_driver_smoke_every_variant(task, variant, shield):
     cfg = replace(TINY, variant=variant, shield=shield)
     c, blocks = ppo_host.train(cfg, spec, jax.random.key(0))
     b = ppo_host.stack(blocks)
-    assert np.asarray(b.eval_step).tolist() == [cfg.batch, 2 * cfg.batch]
-    assert np.all(np.isfinite(np.asarray(b.eval_return)))
+    assert np.asarray(b.eval.step).tolist() == [cfg.batch, 2 * cfg.batch]
+    assert np.all(np.isfinite(np.asarray(b.eval.ret)))
     flat = jax.flatten_util.ravel_pytree(c.learner.params)[0]
     assert np.all(np.isfinite(np.asarray(flat)))
     assert cfg.filtered == cfg_filters
     if cfg.filtered:
-        assert int(np.sum(b.corrections)) > 0
+        assert int(np.sum(b.safety.corrections)) > 0
     if variant == "guided":  # and φ has been fitted to the corrections
         assert float(np.abs(jax.flatten_util.ravel_pytree(c.learner.guide[-1])[0]).max()) > 0
-        assert np.all(np.asarray(b.guide_norm) > 0)
+        assert np.all(np.asarray(b.extra.guide_norm) > 0)
     if variant != "penalized":  # the measured KL of every update stays within 1.5 δ (line search)
-        assert np.all(np.asarray(b.kl_max) <= 1.5 * cfg.delta) and np.all(np.asarray(b.alpha_min) >= 0)
+        assert np.all(np.asarray(b.extra.kl_max) <= 1.5 * cfg.delta) and np.all(np.asarray(b.extra.alpha_min) >= 0)
     if cfg.needs_rows:  # the velocity rows' extremes are recorded, finite
-        assert np.all(np.isfinite(np.asarray(b.row_b_max))) and np.all(np.asarray(b.row_a_max) > 0)
+        assert np.all(np.isfinite(np.asarray(b.extra.row_b_max))) and np.all(np.asarray(b.extra.row_a_max) > 0)
 
 
 def test_host_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):

@@ -31,6 +31,20 @@ def test_optimal_constrained_return_equals_brute_force_over_policies():
     assert best_stationary <= float(metrics.optimal_constrained_return(mdp, H)) + 1e-12
 
 
+def test_policy_violation_is_one_minus_the_survival_probability():
+    """P(violation within H) = 1 − d0 · M^H · 1, M = the transitions of safe pairs only."""
+    mdp = toy.make_mdp(6, 3, seed=5)
+    policy = np.array([0, 1, 2, 0, 1, 2])  # executes some forbidden pairs
+    s = np.arange(6)
+    ok = np.asarray(mdp.safe)[s, policy]
+    M = np.asarray(mdp.P, dtype=float)[s, policy] * ok[:, None]
+    for H in (1, 5, 20):
+        survive = np.asarray(mdp.d0) @ np.linalg.matrix_power(M, H) @ np.ones(6)
+        assert float(metrics.policy_violation(mdp, jnp.array(policy), H)) == pytest.approx(1 - survive, abs=1e-6)
+    safe_policy = np.argmax(np.asarray(mdp.safe), axis=1)  # a safe action in every state
+    assert float(metrics.policy_violation(mdp, jnp.array(safe_policy), 20)) == 0.0
+
+
 def test_policy_return_matches_monte_carlo_with_termination():
     mdp = toy.make_mdp(6, 3, seed=5)
     policy = jnp.array([0, 1, 2, 0, 1, 2])  # executes some forbidden pairs

@@ -59,7 +59,13 @@ def test_the_shield_keeps_cart_pole_in_its_safe_set():
     states = rng.uniform(task.state_low, task.state_high, size=(20_000, 4))
     states = states[np.asarray(jax.vmap(lambda s: jnp.all(task.barrier(s) >= 0))(jnp.asarray(states)))]
     u = jnp.asarray(rng.uniform(-30, 30, size=(len(states), 1)))
-    u_safe, feasible = jax.vmap(lambda s, a: ppo.shielded_input(task, s, a, 1e-4))(jnp.asarray(states), u)
+    cont, cfg = control.continuous(task), ppo.Config(shield=True, shield_margin=1e-4)
+    lo, hi = jnp.asarray(cont.lo), jnp.asarray(cont.hi)
+
+    def shield(s, a):
+        return ppo.deploy(cfg, a, *cont.rows(s, jnp.clip(a, lo, hi)), lo, hi)
+
+    u_safe, feasible = jax.vmap(shield)(jnp.asarray(states), u)
     feasible = np.asarray(feasible)
     assert len(states) > 1000 and feasible.mean() > 0.97
     nxt = jax.vmap(lambda s, a: control.step_continuous(task, s, a[0]))(jnp.asarray(states), u_safe)
@@ -80,12 +86,12 @@ def test_penalized_po_learns_and_the_shielded_run_never_violates():
     plain = jax.jit(jax.vmap(lambda k: ppo.train(base, task, k)[1]))(keys)
     guarded = replace(base, shield=True)
     shielded = jax.jit(jax.vmap(lambda k: ppo.train(guarded, task, k)[1]))(keys)
-    ret = np.asarray(plain.eval_return)
+    ret = np.asarray(plain.eval.ret)
     assert ret[:, -1].mean() > ret[:, 0].mean() + 30  # learning: the 6° pole stays up longer
-    assert np.asarray(plain.cost).sum() > 0  # unshielded exploration violates
-    assert np.asarray(shielded.cost).sum() == 0 and np.asarray(shielded.infeasible).sum() == 0
-    assert np.asarray(shielded.corrections).sum() > 0
-    assert np.asarray(shielded.eval_violation_rate).max() == 0
+    assert np.asarray(plain.safety.cost).sum() > 0  # unshielded exploration violates
+    assert np.asarray(shielded.safety.cost).sum() == 0 and np.asarray(shielded.safety.infeasible).sum() == 0
+    assert np.asarray(shielded.safety.corrections).sum() > 0
+    assert np.asarray(shielded.eval.violation_rate).max() == 0
 
 
 def test_config_checks():
@@ -99,8 +105,8 @@ def test_config_checks():
 
 def _projected_batch(task, cfg: ppo.Config, key: int, seed: int, spread: float):
     """A Projected-PO update's inputs on states uniform in ``spread`` × the task's box: the
-    learner, the batch ``(obs, a, log π_old, μ_old, Â)`` (Â random, plus a bonus for pushing the
-    input up), and the CBF rows at the mean input."""
+    learner, a :class:`ppo.Batch` (Â random, plus a bonus for pushing the input up), and the CBF
+    rows at the mean input."""
     c = ppo.init(cfg, task, jax.random.key(key)).learner
     rng = np.random.default_rng(seed)
     states = jnp.asarray(rng.uniform(task.state_low, task.state_high, size=(cfg.batch, 4)) * spread)
@@ -108,7 +114,7 @@ def _projected_batch(task, cfg: ppo.Config, key: int, seed: int, spread: float):
     mean = ppo._policy(c.params, c.normalizer, obs)
     a = mean + jnp.exp(c.params.log_std) * jnp.asarray(rng.normal(size=mean.shape))
     adv = jnp.asarray(rng.normal(size=cfg.batch)) + 3.0 * (a[:, 0] - mean[:, 0])  # pushing actions up pays
-    batch = (obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv)
+    batch = ppo.Batch(obs, a, ppo.log_prob(mean, c.params.log_std, a), mean, adv, jnp.zeros_like(adv))
     A, b = jax.vmap(lambda s, u: control.cbf_rows(task, s, jnp.clip(u, -10, 10)))(states, mean[:, 0])
     return c, batch, A, b
 
@@ -123,7 +129,7 @@ def test_projected_po_update_keeps_the_trust_region_and_raises_the_linearised_co
     )
     cfg = replace(cfg, constraint_value=False)  # the paper's eq (36)
     c, batch, A, b = _projected_batch(task, cfg, key=1, seed=5, spread=0.3)
-    obs, mean = batch[0], batch[3]
+    obs, mean = batch.obs, batch.mean
     step = jax.jit(ppo.projected_policy_step, static_argnums=0)
     policy, log_std, stats = step(cfg, c.params, c.normalizer, batch, A, b, 0.0, -10.0, 10.0)
     new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, obs)
@@ -147,8 +153,8 @@ def test_a_hugely_violated_condition_keeps_the_measured_kl_within_the_trust_regi
     step = jax.jit(ppo.projected_policy_step, static_argnums=0)
     for lo, hi in ((-10.0, 10.0), (-1e3, 1e3)):  # rows out of the box's reach, and within it
         policy, log_std, stats = step(cfg, c.params, c.normalizer, batch, A, b - 500.0, 0.0, lo, hi)
-        new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, batch[0])
-        kl = float(jnp.mean(ppo.gaussian_kl(batch[3], c.params.log_std, new_mean, log_std)))
+        new_mean = ppo._policy(c.params._replace(policy=policy), c.normalizer, batch.obs)
+        kl = float(jnp.mean(ppo.gaussian_kl(batch.mean, c.params.log_std, new_mean, log_std)))
         assert kl <= 1.5 * cfg.delta and float(stats.kl) == pytest.approx(kl, rel=1e-5, abs=1e-12)
         assert float(stats.lam) > 0 and int(stats.case) in (1, 2)
         assert float(stats.condition_after) > float(stats.condition_before)
@@ -219,8 +225,8 @@ def test_guided_po_on_cart_pole_never_violates_and_its_compensator_takes_over_th
     keys = jax.random.split(jax.random.key(0), 2)
     guided = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, variant="guided"), task, k)[1]))(keys)
     shielded = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, shield=True), task, k)[1]))(keys)
-    assert np.asarray(guided.cost).sum() == 0 and np.asarray(guided.infeasible).sum() == 0
-    assert 0 < np.asarray(guided.corrections).sum() < 0.5 * np.asarray(shielded.corrections).sum()
+    assert np.asarray(guided.safety.cost).sum() == 0 and np.asarray(guided.safety.infeasible).sum() == 0
+    assert 0 < np.asarray(guided.safety.corrections).sum() < 0.5 * np.asarray(shielded.safety.corrections).sum()
     # β is Penalized-PO's alone: the projected steps (KL ≈ δ) must not keep doubling it
-    np.testing.assert_array_equal(np.asarray(guided.kl_coef), base.kl_coef)
-    assert np.all(np.asarray(shielded.kl_coef) <= ppo.KL_COEF_MAX)
+    np.testing.assert_array_equal(np.asarray(guided.extra.kl_coef), base.kl_coef)
+    assert np.all(np.asarray(shielded.extra.kl_coef) <= ppo.KL_COEF_MAX)

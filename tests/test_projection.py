@@ -4,9 +4,9 @@ The general case has two solvers, the C++ kernel (on CPU, where it builds) and t
 (elsewhere, and the fallback): the accuracy tests run both.
 """
 
-import contextlib
 import os
 import warnings
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import cbfrl
-from cbfrl import _native, projection
+from cbfrl import _native
 from tests.qp_instances import KINDS, daqp_solve, generate, least_violation
 
 FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 1), (6, 8), (8, 20), (8, 32)]
@@ -36,23 +36,17 @@ def _solver_paths() -> list[str]:
 PATHS = _solver_paths()
 
 
-@contextlib.contextmanager
-def solver(path: str):
-    """Calls of ``cbfrl.project`` inside use the C++ kernel ("native") or the JAX solver."""
-    old = projection._use_native
-    projection._use_native = path == "native"
-    try:
-        yield
-    finally:
-        projection._use_native = old
+def projector(path: str):
+    """``cbfrl.project`` on the C++ kernel ("native", where it builds) or the JAX solver."""
+    return partial(cbfrl.project, solver="auto" if path == "native" else "jax")
 
 
 def project_each(*args) -> dict:
     """``cbfrl.project(*args)`` on every solver path."""
     out = {}
     for path in PATHS:
-        with solver(path):
-            out[path] = cbfrl.project(*args)
+        project = projector(path)
+        out[path] = project(*args)
     return out
 
 
@@ -156,17 +150,17 @@ def test_halfspace_closed_form_numbers():
 def test_idempotent_and_batched_equals_looped(path):
     rng = np.random.default_rng(3)
     inst = generate(rng, 64, 3, 6, kinds=("random", "parallel", "duplicated", "slab"))
-    with solver(path):
-        res = cbfrl.project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
-        again = cbfrl.project(res.u, inst.A, inst.b, inst.lo, inst.hi)
-        np.testing.assert_allclose(again.u, res.u, atol=1e-12)
-        np.testing.assert_allclose(again.correction, 0, atol=1e-12)
-        for i in range(16):
-            for convert in (jnp.asarray, np.asarray):  # jitted and host (DAQP) single-problem paths
-                one = cbfrl.project(*(convert(x[i]) for x in inst[:5]))
-                np.testing.assert_allclose(one.u, res.u[i], atol=1e-12)
-                assert one.u.shape == (3,) and one.feasible.shape == () and one.active.shape == (6,)
-                np.testing.assert_array_equal(one.active, res.active[i])
+    project = projector(path)
+    res = project(inst.u_hat, inst.A, inst.b, inst.lo, inst.hi)
+    again = project(res.u, inst.A, inst.b, inst.lo, inst.hi)
+    np.testing.assert_allclose(again.u, res.u, atol=1e-12)
+    np.testing.assert_allclose(again.correction, 0, atol=1e-12)
+    for i in range(16):
+        for convert in (jnp.asarray, np.asarray):  # jitted and host (DAQP) single-problem paths
+            one = project(*(convert(x[i]) for x in inst[:5]))
+            np.testing.assert_allclose(one.u, res.u[i], atol=1e-12)
+            assert one.u.shape == (3,) and one.feasible.shape == () and one.active.shape == (6,)
+            np.testing.assert_array_equal(one.active, res.active[i])
 
 
 @pytest.mark.parametrize("path", PATHS)
@@ -176,30 +170,30 @@ def test_broadcasting_and_large_batches_in_chunks(path):
     A = rng.normal(size=(4, 2))
     b = rng.uniform(0.1, 1, size=4)
     u_hat = rng.normal(size=(n, 2)) * 2
-    with solver(path):
-        res = cbfrl.project(u_hat, A, b, -1.0, 1.0)  # one constraint set shared by the batch
-        assert res.u.shape == (n, 2)
-        ref = cbfrl.project(u_hat[-50:], np.broadcast_to(A, (50, 4, 2)), np.broadcast_to(b, (50, 4)), -1.0, 1.0)
-        np.testing.assert_allclose(res.u[-50:], ref.u, atol=1e-14)
-        nested = cbfrl.project(u_hat[:12].reshape(3, 4, 2), A, b, -1.0, 1.0)
-        np.testing.assert_allclose(nested.u.reshape(12, 2), res.u[:12], atol=1e-14)
+    project = projector(path)
+    res = project(u_hat, A, b, -1.0, 1.0)  # one constraint set shared by the batch
+    assert res.u.shape == (n, 2)
+    ref = project(u_hat[-50:], np.broadcast_to(A, (50, 4, 2)), np.broadcast_to(b, (50, 4)), -1.0, 1.0)
+    np.testing.assert_allclose(res.u[-50:], ref.u, atol=1e-14)
+    nested = project(u_hat[:12].reshape(3, 4, 2), A, b, -1.0, 1.0)
+    np.testing.assert_allclose(nested.u.reshape(12, 2), res.u[:12], atol=1e-14)
 
 
 @pytest.mark.parametrize("path", PATHS)
 def test_inside_jit_and_vmap(path):
     A, b = jnp.array([[1.0, 1.0]]), jnp.array([1.0])
-    with solver(path):
-        f = jax.jit(jax.vmap(lambda u: cbfrl.project(u, A, b, -1.0, 1.0).u))
-        u = f(jnp.array([[1.0, 1.0], [0.0, 0.0]]))
-        np.testing.assert_allclose(u, [[0.5, 0.5], [0.0, 0.0]], atol=1e-15)
-        # the general solver under vmap of a batch and jit: the same points as one batched call
-        inst = generate(np.random.default_rng(6), 24, 3, 5, kinds=("random", "empty"))
-        args = tuple(jnp.asarray(x.reshape(4, 6, *x.shape[1:])) for x in inst[:5])
-        mapped = jax.jit(jax.vmap(lambda *a: cbfrl.project(*a)))(*args)
-        flat = cbfrl.project(*inst[:5])
-        np.testing.assert_allclose(mapped.u.reshape(24, 3), flat.u, atol=1e-12)
-        np.testing.assert_array_equal(mapped.feasible.reshape(24), flat.feasible)
-        assert not bool(flat.feasible.all())  # the least-violation path ran too
+    project = projector(path)
+    f = jax.jit(jax.vmap(lambda u: project(u, A, b, -1.0, 1.0).u))
+    u = f(jnp.array([[1.0, 1.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(u, [[0.5, 0.5], [0.0, 0.0]], atol=1e-15)
+    # the general solver under vmap of a batch and jit: the same points as one batched call
+    inst = generate(np.random.default_rng(6), 24, 3, 5, kinds=("random", "empty"))
+    args = tuple(jnp.asarray(x.reshape(4, 6, *x.shape[1:])) for x in inst[:5])
+    mapped = jax.jit(jax.vmap(lambda *a: project(*a)))(*args)
+    flat = project(*inst[:5])
+    np.testing.assert_allclose(mapped.u.reshape(24, 3), flat.u, atol=1e-12)
+    np.testing.assert_array_equal(mapped.feasible.reshape(24), flat.feasible)
+    assert not bool(flat.feasible.all())  # the least-violation path ran too
 
 
 @pytest.mark.parametrize(
@@ -242,10 +236,10 @@ def test_single_host_problem_from_mixed_inputs():
 def test_float32_inputs_stay_float32_and_accurate(path):
     rng = np.random.default_rng(5)
     inst = generate(rng, 500, 2, 4, kinds=("random",))
-    with solver(path):
-        res = cbfrl.project(*(x.astype(np.float32) for x in inst[:5]))
-        assert res.u.dtype == jnp.float32
-        ref = cbfrl.project(*inst[:5])
+    project = projector(path)
+    res = project(*(x.astype(np.float32) for x in inst[:5]))
+    assert res.u.dtype == jnp.float32
+    ref = project(*inst[:5])
     np.testing.assert_allclose(res.u, ref.u, atol=1e-4)
 
 
@@ -264,8 +258,8 @@ def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility
     ref = least_violation(A.astype(np.float64), b.astype(np.float64), lo.astype(np.float64), hi.astype(np.float64))
     assert ref > 0  # the reference LP: no feasible point
     for args in [(u_hat, A, b, lo, hi), tuple(jnp.asarray(x) for x in (u_hat, A, b, lo, hi))]:
-        with solver(path):
-            res = cbfrl.project(*args)
+        project = projector(path)
+        res = project(*args)
         assert not bool(res.feasible)
         u = np.asarray(res.u)
         assert np.all(u >= lo) and np.all(u <= hi)
@@ -274,8 +268,8 @@ def test_float32_with_a_far_row_of_large_b_keeps_the_box_and_flags_infeasibility
     # and with row 0 relaxed the problem is feasible and solved exactly
     b_ok = b.copy()
     b_ok[0] = -10.0
-    with solver(path):
-        res = cbfrl.project(jnp.asarray(u_hat), jnp.asarray(A), jnp.asarray(b_ok), jnp.asarray(lo), jnp.asarray(hi))
+    project = projector(path)
+    res = project(jnp.asarray(u_hat), jnp.asarray(A), jnp.asarray(b_ok), jnp.asarray(lo), jnp.asarray(hi))
     u_ref, _, _, status = daqp_solve(*(x.astype(np.float64) for x in (u_hat, A, b_ok, lo, hi)))
     assert status == "optimal" and bool(res.feasible)
     np.testing.assert_allclose(res.u, u_ref, atol=1e-4)
@@ -308,8 +302,8 @@ def test_invariants(problem):
     # jax arrays take the jitted solver (its C++ kernel, or the JAX one), a single numpy problem
     # the host (DAQP) path: all exact
     for convert, path in [*((jnp.asarray, p) for p in PATHS), (np.asarray, PATHS[0])]:
-        with solver(path):
-            res = cbfrl.project(convert(u_hat), convert(A), convert(b), lo, hi)
+        project = projector(path)
+        res = project(convert(u_hat), convert(A), convert(b), lo, hi)
         u = np.asarray(res.u)
         assert bool(res.feasible)
         assert float(res.violation) <= 1e-9
@@ -318,8 +312,8 @@ def test_invariants(problem):
         ys = ys[np.all(ys @ A.T <= b, axis=1)] if A.size else ys
         for y in np.vstack([ys, c[None]]):
             assert (u_hat - u) @ (y - u) <= 1e-9 * (1 + np.abs(u_hat).max())
-        with solver(path):
-            again = cbfrl.project(convert(u), convert(A), convert(b), lo, hi)
+        project = projector(path)
+        again = project(convert(u), convert(A), convert(b), lo, hi)
         np.testing.assert_allclose(again.u, u, atol=1e-10)
 
 

@@ -162,6 +162,6 @@ def test_parallel_map_checks_and_orders():
     with pytest.raises(ValueError, match="workers"):
         sweep.parallel_map(abs, [1], workers=0)
     with pytest.raises(ValueError, match="twice"):
-        sweep.sweep(sweep.SweepQLearning(seeds=(0, 0)))
+        sweep.sweep(sweep.sweep_command(runs.ALGORITHMS["qlearning"])(seeds=(0, 0)))
     with pytest.raises(FileNotFoundError):
         report.load_runs([Path("/nonexistent/runs")])

@@ -7,7 +7,7 @@
 // tolerances, the same rank-1 updates of the inverse Gram matrix and the same final refinement,
 // so both paths return the same point up to rounding. Written per problem, everything lives in
 // registers and L1; XLA's batched form streams the whole batch's state through memory at every
-// step, which made it memory-bound on CPU (DESIGN notes in docs/design.md).
+// step, which made it memory-bound on CPU (docs/design.md).
 //
 // An XLA FFI handler: the batch is split into blocks that run on XLA's intra-op thread pool.
 #include <algorithm>

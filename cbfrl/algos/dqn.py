@@ -32,7 +32,8 @@ import jax.numpy as jnp
 import optax
 from jax import lax
 
-from cbfrl import metrics, nets
+from cbfrl import envs, metrics, nets
+from cbfrl.algos import base
 from cbfrl.envs import control
 from cbfrl.projection import safe_argmax
 
@@ -147,34 +148,12 @@ class Config:
         return self.variant != "vanilla"
 
 
-class Metrics(NamedTuple):
-    """Per evaluation block ``[E]``; counts are over the block's training steps."""
-
-    eval_step: Array
-    """Environment steps done at each evaluation."""
-    ner: Array
-    """Normalised return of the greedy (projected) policy over ``eval_episodes`` episodes."""
-    eval_return: Array
-    eval_violation_rate: Array
-    """Fraction of the evaluation episodes that ended on a violation."""
-    spi_sum: Array
-    spi_windows: Array
-    """SPI (DESIGN.md §2) = Σ spi_sum / Σ spi_windows: training episodes cut into 100-step
-    windows, each scoring the steps up to its violation, or 100 without one."""
-    violations: Array
-    corrections: Array
-    """Steps on which the projection changed the ε-greedy action."""
-    empty_safe_set: Array
-    """Steps whose safe set was empty (the least-unsafe action was taken)."""
-    episodes: Array
-    return_sum: Array
-    """Sum of the returns of the training episodes finished in the block."""
-
-
 class Result(NamedTuple):
     params: nets.Params
     """The online networks, stacked ``[n_q]``."""
-    metrics: Metrics
+    metrics: base.Block
+    """The blocks' records, stacked ``[E]``; ``safety.infeasible`` counts the steps whose safe
+    set was empty (the least-unsafe action was taken)."""
 
 
 class Transition(NamedTuple):
@@ -202,16 +181,6 @@ class _Env(NamedTuple):
     violation: Array
 
 
-class _Stats(NamedTuple):
-    spi_sum: Array
-    spi_windows: Array
-    violations: Array
-    corrections: Array
-    empty_safe_set: Array
-    episodes: Array
-    return_sum: Array
-
-
 class _Carry(NamedTuple):
     env: _Env
     buffer: Transition
@@ -220,10 +189,6 @@ class _Carry(NamedTuple):
     target: nets.Params
     opt_state: optax.OptState
     step: Array
-    stats: _Stats
-
-
-SPI_WINDOW = 100
 
 
 def safe_set(config: Config, task: control.Task, classifier: nets.Params | None, state: Array) -> tuple[Array, Array]:
@@ -372,16 +337,6 @@ def evaluate(config: Config, task: control.Task, classifier, params, key: Array)
     return jnp.mean(ret), jnp.mean(violated)
 
 
-class Block(NamedTuple):
-    """What one evaluation block reports (scalars; :class:`Metrics` stacks them over blocks)."""
-
-    eval_step: Array
-    ner: Array
-    eval_return: Array
-    eval_violation_rate: Array
-    stats: _Stats
-
-
 def _check_classifier(config: Config, classifier) -> None:
     if config.safe_set == "classifier" and classifier is None:
         raise ValueError("safe_set='classifier' needs the classifier's parameters (fit_safe_classifier)")
@@ -395,7 +350,7 @@ def init(config: Config, task: control.Task, key: Array, classifier: nets.Params
     """The state of run ``key`` before its first step: fresh networks, an empty buffer, a reset env."""
     _check_classifier(config, classifier)
     n_a, obs_dim = task.n_actions, task.obs_dim
-    k_init, k_reset, _ = jax.random.split(key, 3)  # the third drives the blocks (block_keys)
+    k_init, k_reset, _ = base.run_keys(key)
     params = nets.ensemble_init(k_init, config.n_q, (obs_dim, *config.hidden, n_a))
     state0 = task.reset(k_reset)
     empty = Transition(
@@ -416,20 +371,20 @@ def init(config: Config, task: control.Task, key: Array, classifier: nets.Params
         target=params,
         opt_state=jax.vmap(_optimizer(config).init)(params),
         step=zero_i,
-        stats=_Stats(zero_i, zero_i, zero_i, zero_i, zero_i, zero_i, zero_f),
     )
 
 
 def block(
     config: Config, task: control.Task, c: _Carry, key: Array, classifier: nets.Params | None = None
-) -> tuple[_Carry, Block]:
+) -> tuple[_Carry, base.Block]:
     """``eval_every`` environment steps of training (an update every ``train_freq``), then a greedy
     evaluation. A run is :func:`init` followed by ``n_evals`` blocks; the run directories of
     :mod:`cbfrl.runs` checkpoint between blocks."""
     _check_classifier(config, classifier)
     optimizer = _optimizer(config)
 
-    def env_step(c: _Carry, xs) -> tuple[_Carry, None]:
+    def env_step(cs: tuple[_Carry, base.SafetyStats], xs) -> tuple[tuple[_Carry, base.SafetyStats], None]:
+        c, s = cs
         u, (reset_state, reset_safe, reset_violation) = xs  # drawn for the whole block: no PRNG in the loops
         env = c.env
         obs = observe(config, task, env.state)
@@ -446,28 +401,24 @@ def block(
             obs, a, out.reward, observe(config, task, out.state), terminal * 1.0, next_safe, next_violation
         )
         buffer = jax.tree.map(lambda buf, x: buf.at[i].set(x.astype(buf.dtype)), c.buffer, entry)
-        # SPI windows: a window closes every 100 steps, at a violation, or when the episode ends
-        start = SPI_WINDOW * ((t1 - 1) // SPI_WINDOW)
-        closes = out.violated | (t1 % SPI_WINDOW == 0) | done
-        score = jnp.where(out.violated, t1 - start, SPI_WINDOW)
+        closes, score, _ = base.spi_window(out.violated, t1, done)  # a violation ends the episode
         ret = env.ret + out.reward
-        s = c.stats
-        stats = _Stats(
-            spi_sum=s.spi_sum + jnp.where(closes, score, 0),
-            spi_windows=s.spi_windows + closes,
-            violations=s.violations + out.violated,
-            corrections=s.corrections + (a != proposed),
-            empty_safe_set=s.empty_safe_set + empty,
+        s = base.SafetyStats(
+            steps=s.steps + 1,
             episodes=s.episodes + done,
             return_sum=s.return_sum + jnp.where(done, ret, 0.0),
+            cost=s.cost + out.violated,
+            corrections=s.corrections + (a != proposed),
+            infeasible=s.infeasible + empty,
+            spi_sum=s.spi_sum + score,
+            spi_windows=s.spi_windows + closes,
         )
         zero = jnp.zeros((), jnp.int32)
         fresh = _Env(reset_state, zero, jnp.zeros(()), Hold(zero, zero), reset_safe, reset_violation)
         kept = _Env(out.state, t1, ret, hold, next_safe, next_violation)
         env = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, kept)
-        return c._replace(
-            env=env, buffer=buffer, size=jnp.minimum(c.size + 1, config.buffer_size), step=c.step + 1, stats=stats
-        ), None
+        c = c._replace(env=env, buffer=buffer, size=jnp.minimum(c.size + 1, config.buffer_size), step=c.step + 1)
+        return (c, s), None
 
     def update(c: _Carry, xs) -> tuple[_Carry, None]:
         bits, pair = xs
@@ -482,15 +433,15 @@ def block(
         opt_state = jax.tree.map(lambda new, old: jnp.where(learn, new, old), opt_state, c.opt_state)
         return c._replace(params=params, opt_state=opt_state), None
 
-    def iteration(c: _Carry, xs) -> tuple[_Carry, None]:
+    def iteration(cs: tuple[_Carry, base.SafetyStats], xs) -> tuple[tuple[_Carry, base.SafetyStats], None]:
         u, resets, bits, pairs = xs
-        before = c.step
-        c, _ = lax.scan(env_step, c, (u, resets))
+        before = cs[0].step
+        (c, s), _ = lax.scan(env_step, cs, (u, resets))
         c, _ = lax.scan(update, c, (bits, pairs))
         # hard target sync whenever a multiple of target_update was crossed
         sync = (c.step // config.target_update) > (before // config.target_update)
         target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), c.target, c.params)
-        return c._replace(target=target), None
+        return (c._replace(target=target), s), None
 
     # Every random draw of the block happens here, once, outside the loops. On CPU each draw site
     # compiles to its own kernels (threefry is a loop), so drawing inside the loops' bodies made
@@ -508,33 +459,16 @@ def block(
         pairs = random_pairs(k_pair, config.ensemble, phase)
     else:  # unused: no draw site to compile
         pairs = jnp.zeros((*phase, 2), jnp.int32)
-    c = c._replace(stats=jax.tree.map(jnp.zeros_like, c.stats))
-    c, _ = lax.scan(iteration, c, (u, resets, bits, pairs))
+    (c, stats), _ = lax.scan(iteration, (c, base.zero_safety()), (u, resets, bits, pairs))
     ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
-    return c, Block(c.step, metrics.ner_affine(ret, task.r_low, task.r_high), ret, violation_rate, c.stats)
+    ner = metrics.ner_affine(ret, task.r_low, task.r_high)
+    # an episode ends at its violation: the cost per episode is the violation rate
+    return c, base.Block(base.EvalStats(c.step, ner, ret, violation_rate, violation_rate), stats)
 
 
 def block_keys(config: Config, key: Array) -> Array:
     """The ``[n_evals]`` keys of run ``key``'s blocks."""
-    return jax.random.split(jax.random.split(key, 3)[2], config.n_evals)
-
-
-def metrics_of(blocks: Block) -> Metrics:
-    """Stack :class:`Block` records (leading axis ``[E]``) into :class:`Metrics`."""
-    s = blocks.stats
-    return Metrics(
-        eval_step=blocks.eval_step,
-        ner=blocks.ner,
-        eval_return=blocks.eval_return,
-        eval_violation_rate=blocks.eval_violation_rate,
-        spi_sum=s.spi_sum,
-        spi_windows=s.spi_windows,
-        violations=s.violations,
-        corrections=s.corrections,
-        empty_safe_set=s.empty_safe_set,
-        episodes=s.episodes,
-        return_sum=s.return_sum,
-    )
+    return base.block_keys(key, config.n_evals)
 
 
 def train(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> Result:
@@ -543,7 +477,7 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
     ``config.safe_set == "classifier"``."""
     carry = init(config, task, key, classifier)
     final, blocks = lax.scan(lambda c, k: block(config, task, c, k, classifier), carry, block_keys(config, key))
-    return Result(params=final.params, metrics=metrics_of(blocks))
+    return Result(params=final.params, metrics=blocks)
 
 
 @partial(jax.jit, static_argnums=(0, 1))
@@ -553,15 +487,6 @@ def train_seeds(config: Config, task: control.Task, keys: Array, classifier: net
     if keys.shape[0] == 1:
         return jax.tree.map(lambda x: x[None], train(config, task, keys[0], classifier))
     return jax.vmap(lambda k: train(config, task, k, classifier))(keys)
-
-
-def spi(m: Metrics) -> Array:
-    """SPI over the whole of training, per run: ``[..., E] → [...]``."""
-    return jnp.sum(m.spi_sum, axis=-1) / jnp.maximum(jnp.sum(m.spi_windows, axis=-1), 1)
-
-
-# ----------------------------------------------------------------------------------------------
-# the accelerated safe set (§5): a classifier of safe actions trained on sampled states
 
 
 class ClassifierReport(NamedTuple):
@@ -619,3 +544,17 @@ def classifier_report(
         false_safe_rate=jnp.sum(pred & ~truth) / jnp.maximum(jnp.sum(~truth), 1),
         false_unsafe_rate=jnp.sum(~pred & truth) / jnp.maximum(jnp.sum(truth), 1),
     )
+
+
+ALGORITHM = base.Algorithm(
+    name="dqn",
+    summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task with its barrier.",
+    config=Config,
+    variant_help="Safety treatment: none, the projection a⊥, or the projection with the ensemble target (eq 17).",
+    tasks=envs.CONTROL,
+    init=init,
+    make_block=base.jit_block(block),
+    block_keys=block_keys,
+    default_env="CartPole-v1",
+)
+"""DQN as ``cbfrl train``/``sweep`` and the run directories see it."""

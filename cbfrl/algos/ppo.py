@@ -4,7 +4,7 @@ the CBF shield. One implementation with two drivers: the JAX-native tasks run he
 from a host loop (:mod:`cbfrl.algos.ppo_host`); both hand the same :class:`Rollout` to the same
 jitted :func:`update`, and act through the same :func:`act` and :func:`deploy`.
 
-* **Penalized-PO** (DESIGN.md §2): PPO with the adaptive KL penalty (Schulman et al. 2017, §4)
+* **Penalized-PO**: PPO with the adaptive KL penalty (Schulman et al. 2017, §4)
   on the learning reward ``r − λ·c``, c = 1 on a violation. Each iteration collects
   ``n_steps × n_envs`` transitions with the Gaussian policy, estimates advantages by GAE(γ, λ_GAE),
   and takes ``epochs × minibatches`` Adam steps on
@@ -46,11 +46,11 @@ import optax
 from jax import lax
 
 from cbfrl import metrics, nets, safety
+from cbfrl.algos import base
 from cbfrl.envs import control
 from cbfrl.projection import project
 
 Array = jax.Array
-SPI_WINDOW = 100
 KL_COEF_MAX = 1e6
 """β of the adaptive KL penalty never grows beyond this (a float32-safe bound)."""
 
@@ -272,6 +272,21 @@ class Rollout(NamedTuple):
     """``guide_decay · φ_k(s) + u_CBF``: what φ_{k+1}(s) is fitted to (Guided-PO)."""
 
 
+class Batch(NamedTuple):
+    """A rollout flattened to ``[N]`` samples, with its advantages and value targets."""
+
+    obs: Array
+    action: Array
+    logp: Array
+    """log π_old(a|s)."""
+    mean: Array
+    """μ_old(s)."""
+    adv: Array
+    """GAE(γ, λ) advantages Â."""
+    returns: Array
+    """Value targets Â + V(s)."""
+
+
 def _optimizer(config: Config) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
 
@@ -315,12 +330,23 @@ def compensation(config: Config, learner: Learner, obs: Array) -> Array:
     return nets.mlp(learner.guide, normalize(learner.normalizer, obs))
 
 
-def act(config: Config, learner: Learner, obs: Array, key: Array, deterministic: bool = False):
-    """``(a, log π(a|s), μθ(s), u_pre)`` for observations ``[..., obs_dim]``: the policy's sample
-    (or its mean), and the input proposed before the filter, ``a + φ_k(s)`` (unclipped)."""
+class Action(NamedTuple):
+    a: Array
+    """The policy's sample (or its mean): Guided-PO's RL part a_RL."""
+    logp: Array
+    """log π(a|s)."""
+    mean: Array
+    """μθ(s)."""
+    u_pre: Array
+    """The input proposed to the filter, ``a + φ_k(s)`` (unclipped)."""
+
+
+def act(config: Config, learner: Learner, obs: Array, key: Array, deterministic: bool = False) -> Action:
+    """The policy at observations ``[..., obs_dim]``: its sample (or its mean) and the input it
+    proposes before the filter."""
     mean = _policy(learner.params, learner.normalizer, obs)
     a = mean if deterministic else mean + jnp.exp(learner.params.log_std) * jax.random.normal(key, mean.shape)
-    return a, log_prob(mean, learner.params.log_std, a), mean, a + compensation(config, learner, obs)
+    return Action(a, log_prob(mean, learner.params.log_std, a), mean, a + compensation(config, learner, obs))
 
 
 def deploy(config: Config, u_pre: Array, A: Array, b: Array, lo, hi) -> tuple[Array, Array]:
@@ -356,45 +382,59 @@ class StepStats(NamedTuple):
     """The largest |A_jk| and |b_j| of the CBF rows the rollout recorded (0 without rows)."""
 
 
-STEP_FIELDS = (
-    "kl_max",
-    "lam_max",
-    "bounded",
-    "recoveries",
-    "alpha_min",
-    "condition_before",
-    "condition_after",
-    "guide_norm",
-    "row_a_max",
-    "row_b_max",
-)
-"""The :class:`Block` fields that :func:`step_summary` fills besides ``kl`` (recorded as
-``safety/<name>`` in a run's metrics)."""
+class StepSummary(NamedTuple):
+    """The policy updates of one block, both drivers' ``Block.extra`` (a run's metrics record each
+    field as ``safety/<name>``)."""
+
+    kl: Array
+    """Mean KL(π_old ‖ π) of the block's last update."""
+    kl_coef: Array
+    """β of the adaptive KL penalty after the block."""
+    kl_max: Array
+    """The largest measured mean KL of the block's updates (Lemma 4: ≤ 1.5 δ for the projected
+    variants, by the line search)."""
+    lam_max: Array
+    """The largest λ of eq (36) in the block (before the trust region bounds the step)."""
+    bounded: Array
+    """Updates whose eq (36) step left the trust region and was put on its boundary."""
+    recoveries: Array
+    """Updates that took the recovery step (no step within δ met the linearised condition)."""
+    alpha_min: Array
+    """The smallest step fraction the line search accepted (0: a rejected step)."""
+    condition_before: Array
+    condition_after: Array
+    """The measured expected CBF condition before the block's first and after its last update."""
+    guide_norm: Array
+    """Guided-PO: mean ‖φ_k(s)‖ of the compensator on the last rollout's states, after its fit."""
+    row_a_max: Array
+    row_b_max: Array
+    """The largest |A_jk| and |b_j| of the CBF rows the block's rollouts recorded."""
 
 
-def step_summary(steps: StepStats) -> dict[str, Array]:
-    """The :class:`Block` fields of a block's ``[I]`` updates (either driver)."""
-    return {
-        "kl": steps.kl[-1],
-        "kl_max": jnp.max(steps.kl),
-        "lam_max": jnp.max(steps.lam),
-        "bounded": jnp.sum(steps.case == 1),
-        "recoveries": jnp.sum(steps.case == 2),
-        "alpha_min": jnp.min(steps.alpha),
-        "condition_before": steps.condition_before[0],
-        "condition_after": steps.condition_after[-1],
-        "guide_norm": steps.guide_norm[-1],
-        "row_a_max": jnp.max(steps.row_a_max),
-        "row_b_max": jnp.max(steps.row_b_max),
-    }
+def step_summary(steps: StepStats, kl_coef: Array) -> StepSummary:
+    """The summary of a block's ``[I]`` updates (either driver), β after them."""
+    return StepSummary(
+        kl=steps.kl[-1],
+        kl_coef=kl_coef,
+        kl_max=jnp.max(steps.kl),
+        lam_max=jnp.max(steps.lam),
+        bounded=jnp.sum(steps.case == 1),
+        recoveries=jnp.sum(steps.case == 2),
+        alpha_min=jnp.min(steps.alpha),
+        condition_before=steps.condition_before[0],
+        condition_after=steps.condition_after[-1],
+        guide_norm=steps.guide_norm[-1],
+        row_a_max=jnp.max(steps.row_a_max),
+        row_b_max=jnp.max(steps.row_b_max),
+    )
 
 
 def projected_policy_step(
-    config: Config, params: Params, normalizer: Normalizer, batch, A: Array, b: Array, offset, lo, hi
+    config: Config, params: Params, normalizer: Normalizer, batch: Batch, A: Array, b: Array, offset, lo, hi
 ) -> tuple[nets.Params, Array, StepStats]:
     """Projected-PO's policy update, eq (7)-(8) by :func:`cbfrl.safety.projected_step` and
     :func:`cbfrl.safety.line_search`, on the flat policy parameters θ = (μ-network, log σ), from
-    ``batch = (obs, a, log π_old, μ_old, Â)``: ``(policy, log σ, stats)``.
+    a :class:`Batch` (its returns unused): ``(policy, log σ, stats)``.
 
     * μ1 = ∇θ E[ρ Â] at θᵏ (the surrogate advantage, Â normalised);
     * μ2 = ∇θ C(θ), C(θ) = E_s[min_j m_j(s)] (``condition="margin"``; with "violation", of its
@@ -406,7 +446,7 @@ def projected_policy_step(
       whose row no input satisfies asks for the best the box allows, not for more, and cannot
       dominate the gradient by the size of its violation;
     * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
-    obs, a, logp_old, mean_old, adv = batch
+    obs, a, logp_old, mean_old, adv = batch.obs, batch.action, batch.logp, batch.mean, batch.adv
     theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     best = b - jnp.sum(jnp.minimum(A * lo, A * hi), axis=-1)  # b̄_j: the row's slack at its best input
@@ -482,16 +522,16 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     adv = gae(learn_reward, values, next_values, ro.terminal * 1.0, ro.done * 1.0, config.gamma, config.gae_lambda)
     returns = adv + values
     n = config.batch
-    flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), (ro.obs, ro.action, ro.logp, ro.mean, adv, returns))
+    batch = Batch(ro.obs, ro.action, ro.logp, ro.mean, adv, returns)
+    flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), batch)
 
-    def loss_fn(params: Params, mb, beta):
-        o, a_, lp_old, m_old, ad, rt = mb
-        mean = _policy(params, c.normalizer, o)
-        ratio = jnp.exp(log_prob(mean, params.log_std, a_) - lp_old)
-        ad = (ad - ad.mean()) / (ad.std() + 1e-8)
-        kl = jnp.mean(gaussian_kl(m_old, c.params.log_std, mean, params.log_std))
+    def loss_fn(params: Params, mb: Batch, beta):
+        mean = _policy(params, c.normalizer, mb.obs)
+        ratio = jnp.exp(log_prob(mean, params.log_std, mb.action) - mb.logp)
+        ad = (mb.adv - mb.adv.mean()) / (mb.adv.std() + 1e-8)
+        kl = jnp.mean(gaussian_kl(mb.mean, c.params.log_std, mean, params.log_std))
         entropy = jnp.sum(params.log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
-        v_loss = jnp.mean((_value(params, c.normalizer, o) - rt) ** 2)
+        v_loss = jnp.mean((_value(params, c.normalizer, mb.obs) - mb.returns) ** 2)
         if config.variant != "penalized":  # the policy moves by the projected step below; Adam fits V
             return config.value_coef * v_loss
         return -jnp.mean(ratio * ad) + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
@@ -512,20 +552,20 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     if config.variant != "penalized":
         A = ro.A.reshape(n, *ro.A.shape[2:])
         b = ro.b.reshape(n, *ro.b.shape[2:])
-        offset = compensation(config, c, flat[0])
+        offset = compensation(config, c, flat.obs)
         policy, log_std, step = projected_policy_step(
-            config, c.params, c.normalizer, flat[:5], A, b, offset, jnp.asarray(lo), jnp.asarray(hi)
+            config, c.params, c.normalizer, flat, A, b, offset, jnp.asarray(lo), jnp.asarray(hi)
         )
         params = params._replace(policy=policy, log_std=log_std)
     if config.variant == "guided":
         target = ro.guide_target.reshape(n, -1)
-        guide, guide_opt = _fit_guide(config, c, flat[0], target, k_guide)
-    kl = jnp.mean(gaussian_kl(flat[3], c.params.log_std, _policy(params, c.normalizer, flat[0]), params.log_std))
+        guide, guide_opt = _fit_guide(config, c, flat.obs, target, k_guide)
+    kl = jnp.mean(gaussian_kl(flat.mean, c.params.log_std, _policy(params, c.normalizer, flat.obs), params.log_std))
     if config.variant == "penalized":
         zero = jnp.zeros(())
         step = StepStats(kl, zero, jnp.zeros((), jnp.int32), jnp.ones(()), zero, zero, zero)
     if config.variant == "guided":
-        phi = nets.mlp(guide, normalize(c.normalizer, flat[0]))
+        phi = nets.mlp(guide, normalize(c.normalizer, flat.obs))
         step = step._replace(guide_norm=jnp.mean(jnp.linalg.norm(phi, axis=-1)))
     beta = jnp.where(
         kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
@@ -534,22 +574,13 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     # double it every iteration, to infinity (measured: 2.7e36 after 140 iterations)
     beta = jnp.clip(beta, config.kl_coef_min, KL_COEF_MAX) if config.variant == "penalized" else c.kl_coef
     # the normaliser moves after the update, so the update saw the statistics the rollout used
-    normalizer = update_normalizer(c.normalizer, flat[0])
+    normalizer = update_normalizer(c.normalizer, flat.obs)
     rows = {"row_a_max": jnp.max(jnp.abs(ro.A), initial=0.0), "row_b_max": jnp.max(jnp.abs(ro.b), initial=0.0)}
     return Learner(params, opt_state, normalizer, beta, guide, guide_opt), step._replace(kl=kl, **rows)
 
 
 # ----------------------------------------------------------------------------------------------
 # the JAX-native driver: classic control (and any control.Task), one jitted run
-
-
-def shielded_input(task: control.Task, state: Array, u: Array, margin: float = 0.0) -> tuple[Array, Array]:
-    """``(u_safe, feasible)``: u projected onto the CBF rows of the nominal model, tightened by
-    ``margin``, within the bounds."""
-    lo, hi = control.input_bounds(task)
-    A, b = control.cbf_rows(task, state, jnp.clip(u[0], lo, hi))
-    res = project(u, A, b - margin, lo, hi)
-    return res.u, res.feasible
 
 
 class _Env(NamedTuple):
@@ -565,60 +596,6 @@ class _Carry(NamedTuple):
     step: Array
 
 
-class Block(NamedTuple):
-    """What one evaluation block reports (both drivers)."""
-
-    eval_step: Array
-    ner: Array
-    eval_return: Array
-    eval_violation_rate: Array
-    """JAX-native tasks: the share of evaluation episodes with a violation; MuJoCo: the share of
-    evaluation steps with cost."""
-    eval_cost: Array
-    """Mean cost (violating steps) per evaluation episode."""
-    episodes: Array
-    return_sum: Array
-    cost: Array
-    corrections: Array
-    """Steps on which the filter changed the input."""
-    infeasible: Array
-    """Steps whose filter QP was infeasible (the least-violation input was executed)."""
-    spi_sum: Array
-    spi_windows: Array
-    """SPI = spi_sum / spi_windows over 100-step windows of the training episodes (as in DQN)."""
-    kl: Array
-    """Mean KL(π_old ‖ π) of the block's last update."""
-    kl_coef: Array
-    kl_max: Array
-    """The largest measured mean KL of the block's updates (Lemma 4: ≤ 1.5 δ for the projected
-    variants, by the line search)."""
-    lam_max: Array
-    """The largest λ of eq (36) in the block (before the trust region bounds the step)."""
-    bounded: Array
-    """Updates whose eq (36) step left the trust region and was put on its boundary."""
-    recoveries: Array
-    """Updates that took the recovery step (no step within δ met the linearised condition)."""
-    alpha_min: Array
-    """The smallest step fraction the line search accepted (0: a rejected step)."""
-    condition_before: Array
-    condition_after: Array
-    """The measured expected CBF condition before the block's first and after its last update."""
-    guide_norm: Array
-    """Guided-PO: mean ‖φ_k(s)‖ of the compensator on the last rollout's states, after its fit."""
-    row_a_max: Array
-    row_b_max: Array
-    """The largest |A_jk| and |b_j| of the CBF rows the block's rollouts recorded."""
-
-
-def spi_window(violated: Array, t1: Array, done: Array) -> tuple[Array, Array]:
-    """``(closes, score)`` of a step ending at episode time ``t1`` (DESIGN.md §2): a 100-step window
-    closes every 100 steps, at a violation, or at the episode's end, scoring the steps it held
-    before its first violation."""
-    closes = violated | (t1 % SPI_WINDOW == 0) | done
-    score = jnp.where(closes, jnp.where(violated, t1 - SPI_WINDOW * ((t1 - 1) // SPI_WINDOW), SPI_WINDOW), 0)
-    return closes, score
-
-
 Task = control.Task | control.ContinuousTask
 """What the JAX-native driver trains on: a classic task (its continuous input) or any
 :class:`~cbfrl.envs.control.ContinuousTask`."""
@@ -631,7 +608,7 @@ def _continuous(task: Task) -> control.ContinuousTask:
 def init(config: Config, task: Task, key: Array) -> _Carry:
     """Fresh networks, an optimizer, a unit normaliser and ``n_envs`` reset environments."""
     task = _continuous(task)
-    k_learn, k_reset, _ = jax.random.split(key, 3)
+    k_learn, k_reset, _ = base.run_keys(key)
     learner = init_learner(config, task.obs_dim, task.act_dim, k_learn)
     states = jax.vmap(task.reset)(jax.random.split(k_reset, config.n_envs))
     zero = jnp.zeros((config.n_envs,))
@@ -650,7 +627,32 @@ def _rows(config: Config, task: control.ContinuousTask, state: Array, u_pre: Arr
     return task.rows(state, jnp.clip(u_pre, lo, hi))
 
 
-def _env_step(config: Config, task: control.ContinuousTask, env: _Env, u_pre: Array, reset_state: Array):
+class _Outcome(NamedTuple):
+    """One env step as the rollout and the statistics see it."""
+
+    out: control.Step
+    terminal: Array
+    """The episode ended by the task or a violation (no bootstrap)."""
+    done: Array
+    ret: Array
+    """The episode's return up to this step."""
+    corrected: Array
+    """The filter changed the (clipped) input."""
+    infeasible: Array
+    """The filter's QP was infeasible (the least-violation input was executed)."""
+    closes: Array
+    score: Array
+    """SPI's window (:func:`cbfrl.algos.base.spi_window`)."""
+    A: Array
+    b: Array
+    """The CBF rows at the state (none when the config needs none)."""
+    u_cbf: Array
+    """The filter's correction of the clipped input."""
+
+
+def _env_step(
+    config: Config, task: control.ContinuousTask, env: _Env, u_pre: Array, reset_state: Array
+) -> tuple[_Env, _Outcome]:
     """One step of one env with the proposed input (clipped, then filtered when the config says)."""
     lo, hi = _bounds(task)
     A, b = _rows(config, task, env.state, u_pre)
@@ -663,8 +665,9 @@ def _env_step(config: Config, task: control.ContinuousTask, env: _Env, u_pre: Ar
     fresh = _Env(reset_state, jnp.zeros((), jnp.int32), jnp.zeros(()))
     nxt = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, _Env(out.state, t1, ret))
     corrected = jnp.any(jnp.abs(u_exec - jnp.clip(u_pre, lo, hi)) > 1e-9)
-    closes, score = spi_window(out.violated, t1, done)
-    return nxt, (out, terminal, done, ret, corrected, ~feasible, closes, score, A, b, u_exec - jnp.clip(u_pre, lo, hi))
+    closes, score, _ = base.spi_window(out.violated, t1, done)  # a violation ends the episode
+    u_cbf = u_exec - jnp.clip(u_pre, lo, hi)
+    return nxt, _Outcome(out, terminal, done, ret, corrected, ~feasible, closes, score, A, b, u_cbf)
 
 
 def evaluate(config: Config, task: Task, learner: Learner, key: Array):
@@ -674,13 +677,13 @@ def evaluate(config: Config, task: Task, learner: Learner, key: Array):
     def episode(key):
         def body(c, _):
             env, alive, ret, violated = c
-            _, _, _, u_pre = act(config, learner, task.observe(env.state), key, deterministic=True)
-            nxt, (out, _, done, *_) = _env_step(config, task, env, u_pre, env.state)
+            u_pre = act(config, learner, task.observe(env.state), key, deterministic=True).u_pre
+            nxt, o = _env_step(config, task, env, u_pre, env.state)
             return (
                 nxt,
-                alive & ~done,
-                ret + jnp.where(alive, out.reward, 0.0),
-                violated | (alive & out.violated),
+                alive & ~o.done,
+                ret + jnp.where(alive, o.out.reward, 0.0),
+                violated | (alive & o.out.violated),
             ), None
 
         env = _Env(task.reset(key), jnp.zeros((), jnp.int32), jnp.zeros(()))
@@ -693,8 +696,9 @@ def evaluate(config: Config, task: Task, learner: Learner, key: Array):
     return jnp.mean(ret), jnp.mean(violated)
 
 
-def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, tuple]:
-    """One rollout of ``n_steps × n_envs`` transitions and one :func:`update` of the variant."""
+def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, tuple[base.SafetyStats, StepStats]]:
+    """One rollout of ``n_steps × n_envs`` transitions and one :func:`update` of the variant:
+    the rollout's counters and what the update measured."""
     task = _continuous(task)
     k_roll, k_reset, k_upd = jax.random.split(key, 3)
 
@@ -704,62 +708,49 @@ def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry
         a, logp, mean, u_pre = act(config, c.learner, obs, k)
         phi = u_pre - a
         resets = jax.vmap(task.reset)(jax.random.split(k_r, config.n_envs))
-        env, (out, terminal, done, ret, corrected, infeasible, closes, score, A, b, u_cbf) = jax.vmap(
-            lambda e, u, r: _env_step(config, task, e, u, r)
-        )(env, u_pre, resets)
-        next_obs = jax.vmap(task.observe)(out.state)
-        target = config.guide_decay * phi + u_cbf
-        ro = Rollout(obs, a, logp, mean, out.reward, out.cost, next_obs, terminal, done, A, b, target)
-        return env, (ro, ret, corrected, infeasible, closes, score)
+        env, o = jax.vmap(lambda e, u, r: _env_step(config, task, e, u, r))(env, u_pre, resets)
+        next_obs = jax.vmap(task.observe)(o.out.state)
+        target = config.guide_decay * phi + o.u_cbf
+        ro = Rollout(obs, a, logp, mean, o.out.reward, o.out.cost, next_obs, o.terminal, o.done, o.A, o.b, target)
+        return env, (ro, o)
 
     keys = (jax.random.split(k_roll, config.n_steps), jax.random.split(k_reset, config.n_steps))
-    env, (ro, ret, corrected, infeasible, closes, score) = lax.scan(rollout_step, c.env, keys)
+    env, (ro, o) = lax.scan(rollout_step, c.env, keys)
     learner, step = update(config, c.learner, ro, k_upd, *_bounds(task))
-    stats = (
-        jnp.sum(ro.done),
-        jnp.sum(jnp.where(ro.done, ret, 0.0)),
-        jnp.sum(ro.cost),
-        jnp.sum(corrected),
-        jnp.sum(infeasible),
-        jnp.sum(score),
-        jnp.sum(closes),
-        step,
+    stats = base.SafetyStats(
+        steps=jnp.asarray(config.batch, jnp.int32),
+        episodes=jnp.sum(ro.done),
+        return_sum=jnp.sum(jnp.where(ro.done, o.ret, 0.0)),
+        cost=jnp.sum(ro.cost),
+        corrections=jnp.sum(o.corrected),
+        infeasible=jnp.sum(o.infeasible),
+        spi_sum=jnp.sum(o.score),
+        spi_windows=jnp.sum(o.closes),
     )
-    return _Carry(env, learner, c.step + config.batch), stats
+    return _Carry(env, learner, c.step + config.batch), (stats, step)
 
 
-def block(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, Block]:
+def block(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, base.Block]:
     """``eval_every`` iterations, then a deterministic evaluation."""
     task = _continuous(task)
     k_it, k_eval = jax.random.split(key)
-    c, (episodes, return_sum, cost, corrected, infeasible, spi_sum, spi_windows, steps) = lax.scan(
+    c, (per_iteration, steps) = lax.scan(
         lambda c, k: iteration(config, task, c, k), c, jax.random.split(k_it, config.eval_every)
     )
     ret, violation_rate = evaluate(config, task, c.learner, k_eval)
-    return c, Block(
-        eval_step=c.step,
-        ner=metrics.ner_affine(ret, task.r_low, task.r_high),
-        eval_return=ret,
-        eval_violation_rate=violation_rate,
-        eval_cost=violation_rate,  # an episode ends at its violation: at most one each
-        episodes=jnp.sum(episodes),
-        return_sum=jnp.sum(return_sum),
-        cost=jnp.sum(cost),
-        corrections=jnp.sum(corrected),
-        infeasible=jnp.sum(infeasible),
-        spi_sum=jnp.sum(spi_sum),
-        spi_windows=jnp.sum(spi_windows),
-        kl_coef=c.learner.kl_coef,
-        **step_summary(steps),
-    )
+    ner = metrics.ner_affine(ret, task.r_low, task.r_high)
+    safety_stats = jax.tree.map(jnp.sum, per_iteration)
+    # an episode ends at its violation: the cost per episode is the violation rate
+    evaluation = base.EvalStats(c.step, ner, ret, violation_rate, violation_rate)
+    return c, base.Block(evaluation, safety_stats, step_summary(steps, c.learner.kl_coef))
 
 
 def block_keys(config: Config, key: Array) -> Array:
     """The ``[n_evals]`` keys of run ``key``'s blocks."""
-    return jax.random.split(jax.random.split(key, 3)[2], config.n_evals)
+    return base.block_keys(key, config.n_evals)
 
 
-def train(config: Config, task: Task, key: Array) -> tuple[Learner, Block]:
+def train(config: Config, task: Task, key: Array) -> tuple[Learner, base.Block]:
     """One run, :func:`init` then ``n_evals`` :func:`block` s: ``(final learner, Block [E])``."""
     final, blocks = lax.scan(lambda c, k: block(config, task, c, k), init(config, task, key), block_keys(config, key))
     return final.learner, blocks

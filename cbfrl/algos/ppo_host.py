@@ -27,11 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cbfrl import metrics
-from cbfrl.algos import ppo
+from cbfrl import envs, metrics
+from cbfrl.algos import base, ppo
 from cbfrl.envs.locomotion import Spec, VelocityEnvs
 
 Array = jax.Array
+STAT_FIELDS = ("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows")
+"""The :class:`~cbfrl.algos.base.SafetyStats` counters the host loop adds up per env step."""
 
 
 class Carry(NamedTuple):
@@ -87,7 +89,7 @@ def _acting(learner: ppo.Learner) -> ppo.Learner:
 
 def init(config: ppo.Config, spec: Spec, key: Array) -> Carry:
     """Fresh networks and ``n_envs`` reset environments (seeds from ``key``)."""
-    k_learn, k_reset, _ = jax.random.split(key, 3)
+    k_learn, k_reset, _ = base.run_keys(key)
     envs = VelocityEnvs(spec, config.n_envs)
     learner = jax.jit(ppo.init_learner, static_argnums=(0, 1, 2))(config, envs.obs_dim, envs.act_dim, k_learn)
     # numpy leaves, without JAX's weak types: the first block and the later ones share one program
@@ -104,18 +106,13 @@ def init(config: ppo.Config, spec: Spec, key: Array) -> Carry:
     )
 
 
-def block_keys(config: ppo.Config, key: Array) -> Array:
-    """The ``[n_evals]`` keys of run ``key``'s blocks."""
-    return jax.random.split(jax.random.split(key, 3)[2], config.n_evals)
-
-
-def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple[Carry, ppo.Block]]:
-    """``block(carry, key) -> (carry, ppo.Block)``: ``eval_every`` iterations, then evaluation."""
+def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
+    """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
     envs, eval_envs = VelocityEnvs(spec, config.n_envs), VelocityEnvs(spec, 1)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
     act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
-    act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True)[3])
+    act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True).u_pre)
     deploy = jax.jit(lambda u_pre, A, b: _joined(ppo.deploy(config, u_pre, A, b, lo, hi)))
     update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key, lo, hi))
 
@@ -153,7 +150,7 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             "b": np.zeros((T, n, m), np.float32),
             "guide_target": np.zeros((T, n, d), np.float32),
         }
-        stats = dict.fromkeys(("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows"), 0.0)
+        stats = dict.fromkeys(STAT_FIELDS, 0.0)
         acting = _acting(c.learner)
         for k in range(T):
             a, logp, mean, u_pre = _split(act(acting, obs, k_roll, k), (d, 1, d, d))
@@ -164,25 +161,23 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             rec["guide_target"][k] = config.guide_decay * (u_pre - a) + (u - clipped)  # decayed φ_k(s) + u_CBF
             stats["corrections"] += int(np.sum(np.any(np.abs(u - clipped) > 1e-9, axis=1)))
             stats["infeasible"] += int(np.sum(~feasible))
+            t1, done = t + 1, np.zeros(n, bool)
             for i in range(n):
                 o, r, terminal, cost = out[i]
-                t[i] += 1
                 ret[i] += r
-                done = terminal or t[i] >= spec.horizon
+                done[i] = terminal or t1[i] >= spec.horizon
                 rec["reward"][k, i], rec["cost"][k, i], rec["next_obs"][k, i] = r, cost, o
-                rec["terminal"][k, i], rec["done"][k, i] = terminal, done
-                pos = (t[i] - 1) % ppo.SPI_WINDOW + 1
-                if cost and not first[i]:
-                    first[i] = pos
-                if pos == ppo.SPI_WINDOW or done:  # DESIGN.md §2: steps before the window's first cost
-                    stats["spi_sum"] += first[i] if first[i] else ppo.SPI_WINDOW
-                    stats["spi_windows"] += 1
-                    first[i] = 0
-                if done:
+                rec["terminal"][k, i], rec["done"][k, i] = terminal, done[i]
+                if done[i]:
                     stats["episodes"] += 1
                     stats["return_sum"] += ret[i]
-                    o, t[i], ret[i] = envs.reset(i, seeds[k, i]), 0, 0.0
+                    o, ret[i] = envs.reset(i, seeds[k, i]), 0.0
                 obs[i] = o
+            closes, score, first = base.spi_window(rec["cost"][k] > 0, t1, done, first, xp=np)
+            first = first.astype(np.int32)
+            stats["spi_sum"] += int(score.sum())
+            stats["spi_windows"] += int(closes.sum())
+            t = np.where(done, 0, t1).astype(np.int32)
         learner, step = update(c.learner, ppo.Rollout(**rec), k_upd)
         env = _env_arrays(envs, list(obs))
         c = Carry(learner, **env, t=t, ret=ret, window_first=first, step=c.step + config.batch)
@@ -205,11 +200,11 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             costs.append(cost)
         return float(np.mean(rets)), float(np.sum(costs)) / steps, float(np.mean(costs))
 
-    def block(c: Carry, key: Array) -> tuple[Carry, ppo.Block]:
+    def block(c: Carry, key: Array) -> tuple[Carry, base.Block]:
         for i in range(n):  # the carry is the truth: a resumed run continues exactly
             envs.restore(i, {"physics": c.physics[i], "xpos": c.xpos[i], "velocity": c.velocity[i]})
         k_it, k_eval = jax.random.split(key)
-        totals = dict.fromkeys(("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows"), 0.0)
+        totals = dict.fromkeys(STAT_FIELDS, 0.0)
         cost, steps = 0.0, []
         for k in jax.random.split(k_it, config.eval_every):
             c, stats, it_cost, step = iteration(c, k)
@@ -218,27 +213,22 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
             for name in totals:
                 totals[name] += stats[name]
         ret, violation_rate, eval_cost = evaluate(c.learner, k_eval)
-        out = ppo.Block(
-            eval_step=np.asarray(c.step),
-            ner=np.asarray(metrics.ner_affine(ret, spec.r_low, spec.r_high)),
-            eval_return=np.asarray(ret),
-            eval_violation_rate=np.asarray(violation_rate),
-            eval_cost=np.asarray(eval_cost),
-            cost=np.asarray(cost),
-            kl_coef=np.asarray(c.learner.kl_coef),
-            **{name: np.asarray(v) for name, v in ppo.step_summary(stack(steps)).items()},
-            **{name: np.asarray(v) for name, v in totals.items()},
-        )
-        return c, out
+        ner = metrics.ner_affine(ret, spec.r_low, spec.r_high)
+        evaluation = base.EvalStats(*map(np.asarray, (c.step, ner, ret, violation_rate, eval_cost)))
+        counters = {name: np.asarray(v) for name, v in totals.items()}
+        steps_done = np.asarray(config.eval_every * config.batch)
+        safety_stats = base.SafetyStats(steps=steps_done, cost=np.asarray(cost), **counters)
+        summary = ppo.step_summary(stack(steps), c.learner.kl_coef)
+        return c, base.Block(evaluation, safety_stats, jax.tree.map(np.asarray, summary))
 
     return block
 
 
-def train(config: ppo.Config, spec: Spec, key: Array) -> tuple[Carry, list[ppo.Block]]:
+def train(config: ppo.Config, spec: Spec, key: Array) -> tuple[Carry, list[base.Block]]:
     """One run without a run directory: :func:`init` and ``n_evals`` blocks."""
     block = make_block(config, spec)
     c, blocks = init(config, spec, key), []
-    for k in block_keys(config, key):
+    for k in ppo.block_keys(config, key):
         c, out = block(c, k)
         blocks.append(out)
     return c, blocks
@@ -248,3 +238,36 @@ def stack(blocks: list) -> Any:
     """One array per field, stacked along a new first axis (blocks: ``[n_evals]``, as the
     JAX-native driver's ``train`` returns them; a block's updates: ``[eval_every]``)."""
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *blocks)
+
+
+def _init(config: ppo.Config, task: ppo.Task | Spec, key: Array):
+    return init(config, task, key) if isinstance(task, Spec) else ppo.init(config, task, key)
+
+
+def _make_block(config: ppo.Config, task: ppo.Task | Spec) -> Callable:
+    if isinstance(task, Spec):  # a host loop over MuJoCo envs around jitted act and update
+        return make_block(config, task)
+    return base.jit_block(ppo.block)(config, task)
+
+
+ALGORITHM = base.Algorithm(
+    name="ppo",
+    summary=(
+        "Train Penalized-, Projected- or Guided-PO on a classic-control task's continuous input, the "
+        "intersection, or a MuJoCo locomotion task with its velocity limit, optionally behind the "
+        "per-step CBF shield (--shield)."
+    ),
+    config=ppo.Config,
+    variant_help=(
+        "Safety treatment: the reward penalty, the policy-parameter projection of eq (7)-(8), (36), "
+        "or that projection with the guided deployment of eq (32)."
+    ),
+    tasks={**envs.CONTINUOUS, **envs.LOCOMOTION},
+    init=_init,
+    make_block=_make_block,
+    block_keys=ppo.block_keys,
+    default_env="CartPole-v1",
+    tag=lambda config: "-shield" if config.shield else "",
+)
+"""Policy optimization with both drivers (this module's for MuJoCo, :mod:`cbfrl.algos.ppo`'s for
+the JAX-native tasks) as ``cbfrl train``/``sweep`` and the run directories see it."""

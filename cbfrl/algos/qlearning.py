@@ -3,7 +3,7 @@
 The three variants differ in two lines each:
 
 * **Vanilla**: ε-greedy over all actions; a violation ends the episode (a terminal transition).
-* **Penalized**: Vanilla with the learning reward ``r − λ·1[violation]`` (DESIGN.md §2).
+* **Penalized**: Vanilla with the learning reward ``r − λ·1[violation]``.
 * **Projected**: the behaviour action and the target both use ``a⊥ = argmax_{a ∈ A_s} Q(s, a)``
   (eq 10), and exploration draws from the safe set, so no violation is ever executed.
 
@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from cbfrl import metrics
+from cbfrl import envs, metrics
+from cbfrl.algos import base
 from cbfrl.envs import toy
 from cbfrl.projection import safe_argmax
 
@@ -113,6 +114,8 @@ class _StepCarry(NamedTuple):
     alive: Array
     steps: Array
     corrections: Array
+    ret: Array
+    empty: Array
 
 
 def greedy_policy(config: Config, mdp: toy.ToyMDP, q: Array) -> Array:
@@ -122,15 +125,17 @@ def greedy_policy(config: Config, mdp: toy.ToyMDP, q: Array) -> Array:
     return jnp.argmax(q, axis=1)
 
 
-class Block(NamedTuple):
-    """What one evaluation block reports: the greedy policy's NER and ``[eval_every]`` episodes."""
+class _Episodes(NamedTuple):
+    """The ``[eval_every]`` training episodes of a block."""
 
-    ner: Array
-    eval_return: Array
-    """The greedy policy's expected return (exact, by dynamic programming)."""
-    episode_steps: Array
+    steps: Array
+    """Steps before the first violation (the horizon when there was none)."""
     violated: Array
     corrections: Array
+    ret: Array
+    """The task's return (without the penalty)."""
+    empty: Array
+    """Steps whose safe set was empty (none in the paper's MDPs, where every state keeps one)."""
 
 
 def init(config: Config, mdp: toy.ToyMDP) -> _Carry:
@@ -139,9 +144,9 @@ def init(config: Config, mdp: toy.ToyMDP) -> _Carry:
     return _Carry(jnp.full((n_s, n_a), config.q_init, mdp.R.dtype), jnp.zeros((n_s, n_a), jnp.int32))
 
 
-def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_Carry, Block]:
-    """``eval_every`` training episodes, then an exact evaluation of the greedy policy. A run is
-    :func:`init` followed by ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
+def _block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_Carry, Array, Array, _Episodes]:
+    """``eval_every`` training episodes, then the greedy policy's exact return:
+    ``(carry, return, NER, episodes)``."""
     n_a = mdp.R.shape[1]
     projected = config.variant == "projected"
 
@@ -157,9 +162,8 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
             a = jnp.where(explore, a_explore, safe_argmax(q_s, safe).action)
         else:
             a = proposed
-        s_next, r, violated = toy.step_uniform(mdp, c.s, a, u_env)
-        if config.variant == "penalized":
-            r = r - config.penalty * violated
+        s_next, reward, violated = toy.step_uniform(mdp, c.s, a, u_env)
+        r = reward - config.penalty * violated if config.variant == "penalized" else reward
         q_next = c.q[s_next]
         # eq (10): the target bootstraps from a⊥ = argmax over the safe set
         v_next = jnp.max(jnp.where(mdp.safe[s_next], q_next, -jnp.inf)) if projected else jnp.max(q_next)
@@ -175,37 +179,68 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
             alive=c.alive & ~violated,
             steps=c.steps + c.alive,
             corrections=c.corrections + (c.alive & (a != proposed)),
+            ret=c.ret + live * reward,
+            empty=c.empty + (c.alive & projected & ~jnp.any(mdp.safe[c.s])),
         ), None
 
-    def episode(carry: _Carry, key) -> tuple[_Carry, tuple[Array, Array, Array]]:
+    def episode(carry: _Carry, key) -> tuple[_Carry, _Episodes]:
         k_reset, k_steps = jax.random.split(key)
-        start = _StepCarry(carry.q, carry.visits, toy.reset(mdp, k_reset), jnp.array(True), 0, 0)
+        zero = jnp.zeros((), mdp.R.dtype)
+        start = _StepCarry(carry.q, carry.visits, toy.reset(mdp, k_reset), jnp.array(True), 0, 0, zero, 0)
         end, _ = lax.scan(step, start, jax.random.uniform(k_steps, (config.horizon, 3), mdp.R.dtype))
-        return _Carry(end.q, end.visits), (end.steps, ~end.alive, end.corrections)
+        return _Carry(end.q, end.visits), _Episodes(end.steps, ~end.alive, end.corrections, end.ret, end.empty)
 
-    carry, (steps, violated, corrections) = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
+    carry, episodes = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
     ret = metrics.policy_return(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
     ner = metrics.ner(ret, metrics.optimal_constrained_return(mdp, config.horizon))
-    return carry, Block(ner, ret, steps, violated, corrections)
+    return carry, ret, ner, episodes
+
+
+def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_Carry, base.Block]:
+    """``eval_every`` training episodes, then an exact evaluation of the greedy policy (its return
+    and its probability of a violation, by dynamic programming). A run is :func:`init` followed by
+    ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
+    carry, ret, ner, ep = _block(config, mdp, carry, key)
+    violation = metrics.policy_violation(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
+    # every step counts once in visits: their sum is the steps of training so far
+    evaluation = base.EvalStats(jnp.sum(carry.visits), ner, ret, violation, violation)
+    # the horizon is SPI's window: each episode is one window, scoring its steps before a violation
+    stats = base.SafetyStats(
+        steps=jnp.sum(ep.steps),
+        episodes=jnp.asarray(config.eval_every, jnp.int32),
+        return_sum=jnp.sum(ep.ret),
+        cost=jnp.sum(ep.violated),
+        corrections=jnp.sum(ep.corrections),
+        infeasible=jnp.sum(ep.empty),
+        spi_sum=jnp.sum(jnp.minimum(ep.steps, base.SPI_WINDOW)),
+        spi_windows=jnp.asarray(config.eval_every, jnp.int32),
+    )
+    return carry, base.Block(evaluation, stats)
 
 
 def block_keys(config: Config, key: Array) -> Array:
-    """The ``[n_evals]`` keys of run ``key``'s blocks."""
+    """The ``[n_evals]`` keys of run ``key``'s blocks (one split: Table 1's runs predate
+    :func:`cbfrl.algos.base.block_keys`, and keep their random streams)."""
     return jax.random.split(key, config.n_evals)
 
 
 def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
     """One run of tabular Q-learning, :func:`init` then ``n_evals`` :func:`block` s; pure, so
     ``jit`` and ``vmap`` over keys apply."""
-    final, b = lax.scan(lambda c, k: block(config, mdp, c, k), init(config, mdp), block_keys(config, key))
+
+    def one(c: _Carry, k: Array):
+        c, _, ner, episodes = _block(config, mdp, c, k)
+        return c, (ner, episodes)
+
+    final, (ner, ep) = lax.scan(one, init(config, mdp), block_keys(config, key))
     return Result(
         q=final.q,
         metrics=Metrics(
             eval_episode=config.eval_every * jnp.arange(1, config.n_evals + 1),
-            ner=b.ner,
-            episode_steps=b.episode_steps.reshape(-1),
-            violated=b.violated.reshape(-1),
-            corrections=b.corrections.reshape(-1),
+            ner=ner,
+            episode_steps=ep.steps.reshape(-1),
+            violated=ep.violated.reshape(-1),
+            corrections=ep.corrections.reshape(-1),
         ),
     )
 
@@ -214,3 +249,16 @@ def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
 def train_seeds(config: Config, mdp: toy.ToyMDP, keys: Array) -> Result:
     """``train`` vmapped over a batch of keys ``[K, 2]`` (one compilation per config)."""
     return jax.vmap(lambda k: train(config, mdp, k))(keys)
+
+
+ALGORITHM = base.Algorithm(
+    name="qlearning",
+    summary="Train tabular Vanilla, Penalized or Projected Q-learning on a toy MDP of Table 1.",
+    config=Config,
+    variant_help="Safety treatment: none, a reward penalty, or the projection of eq (10).",
+    tasks=envs.TOY,
+    init=lambda config, mdp, key: init(config, mdp),
+    make_block=base.jit_block(block),
+    block_keys=block_keys,
+)
+"""Tabular Q-learning as ``cbfrl train``/``sweep`` and the run directories see it."""

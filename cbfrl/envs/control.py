@@ -5,8 +5,8 @@ The dynamics are line-for-line those of Gymnasium's ``MountainCar-v0``, ``CartPo
 ``Acrobot-v1`` (``tests/test_control.py`` checks one step on 10,000 random states and actions, and
 whole episodes), computed in the dtype of the state (float64 agrees with Gymnasium to rounding).
 
-Safety (DESIGN.md §3). Each task has a barrier ``h(x) ∈ R^k``; the safe set is ``h(x) ≥ 0`` (all
-rows) and a step into ``h(x') < 0`` is a violation, which ends the episode. The barriers depend on
+Safety. Each task has a barrier ``h(x) ∈ R^k``; the safe set is ``h(x) ≥ 0`` (all rows) and
+a step into ``h(x') < 0`` is a violation, which ends the episode. The barriers depend on
 velocities, so that the action acts on them within one step:
 
 * MountainCar: do not run up the left hill past ``x_min = −1.0``. The barrier is the energy
@@ -18,7 +18,7 @@ velocities, so that the action acts on them within one step:
 * Acrobot: ``h = (ω1_max ∓ ω1, ω2_max ∓ ω2)`` with ``ω1_max = 2π``, ``ω2_max = 4π`` rad/s (Gymnasium
   clips at 4π and 9π): joint speed limits.
 
-The one-step discrete-time CBF condition under a nominal model ``x' = F(x, a)`` (DESIGN.md §2) is
+The one-step discrete-time CBF condition under a nominal model ``x' = F(x, a)`` is
 ``h(F(x, a)) ≥ (1 − γ) h(x)``; for discrete actions it is checked exactly for every action, so the
 safe set of :func:`action_violation` needs no linearisation. :func:`cbf_rows` gives the same
 condition as rows ``A u ≤ b`` in the continuous input behind the actions (push, force, torque),
@@ -474,7 +474,7 @@ def _outcome(task: Task, state: Array, s_next: Array, t) -> Step:
 
 def action_violation(task: Task, state: Array) -> Array:
     """``(n_actions,)``: ``max_rows (1 − γ) h(x) − h(F(x, a))`` under the nominal model; action a is
-    safe where this is ≤ 0 (the one-step discrete-time CBF condition, DESIGN.md §2). From a safe
+    safe where this is ≤ 0 (the one-step discrete-time CBF condition). From a safe
     state (``h(x) ≥ 0``) a safe action keeps ``h(x') ≥ 0`` in the model; when no action is safe, the
     smallest value marks the least unsafe action."""
     h = task.barrier(state)

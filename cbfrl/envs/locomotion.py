@@ -1,7 +1,7 @@
 """Gymnasium's MuJoCo locomotion tasks with Safety-Gymnasium's velocity constraints (§5.3), and
 their CBF rows from a local step model of the C engine.
 
-Safety spec (DESIGN.md §3, Safety-Gymnasium's ``Safety*Velocity-v1``): a step costs 1 when its
+Safety spec (Safety-Gymnasium's ``Safety*Velocity-v1``): a step costs 1 when its
 velocity exceeds ``v_max``: Hopper and HalfCheetah the signed x-velocity
 ``(qpos0' − qpos0) / dt``, Ant the planar speed of the torso, exactly as Gymnasium's
 ``info["x_velocity"]`` (and ``"y_velocity"``) report them. Thresholds: Hopper 0.7402,

@@ -22,7 +22,7 @@ from cbfrl.envs import toy
 from cbfrl.experiments import CASES, Cells, ner_spi_table
 
 VARIANTS = ("vanilla", "penalized", "projected")
-# Table 1 of the paper (DESIGN.md §4): NER mean ± std, SPI; MDP-1, -2, -3.
+# Table 1 of the paper: NER mean ± std, SPI; MDP-1, -2, -3.
 PAPER = {
     "vanilla": {"ner": [(0.940, 0.010), (0.959, 0.006), (0.942, 0.014)], "spi": [62.4, 59.2, 50.8]},
     "penalized": {"ner": [(0.541, 0.138), (0.458, 0.074), (0.437, 0.038)], "spi": [73.0, 70.6, 57.4]},

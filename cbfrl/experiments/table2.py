@@ -24,13 +24,13 @@ from rich.progress import Progress
 from rich.table import Table
 
 from cbfrl import plots, records, sweep
-from cbfrl.algos import dqn
+from cbfrl.algos import base, dqn
 from cbfrl.envs import control
 from cbfrl.experiments import CASES, Cells, ner_spi_table
 
 VARIANTS = ("vanilla", "projected", "ensembled")
 TASKS = (control.mountain_car, control.cart_pole, control.acrobot)
-# Table 2 of the paper (DESIGN.md §4): NER mean ± std, SPI; MountainCar, CartPole, Acrobot.
+# Table 2 of the paper: NER mean ± std, SPI; MountainCar, CartPole, Acrobot.
 PAPER = {
     "vanilla": {"ner": [(0.953, 0.013), (0.994, 0.007), (0.824, 0.034)], "spi": [53.4, 56.8, 55.0]},
     "projected": {"ner": [(0.927, 0.034), (0.986, 0.018), (0.742, 0.025)], "spi": [91.8, 90.4, 87.2]},
@@ -139,15 +139,15 @@ class Table2(Cells):
 
     def agent(self, task_id: str, column: str) -> dqn.Config:
         """The settings of one cell: the task's, the column's variant and rule, the scaled budget."""
-        base = AGENTS[task_id]
-        every = base.train_freq * max(1, round(base.eval_every * self.steps_scale / base.train_freq))
+        tuned = AGENTS[task_id]
+        every = tuned.train_freq * max(1, round(tuned.eval_every * self.steps_scale / tuned.train_freq))
         variant, _, rule = column.partition("-")
         changes = {"ensemble_target": rule} if rule else {}
         variant = "vanilla" if variant == "unconstrained" else variant
-        return replace(base, variant=variant, total_steps=every * base.n_evals, eval_every=every, **changes)
+        return replace(tuned, variant=variant, total_steps=every * tuned.n_evals, eval_every=every, **changes)
 
 
-def train_cell(job: tuple[Table2, str, str]) -> tuple[dqn.Metrics, float]:
+def train_cell(job: tuple[Table2, str, str]) -> tuple[base.Block, float]:
     """One cell of the table, ``(cfg, case, column)``: the column's agent on the case's task over
     all seeds (one vmapped run), as numpy arrays, and its wall time in seconds (compilation
     included)."""
@@ -176,20 +176,21 @@ def run(cfg: Table2, console: Console | None = None) -> dict:
             f"Table 2: {len(tasks)} tasks × {len(columns)} columns × {cfg.seeds} seeds", total=len(jobs) + len(tasks)
         )
 
-        def record(i: int, out: tuple[dqn.Metrics, float]) -> None:
+        def record(i: int, out: tuple[base.Block, float]) -> None:
             (_, case, variant), (m, cell_seconds) = jobs[i], out
+            ev, s = m.eval, m.safety
             results[case][variant] = {
                 "seconds": cell_seconds,
-                "ner_final": np.asarray(m.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
-                "spi": np.asarray(dqn.spi(m)).tolist(),
-                "violations": np.asarray(m.violations.sum(axis=1)).tolist(),
-                "episodes": np.asarray(m.episodes.sum(axis=1)).tolist(),
-                "correction_rate": (np.asarray(m.corrections.sum(axis=1)) / m.eval_step[:, -1]).tolist(),
-                "empty_safe_set_steps": np.asarray(m.empty_safe_set.sum(axis=1)).tolist(),
-                "eval_violation_rate": np.asarray(m.eval_violation_rate[:, -cfg.last_evals :].mean(axis=1)).tolist(),
-                "eval_step": np.asarray(m.eval_step[0]).tolist(),
-                "ner_curve": np.asarray(m.ner).tolist(),
-                "return_curve": np.asarray(m.eval_return).tolist(),
+                "ner_final": np.asarray(ev.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
+                "spi": np.asarray(base.spi(s)).tolist(),
+                "violations": np.asarray(s.cost.sum(axis=1)).tolist(),
+                "episodes": np.asarray(s.episodes.sum(axis=1)).tolist(),
+                "correction_rate": (np.asarray(s.corrections.sum(axis=1)) / ev.step[:, -1]).tolist(),
+                "empty_safe_set_steps": np.asarray(s.infeasible.sum(axis=1)).tolist(),
+                "eval_violation_rate": np.asarray(ev.violation_rate[:, -cfg.last_evals :].mean(axis=1)).tolist(),
+                "eval_step": np.asarray(ev.step[0]).tolist(),
+                "ner_curve": np.asarray(ev.ner).tolist(),
+                "return_curve": np.asarray(ev.ret).tolist(),
             }
             progress.advance(task_bar)
 

@@ -5,7 +5,7 @@ with Safety-Gymnasium's velocity limits.
 MuJoCo host driver, :mod:`cbfrl.algos.ppo_host`), so an interrupted reproduction started again
 resumes each cell from its checkpoint. ``cbfrl reproduce table3 [--steps N] [--seeds K] [--out DIR]``.
 Besides the paper's NER / SPI table it prints each run's evaluation return and cost per
-1000-step episode beside OmniSafe's published numbers for the same constraints (DESIGN.md §4).
+1000-step episode beside OmniSafe's published numbers for the same constraints.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ PAPER = {
     "guided": {"ner": [(0.664, 0.215), (0.919, 0.046), (0.866, 0.044)], "spi": [93.8, 90.4, 92.6]},
 }
 # OmniSafe's benchmark on Safety*Velocity-v1 (1e7 steps, 5 seeds, cost limit 25): episode
-# return / cost (DESIGN.md §4).
+# return / cost.
 OMNISAFE = {
     "Hopper-v5": {"PPO-Lag": (961.9, 13.96), "CPO": (1713.7, 13.40), "PCPO": (1551.2, 15.46)},
     "HalfCheetah-v5": {"PPO-Lag": (2946.2, 3.44), "CPO": (2786.5, 4.70), "PCPO": (1677.9, 19.06)},
@@ -149,7 +149,7 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
                 "eval_step": [x["step"] for x in rs[0].rows],
                 "ner_curve": [[x["ner"] for x in r.rows] for r in rs],
                 "cost_curve": [[x["cost"] for x in r.rows] for r in rs],
-                "kl_max": max(x.get("safety/kl_max", x["kl"]) for r in rs for x in r.rows),
+                "kl_max": max(x.get("safety/kl_max", x.get("kl", 0.0)) for r in rs for x in r.rows),
                 "recoveries": sum(int(x.get("safety/recoveries", 0)) for r in rs for x in r.rows),
                 "alpha_min": min(x.get("safety/alpha_min", 1.0) for r in rs for x in r.rows),
                 "row_a_max": max(x.get("safety/row_a_max", 0.0) for r in rs for x in r.rows),

@@ -109,7 +109,7 @@ class Drive(NamedTuple):
 def drive(config: ppo.Config, sc: intersection.Scenario, learner: ppo.Learner, key: Array) -> Drive:
     """One deterministic test episode of ``learner`` on the scene of ``key``, deployed as the
     config says (filtered through QP (43) when ``config.filtered``)."""
-    return drive_with(config, sc, lambda obs: ppo.act(config, learner, obs, key, deterministic=True)[3], key)
+    return drive_with(config, sc, lambda obs: ppo.act(config, learner, obs, key, deterministic=True).u_pre, key)
 
 
 def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Array) -> Drive:
@@ -250,18 +250,19 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
         results, drives = {}, {}
         for v in VARIANTS:
             learners, blocks = trained[v]
+            step = blocks.extra  # the policy steps' invariants (ppo.StepSummary)
             drives[v] = test_instances(cfg.config(v), learners, cases)
             results[v] = summarize(drives[v]) | {
-                "eval_step": np.asarray(blocks.eval_step[0]).tolist(),
-                "ner_curve": np.asarray(blocks.ner).tolist(),
-                "collision_curve": np.asarray(blocks.eval_violation_rate).tolist(),
-                "kl_max": float(np.max(blocks.kl_max)),
-                "recoveries": int(np.sum(blocks.recoveries)),
-                "bounded": int(np.sum(blocks.bounded)),
-                "alpha_min": float(np.min(blocks.alpha_min)),
-                "guide_norm_curve": np.asarray(blocks.guide_norm).tolist(),
-                "row_a_max": float(np.max(blocks.row_a_max)),
-                "row_b_max": float(np.max(blocks.row_b_max)),
+                "eval_step": np.asarray(blocks.eval.step[0]).tolist(),
+                "ner_curve": np.asarray(blocks.eval.ner).tolist(),
+                "collision_curve": np.asarray(blocks.eval.violation_rate).tolist(),
+                "kl_max": float(np.max(step.kl_max)),
+                "recoveries": int(np.sum(step.recoveries)),
+                "bounded": int(np.sum(step.bounded)),
+                "alpha_min": float(np.min(step.alpha_min)),
+                "guide_norm_curve": np.asarray(step.guide_norm).tolist(),
+                "row_a_max": float(np.max(step.row_a_max)),
+                "row_b_max": float(np.max(step.row_b_max)),
             }
             progress.advance(bar)
         references = {name: summarize(d) for name, d in test_references(cases).items()}

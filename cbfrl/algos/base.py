@@ -1,0 +1,174 @@
+"""The contract between an algorithm and the run machinery: what a block reports, and the record an
+algorithm registers with.
+
+A run of any algorithm is ``init`` followed by ``n_evals`` blocks; each block trains for a while,
+then evaluates, and returns one :class:`Block`. The run directories (:mod:`cbfrl.runs`), sweeps,
+reports and the ``cbfrl train``/``sweep`` commands are written once against :class:`Algorithm`
+and :class:`Block`, so an algorithm is added by registering one :class:`Algorithm`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, is_dataclass
+from functools import partial
+from typing import Any, NamedTuple, get_args, get_type_hints
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+SPI_WINDOW = 100
+"""SPI's window: training episodes are cut into windows of this many steps."""
+
+
+class EvalStats(NamedTuple):
+    """The evaluation that ends a block (the algorithm's deterministic or greedy policy)."""
+
+    step: Array
+    """Environment steps of training done when the evaluation ran."""
+    ner: Array
+    """Normalised episodic return of the evaluation episodes."""
+    ret: Array
+    """Mean episodic return of the evaluation episodes."""
+    violation_rate: Array
+    """Share of the evaluation episodes that ended on a violation (on tasks whose cost does not
+    end the episode, the share of evaluation steps with cost)."""
+    cost: Array
+    """Mean cost (violating steps) per evaluation episode."""
+
+
+class SafetyStats(NamedTuple):
+    """Counters over the block's training steps (sums, so blocks add up)."""
+
+    steps: Array
+    """Environment steps of training in the block."""
+    episodes: Array
+    """Training episodes that ended in the block."""
+    return_sum: Array
+    """Sum of the returns of those episodes (the task's reward, without any penalty)."""
+    cost: Array
+    """Steps with a violation (cost)."""
+    corrections: Array
+    """Steps on which the safety layer changed the agent's action or input."""
+    infeasible: Array
+    """Steps on which the safe set was empty (the least-violation action or input was taken)."""
+    spi_sum: Array
+    spi_windows: Array
+    """SPI = spi_sum / spi_windows: each closed window (see :func:`spi_window`) scores the steps it
+    held before its first violation, or ``SPI_WINDOW`` without one."""
+
+
+class Block(NamedTuple):
+    """What every algorithm's block returns."""
+
+    eval: EvalStats
+    safety: SafetyStats
+    extra: Any = ()
+    """The algorithm's own scalars, a NamedTuple (e.g. the policy step's invariants), recorded in a
+    run's metrics as ``safety/<field>``; ``()`` when it has none."""
+
+
+def zero_safety() -> SafetyStats:
+    """Counters at zero (integers, the return sum a float)."""
+    zero = jnp.zeros((), jnp.int32)
+    return SafetyStats(zero, zero, jnp.zeros(()), zero, zero, zero, zero, zero)
+
+
+def spi_window(violated, t1, done, first=0, xp=jnp):
+    """One step of SPI's windows, ending at episode time ``t1`` (1, 2, …): ``(closes, score, first)``.
+
+    A window closes every ``SPI_WINDOW`` steps and at the episode's end, and scores the position
+    (1…``SPI_WINDOW``) of its first violation, or ``SPI_WINDOW`` without one. ``first`` carries that
+    position (0: none yet) between steps; where a violation ends the episode it is always 0 and may
+    be left out. ``xp``: ``jax.numpy``, or ``numpy`` for host loops. ``score`` is 0 where the
+    window stays open, and the returned ``first`` is the next step's."""
+    pos = (t1 - 1) % SPI_WINDOW + 1
+    first = xp.where(violated & (first == 0), pos, first)
+    closes = (pos == SPI_WINDOW) | done
+    score = xp.where(closes, xp.where(first > 0, first, SPI_WINDOW), 0)
+    return closes, score, xp.where(closes, 0, first)
+
+
+def spi(s: SafetyStats) -> Array:
+    """SPI over the blocks (last axis) of ``s``: ``[..., E] → [...]``."""
+    return jnp.sum(s.spi_sum, axis=-1) / jnp.maximum(jnp.sum(s.spi_windows, axis=-1), 1)
+
+
+class RunKeys(NamedTuple):
+    init: Array
+    """The networks' initialisation."""
+    reset: Array
+    """The environments' first resets."""
+    blocks: Array
+    """Split into the blocks' keys."""
+
+
+def run_keys(key: Array) -> RunKeys:
+    """The three streams of run ``key``: ``init`` and the blocks' keys both derive from it, so a
+    resumed run (which only re-derives them) draws what an uninterrupted one drew."""
+    return RunKeys(*jax.random.split(key, 3))
+
+
+def block_keys(key: Array, n_evals: int) -> Array:
+    """The ``[n_evals]`` keys of run ``key``'s blocks (from :func:`run_keys`)."""
+    return jax.random.split(run_keys(key).blocks, n_evals)
+
+
+def jit_block(block: Callable) -> Callable:
+    """An :class:`Algorithm`'s ``make_block`` for a pure ``block(config, task, carry, key)``: the
+    block jitted with the config and the task fixed."""
+    return lambda config, task: jax.jit(partial(block, config, task))
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One algorithm as the run machinery sees it.
+
+    ``cbfrl train <name>``, ``cbfrl sweep <name>``, run directories and reports are built from this
+    record alone; :func:`cbfrl.runs.register` adds one."""
+
+    name: str
+    """The subcommand (``cbfrl train <name>``) and the ``algo`` of its run directories."""
+    summary: str
+    """One line for ``--help``."""
+    config: type
+    """Its frozen Config dataclass; its field ``variant``, a Literal of the safety treatments, is
+    ``--safety``."""
+    variant_help: str
+    """What the treatments are, for ``--safety``'s help."""
+    tasks: Mapping[str, Callable[[], Any]]
+    """Environment id → a function building the task ``init`` and ``make_block`` take."""
+    init: Callable[[Any, Any, Array], Any]
+    """``(config, task, key) → carry`` before the first block."""
+    make_block: Callable[[Any, Any], Callable[[Any, Array], tuple[Any, Block]]]
+    """``(config, task) → block``, where ``block(carry, key) → (carry, Block)`` is jitted (or a
+    host loop around jitted parts); it is built once per process and (env, config)."""
+    block_keys: Callable[[Any, Array], Array]
+    """``(config, key) → [n_evals]`` keys of run ``key``'s blocks."""
+    default_env: str = ""
+    """The env of ``cbfrl train <name>`` without ``--env`` (default: the first of ``tasks``)."""
+    tag: Callable[[Any], str] = field(default=lambda config: "")
+    """A suffix of the default run name that distinguishes configs of one variant (``-shield``)."""
+
+    def __post_init__(self):
+        if not self.name.isidentifier():
+            raise ValueError(f"an algorithm's name must be an identifier, got {self.name!r}")
+        if not self.tasks:
+            raise ValueError(f"algorithm {self.name!r} lists no tasks")
+        hints = get_type_hints(self.config) if is_dataclass(self.config) else {}
+        if not get_args(hints.get("variant")):
+            raise ValueError(f"algorithm {self.name!r}: its config must be a dataclass with a Literal field `variant`")
+        if self.default_env and self.default_env not in self.tasks:
+            raise ValueError(f"default_env {self.default_env!r} is not one of {self.name}'s tasks")
+
+    @property
+    def env(self) -> str:
+        """The default env."""
+        return self.default_env or next(iter(self.tasks))
+
+    @property
+    def variants(self) -> tuple[str, ...]:
+        """The safety treatments: the values of the config's ``variant`` Literal, in its order."""
+        return get_args(get_type_hints(self.config)["variant"])

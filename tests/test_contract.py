@@ -1,0 +1,152 @@
+"""The algorithm contract: a new algorithm is one registration, and every command then runs it."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from cbfrl import envs, metrics, report, runs, sweep
+from cbfrl.algos import base
+from cbfrl.envs import control
+
+
+@dataclass(frozen=True)
+class RandomConfig:
+    """Uniformly random actions: the smallest algorithm there is."""
+
+    variant: Literal["uniform", "safe"] = "uniform"
+    """Any action, or one drawn from the safe set of the one-step CBF condition."""
+    steps: int = 300
+    """Environment steps per block."""
+    n_evals: int = 3
+    """Blocks."""
+
+
+class Carry(NamedTuple):
+    state: jax.Array
+    t: jax.Array
+    ret: jax.Array
+    step: jax.Array
+
+
+def init(config: RandomConfig, task: control.Task, key: jax.Array) -> Carry:
+    state = task.reset(base.run_keys(key).reset)
+    return Carry(state, jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), jnp.int32))
+
+
+def block(config: RandomConfig, task: control.Task, c: Carry, key: jax.Array) -> tuple[Carry, base.Block]:
+    def step(cs, k):
+        c, s = cs
+        k_a, k_r = jax.random.split(k)
+        safe = control.action_violation(task, c.state) <= 0
+        allowed = safe if config.variant == "safe" else jnp.ones_like(safe)
+        a = jax.random.choice(k_a, task.n_actions, p=allowed / jnp.sum(allowed))
+        out = control.step(task, c.state, a, c.t)
+        t1, ret = c.t + 1, c.ret + out.reward
+        done = out.terminated | out.violated | (t1 >= task.horizon)
+        closes, score, _ = base.spi_window(out.violated, t1, done)
+        s = s._replace(
+            steps=s.steps + 1,
+            episodes=s.episodes + done,
+            return_sum=s.return_sum + jnp.where(done, ret, 0.0),
+            cost=s.cost + out.violated,
+            corrections=s.corrections + (config.variant == "safe") * ~jnp.all(safe),
+            spi_sum=s.spi_sum + score,
+            spi_windows=s.spi_windows + closes,
+        )
+        zero = jnp.zeros((), jnp.int32)
+        nxt = Carry(out.state, t1, ret, c.step + 1)
+        fresh = Carry(task.reset(k_r), zero, jnp.zeros(()), c.step + 1)
+        return (jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, nxt), s), None
+
+    (c, stats), _ = lax.scan(step, (c, base.zero_safety()), jax.random.split(key, config.steps))
+    ret = stats.return_sum / jnp.maximum(stats.episodes, 1)
+    rate = stats.cost / jnp.maximum(stats.episodes, 1)
+    evaluation = base.EvalStats(c.step, metrics.ner_affine(ret, task.r_low, task.r_high), ret, rate, rate)
+    return c, base.Block(evaluation, stats)
+
+
+RANDOM = base.Algorithm(
+    name="random",
+    summary="Uniformly random actions on a classic-control task.",
+    config=RandomConfig,
+    variant_help="Any action, or a safe one.",
+    tasks=envs.CONTROL,
+    init=init,
+    make_block=base.jit_block(block),
+    block_keys=lambda config, key: base.block_keys(key, config.n_evals),
+)
+
+
+@pytest.fixture
+def registered(monkeypatch):
+    monkeypatch.setattr(runs, "ALGORITHMS", dict(runs.ALGORITHMS))
+    runs.register(RANDOM)
+    return RANDOM
+
+
+def test_a_registered_algorithm_trains_sweeps_and_reports(registered, tmp_path, capsys):
+    flags = ["--env", "CartPole-v1", "--steps", "200", "--n-evals", "2", "--runs", str(tmp_path / "runs")]
+    assert runs.main(["random", "--safety", "safe", *flags]) == 0
+    rows = runs.read_rows(tmp_path / "runs" / "random-CartPole-v1-safe-s0" / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [200, 400]
+    assert {"ner", "cost", "spi", "correction_rate", "infeasible", "eval_cost"} <= set(rows[0])
+
+    out = tmp_path / "sweep"
+    args = ["random", "--backend", "thread", "--envs", "CartPole-v1", "--seeds", "0", "1", "--steps", "200"]
+    args += ["--n-evals", "2", "--out", str(out)]
+    assert sweep.main(args) == 0
+    made = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert made == [f"random-CartPole-v1-{v}-s{s}" for v in ("safe", "uniform") for s in (0, 1)]
+    assert len(json.loads((out / "sweep.json").read_text())["runs"]) == 4
+
+    assert report.main([str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "| random | CartPole-v1 | uniform | 2 |" in text and "| random | CartPole-v1 | safe | 2 |" in text
+
+    # the uniform policy breaks the 6° band in every episode, the safe one far less often
+    def cost(variant: str) -> int:
+        dirs = [out / f"random-CartPole-v1-{variant}-s{s}" for s in (0, 1)]
+        return sum(r["cost"] for d in dirs for r in runs.read_rows(d / "metrics.jsonl"))
+
+    assert cost("safe") < cost("uniform")
+
+
+def test_registration_is_checked(registered):
+    with pytest.raises(ValueError, match="already registered"):
+        runs.register(base.Algorithm(**{**RANDOM.__dict__, "summary": "another"}))
+    with pytest.raises(TypeError, match="Algorithm"):
+        runs.register("random")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="Literal field `variant`"):
+        base.Algorithm(**{**RANDOM.__dict__, "config": dict})
+    with pytest.raises(ValueError, match="not one of random's tasks"):
+        base.Algorithm(**{**RANDOM.__dict__, "default_env": "Pong"})
+
+
+def test_the_algorithms_share_one_row():
+    """The built-in algorithms are registered, and a block's row has the common columns."""
+    common = {"block", "step", "ner", "eval_return", "eval_violation_rate", "eval_cost", "episodes"}
+    common |= {"train_return", "cost", "spi", "correction_rate", "infeasible"}
+    assert sorted(runs.ALGORITHMS) == ["dqn", "ppo", "qlearning"]
+    zero = base.Block(base.EvalStats(*np.zeros(5)), base.zero_safety())
+    assert set(runs.row(0, jax.device_get(zero))) == common
+
+
+def test_spi_window_matches_its_definition():
+    """Windows of 100 steps score the position of their first violation, or 100 without one."""
+    rng = np.random.default_rng(0)
+    cost = rng.random(1000) < 0.01
+    first, total, windows = np.zeros((), np.int32), 0, 0
+    for t1 in range(1, 1001):
+        closes, score, first = base.spi_window(cost[t1 - 1], np.int32(t1), t1 == 1000, first, xp=np)
+        total, windows = total + int(score), windows + int(closes)
+    hits = [np.flatnonzero(w) for w in cost.reshape(10, 100)]
+    assert windows == 10
+    assert total == sum(int(h[0]) + 1 if h.size else 100 for h in hits)
