@@ -38,7 +38,6 @@ Shapes follow the broadcasting rule ``û: (..., d)``, ``A: (..., m, d)``, ``b: (
 
 from __future__ import annotations
 
-import math
 from functools import partial, reduce
 from typing import Literal, NamedTuple
 
@@ -47,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from cbfrl import _native
+from cbfrl._active_set import solve
 
 Array = jax.Array
 
@@ -382,12 +381,6 @@ def _project_chunk(u_hat, A, b, lo, hi, boxed, native) -> Projection:
     return _record(u_hat, u, A, b, feasible)
 
 
-def _batch_last(A, b, u):
-    """``(B, m, d), (B, m), (B, d) → (m, d, B), (m, B), (d, B)``: reductions over the short axes
-    then run element-wise across the batch (reductions over a short minor axis are slow on CPU)."""
-    return jnp.transpose(A, (1, 2, 0)), b.T, u.T
-
-
 def _all_equal(x, value) -> bool:
     """True when x is concrete and every entry equals value (a static fact for dispatch)."""
     return _is_concrete(x) and bool(np.all(np.asarray(x) == value))
@@ -505,332 +498,10 @@ def _halfspace_box(u_hat, a, b, lo, hi):
 # the general case: a batched dual active-set method
 
 
-class _GIState(NamedTuple):
-    """Solver state, batch-last (see :func:`_gi_solve`); d slots hold the active rows."""
-
-    u: Array  # (d, B) primal iterate
-    N: Array  # (d slots, d, B) normals of the active rows (zero in free slots)
-    e: Array  # (d slots, B) right-hand sides of the active rows
-    G: Array  # (d, d, B) inverse Gram matrix of the active rows (zero outside them), symmetric
-    lam: Array  # (d slots, B) multipliers of the active rows
-    used: Array  # (d slots, B) bool: the slot holds an active row
-    p: Array  # (B,) int: row being added (-1: none pending)
-    lam_p: Array  # (B,) multiplier accumulated for row p
-    done: Array  # (B,) bool: converged or found infeasible
-    infeasible: Array  # (B,) bool
-    it: Array  # () iteration count
-
-
 def _active_set(u_hat, A, b, lo, hi, boxed, native):
     """The dual active-set solve of the batch → (u, feasible)."""
-    u, infeasible = _gi(A, b, u_hat, lo, hi, _tolerance(u_hat.T), boxed, native)
+    u, infeasible = solve(A, b, u_hat, lo, hi, _tolerance(u_hat.T), boxed, native)
     return u, ~infeasible
-
-
-# The C++ kernel's largest action dimension (cbfrl/_native/gi.cc, kMaxDim).
-_NATIVE_MAX_DIM = 16
-
-
-def _gi(A, b, u0, lo, hi, tol, boxed, native, compact=True):
-    """:func:`_gi_solve` on batch-first rows not yet normalised, ``A: (B, m, d)``, ``b: (B, m)``,
-    ``u0, lo, hi: (B, d)``, ``tol: (B,)`` → ``(u, infeasible)``.
-
-    On CPU, where its compiler is found, the C++ kernel of the same method (:mod:`cbfrl._native`)
-    solves the batch, one problem at a time in registers, on XLA's thread pool: the batched JAX
-    form is memory-bound there (every step streams the whole batch's state), and the kernel was
-    3-6x faster at (d, m) = (6, 8) and (8, 20). Elsewhere, and as a fallback, the JAX solver.
-    Both return the same points up to rounding (tested on both paths).
-    """
-    m, d = A.shape[1:]
-    max_iter = 4 * ((m + 2 * d if boxed else m) + d) + 8
-
-    def on_jax(A, b, u0, lo, hi, tol):
-        At, bt, ut = _batch_last(A, b, u0)
-        C, e = _unit_rows(At, bt)
-        u, infeasible, _ = _gi_solve(C, e, ut, lo.T, hi.T, tol, boxed, max_iter, compact)
-        return u.T, infeasible
-
-    native = native and jnp.dtype(A.dtype).name in _native.TARGETS and d <= _NATIVE_MAX_DIM
-    if not (native and _native.available()):
-        return on_jax(A, b, u0, lo, hi, tol)
-
-    def on_cpu(A, b, u0, lo, hi, tol):
-        target = _native.TARGETS[jnp.dtype(A.dtype).name][0]
-        shapes = (jax.ShapeDtypeStruct(u0.shape, u0.dtype), jax.ShapeDtypeStruct(tol.shape, jnp.int32))
-        call = jax.ffi.ffi_call(target, shapes, vmap_method="broadcast_all")
-        u, infeasible = call(A, b, u0, lo, hi, tol, boxed=boxed, max_iter=np.int64(max_iter))
-        return u, infeasible != 0
-
-    return lax.platform_dependent(A, b, u0, lo, hi, tol, cpu=on_cpu, default=on_jax)
-
-
-def _unit_rows(A, b):
-    """Rows scaled to unit normals, batch-last: ``(m, d, B), (m, B)``.
-
-    Zero rows become the inert row 0·u ≤ +inf when 0 ≤ b, and stay as 0·u ≤ b < 0 (infeasible).
-    """
-    norms = jnp.sqrt(jnp.sum(A * A, axis=1))
-    zero = norms == 0
-    An = A / jnp.where(zero, 1, norms)[:, None]
-    bn = jnp.where(zero, jnp.where(b >= 0, jnp.inf, b), b / jnp.where(zero, 1, norms))
-    return An, bn
-
-
-def _sum(x, axis: int):
-    """Sum over a short axis as unrolled element-wise adds: XLA on CPU hands a ``reduce`` to a
-    library kernel that was 3-6x slower here on these shapes."""
-    return reduce(jnp.add, [lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])])
-
-
-def _argmax0(x):
-    """``(max, first argmax)`` over the leading axis, unrolled (see :func:`_sum`)."""
-    best, arg = x[0], jnp.zeros(x.shape[1:], jnp.int32)
-    for j in range(1, x.shape[0]):
-        better = x[j] > best
-        best, arg = jnp.where(better, x[j], best), jnp.where(better, j, arg)
-    return best, arg
-
-
-def _take0(x, index):
-    """``x[index[b], ..., b]`` for every b: a gather along the leading axis, ``index: (B,)``."""
-    return jnp.take_along_axis(x, index.reshape(1, *(1,) * (x.ndim - 2), -1), axis=0)[0]
-
-
-def _stored(keep, fn, *args):
-    """``fn(*args)`` with its results materialised: a ``lax.cond`` on a run-time predicate is a
-    fusion boundary XLA cannot see through (``optimization_barrier`` is dropped on CPU). The
-    stage is named after ``fn`` in the compiled program, for profiles."""
-
-    def stage(*args):
-        with jax.named_scope(f"stage_{fn.__name__}"):
-            return fn(*args)
-
-    return lax.cond(keep, stage, stage, *args)
-
-
-class _GIConsts(NamedTuple):
-    """The problem data of :func:`_gi_solve`, batch-last."""
-
-    C: Array  # (m, d, B) unit rows
-    e: Array  # (m, B) right-hand sides
-    lo: Array  # (d, B) lower bounds
-    hi: Array  # (d, B) upper bounds
-    tol: Array  # (B,) violation tolerance
-
-
-# Compaction of the active-set loop: once at most 1/COMPACT of a batch is still iterating, the live
-# problems move into a batch COMPACT times smaller, down to MIN_COMPACT problems. Each level is a
-# loop of its own in the compiled program; small batches (as inside a training step) use one.
-COMPACT = 4
-MIN_COMPACT = 128
-
-
-def _gi_run(consts: _GIConsts, s: _GIState, boxed: bool, max_iter: int, compact: bool = True) -> _GIState:
-    """Iterate until every problem has converged, moving the unfinished ones into a smaller batch
-    whenever few enough remain (their iterates are unchanged by the move, so the result is the
-    same as iterating the whole batch, at a cost that follows the mean number of steps)."""
-    B = consts.tol.shape[0]
-    sub = B // COMPACT
-    nested = compact and sub >= MIN_COMPACT
-    body = _gi_body(consts, boxed)
-
-    def go_on(s):
-        live = jnp.sum(~s.done)
-        return (s.it < max_iter) & (live > (sub if nested else 0))
-
-    s = lax.while_loop(go_on, body, s)
-    if not nested:
-        return s
-
-    def shrink(s):
-        # at most `sub` problems are live; padding repeats index 0, whose copies (live or done)
-        # evolve identically, so writing them back in any order gives the same values
-        idx = jnp.nonzero(~s.done, size=sub, fill_value=0)[0]
-        take = lambda x: x[..., idx] if x.ndim else x  # noqa: E731
-        inner = _gi_run(jax.tree.map(take, consts), jax.tree.map(take, s), boxed, max_iter)
-        return jax.tree.map(lambda x, y: x.at[..., idx].set(y) if x.ndim else y, s, inner)
-
-    live = jnp.sum(~s.done)
-    return lax.cond((live > 0) & (live <= sub) & (s.it < max_iter), shrink, lambda s: s, s)
-
-
-def _gi_body(consts: _GIConsts, boxed: bool):
-    """One step of :func:`_gi_solve` for the batch of ``consts``."""
-    C, e, lo, hi, tol = consts
-    m, d, B = C.shape
-    dtype = tol.dtype
-    eps = jnp.finfo(dtype).eps
-    # ‖z‖² (squared sine of the angle to the active rows' span) below this counts as dependent:
-    # adding a nearly dependent row would make G⁻¹ ill-conditioned, and later rank-1 downdates
-    # would then cancel catastrophically
-    zz_min = jnp.sqrt(eps)
-    slots = jnp.arange(d)[:, None]
-
-    def tolerance(u):
-        """The violation tolerance at iterate u: 1000 ulps of its magnitude, at least the floor
-        ``consts.tol`` (from û). A row that binds at u has ``|e_j| ≤ ‖u‖``, so u's magnitude bounds
-        the rounding of every decision that matters; a scale from all right-hand sides (a far,
-        irrelevant row with a large b) would let float32 accept box violations of whole units."""
-        return jnp.maximum(tol, 1e3 * eps * (1 + math.sqrt(d) * _argmax0(jnp.abs(u))[0]))
-
-    def violations(u):
-        """Every row's violation at u, ``(m [+ 2d], B)``."""
-        viol = _sum(C * u[None], axis=1) - e
-        return jnp.concatenate([viol, u - hi, lo - u]) if boxed else viol
-
-    def select(viol, p_old, tol):
-        """The row to add: the pending one, else the most violated (with a convergence flag)."""
-        best, p_new = _argmax0(viol)
-        pending = p_old >= 0
-        return jnp.where(pending, p_old, p_new), ~pending & (best <= tol), best
-
-    def gather(p):
-        """Normal n and right-hand side of row p (a gather: 4x faster than a one-hot sum)."""
-        row = jnp.minimum(p, m - 1)
-        n, e_p = _take0(C, row), _take0(e, row)
-        if boxed:
-            up, down = p[None] == m + slots, p[None] == m + d + slots
-            n = jnp.where(p >= m, up.astype(dtype) - down.astype(dtype), n)
-            e_p = jnp.where(p >= m, _sum(jnp.where(up, hi, 0) - jnp.where(down, lo, 0), axis=0), e_p)
-        return n, e_p
-
-    def dot_n(N, n, u, e_p):
-        """v = N n and the violation of row p."""
-        return _sum(N * n[None], axis=1), _sum(n * u, axis=0) - e_p
-
-    def solve_r(G, v):
-        return _sum(G * v[None], axis=1)
-
-    def null_z(N, n, r):
-        z = n - _sum(N * r[:, None], axis=0)
-        return z, _sum(z * z, axis=0)
-
-    def steplength(used, lam, done, r, zz, viol_p, converged, worst, tol):
-        """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
-        independent = zz > zz_min
-        t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
-        blocking = used & (r > 1e3 * eps)
-        ratio = jnp.where(blocking, lam / jnp.where(blocking, r, 1), jnp.inf)
-        # the first slot with the least ratio; the first free slot (the last one if none is free)
-        t_part, k_drop = jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32)
-        free = jnp.full((B,), d - 1, jnp.int32)
-        for k in reversed(range(d)):
-            smaller = ratio[k] <= t_part
-            t_part = jnp.where(smaller, ratio[k], t_part)
-            k_drop = jnp.where(smaller, k, k_drop)
-            free = jnp.where(used[k], free, k)
-        t = jnp.minimum(t_full, t_part)
-        live = ~done & ~converged
-        # z = 0 and no multiplier can shrink: infeasible, unless every violation is at rounding
-        # level (a row dependent on the active ones, e.g. the second half of an equality slab,
-        # that the drift of the iterate pushed just past the tolerance)
-        stuck = live & jnp.isinf(t)
-        # (1e7 ulps of the scale in float64; in float32 that would be the whole scale, so there
-        # at most √eps of it)
-        noise = jnp.minimum(1e4 * tol, jnp.sqrt(eps) * tol / (1e3 * eps))
-        converged = converged | (stuck & (worst <= noise))
-        stuck = stuck & ~converged
-        move = live & ~stuck & ~converged
-        add = move & (t_full <= t_part)
-        return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck, converged
-
-    def column(G, slot):
-        """Column ``G⁻¹[:, k]`` of the changing slot k (its row: G is exactly symmetric, since
-        every update is a symmetric rank-1 term), and its diagonal entry."""
-        g = _take0(G, slot)
-        return g, _take0(g, slot)
-
-    def update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk):
-        drop = move & ~add
-        hit = (slot == slots) & move
-        lam_p = s.lam_p + t
-        # add: G⁻¹ += w wᵀ/‖z‖² with w = r − e_f; drop: G⁻¹ −= g gᵀ / g_kk. One rank-1 form.
-        w = jnp.where(add, r - hit, g)
-        coef = jnp.where(move, 1 / jnp.where(add, zz, jnp.where(move, -g_kk, 1)), 0)
-        cleared = hit & drop  # keep a dropped row and column exactly 0
-        # the changing slot is written in place (a scatter; out of range, so dropped, where
-        # nothing moves): rewriting all of N was a tenth of the step's memory traffic
-        at = jnp.where(move, slot, d), jnp.arange(B)
-        return s._replace(
-            u=s.u - t * z,
-            G=jnp.where(cleared[:, None] | cleared[None], 0, s.G + w[:, None] * w[None] * coef),
-            N=s.N.at[at[0], :, at[1]].set(jnp.where(add, n, 0).T, mode="drop"),
-            e=s.e.at[at].set(jnp.where(add, e_p, 0), mode="drop"),
-            lam=jnp.where(hit, jnp.where(add, lam_p, 0), s.lam - t * r),
-            used=jnp.where(hit, add, s.used),
-            p=jnp.where(drop, p, -1).astype(jnp.int32),
-            lam_p=jnp.where(drop, lam_p, 0),
-        )
-
-    def body(s: _GIState) -> _GIState:
-        keep = s.it >= 0  # always true, but only known at run time
-        tol_u = _stored(keep, tolerance, s.u)
-        viol = _stored(keep, violations, s.u)
-        p, converged, worst = _stored(keep, select, viol, s.p, tol_u)
-        n, e_p = _stored(keep, gather, p)
-        v, viol_p = _stored(keep, dot_n, s.N, n, s.u, e_p)
-        r = _stored(keep, solve_r, s.G, v)
-        z, zz = _stored(keep, null_z, s.N, n, r)
-        t, move, add, slot, stuck, converged = _stored(
-            keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged, worst, tol_u
-        )
-        g, g_kk = _stored(keep, column, s.G, slot)
-        s = update(s, p, n, e_p, r, z, zz, t, move, add, slot, g, g_kk)
-        return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
-
-    return body
-
-
-def _gi_solve(C, e, u0, lo, hi, tol, boxed, max_iter, compact=True):
-    """Goldfarb-Idnani dual active set for ``min ½‖u − u0‖² s.t. C u ≤ e, lo ≤ u ≤ hi``.
-
-    ``C: (m, d, B)`` unit rows, ``e: (m, B)``, ``u0, lo, hi: (d, B)``, ``tol: (B,)``; the box is
-    left out when ``boxed`` is False; at most ``max_iter`` steps (:func:`_gi` sets the bound). Returns
-    ``u: (d, B)``, an infeasibility flag ``(B,)`` and the iteration count.
-
-    Rows are numbered ``j < m`` (C), ``m + i`` (u_i ≤ hi_i), ``m + d + i`` (−u_i ≤ −lo_i). It starts
-    at the unconstrained minimiser u0 with no active row. Each iteration either adds the most
-    violated row p (full step) or drops the active row whose multiplier reaches zero first
-    (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
-    ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
-
-    Written for XLA on CPU (docs/design.md): the batch is the last, contiguous axis, so every
-    operation runs element-wise across it; sums and argmaxes over the short axes (2-36) are
-    unrolled adds and selects, and row lookups are gathers. The iteration is cut into stages
-    whose results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
-    intermediate into all its consumers and recompute it there (up to d⁴ work per step).
-    The batch shrinks as it converges (:func:`_gi_run`), so the cost follows the mean number of
-    steps rather than the worst problem's.
-    """
-    _, d, B = C.shape
-    dtype = C.dtype
-    # the unconstrained minimiser with no active row (a box-solution start, its clipped bounds
-    # active, took 9.1 steps on average at (8, 20) against 6.9: 3.4 of its bounds were dropped)
-    u, used = u0, jnp.zeros((d, B), bool)
-    N = G = jnp.zeros((d, d, B), dtype)
-    e_act = lam = jnp.zeros((d, B), dtype)
-    zero = jnp.zeros((B,), dtype)
-    init = _GIState(
-        u=u,
-        N=N,
-        e=e_act,
-        G=G,
-        lam=lam,
-        used=used,
-        p=jnp.full((B,), -1, jnp.int32),
-        lam_p=zero,
-        done=jnp.zeros((B,), bool),
-        infeasible=jnp.zeros((B,), bool),
-        it=jnp.zeros((), jnp.int32),
-    )
-    s = _gi_run(_GIConsts(C=C, e=e, lo=lo, hi=hi, tol=tol), init, boxed, max_iter, compact)
-    # One refinement on the final active set removes the drift of the rank-1 updates:
-    # u ← u − Nᵀ G⁻¹ (N u − e) restores N u = e exactly (to rounding). Stored in stages: fused
-    # into one output, each coordinate recomputed all of it (3.4 µs a problem at (8, 20)).
-    keep = s.it >= 0
-    resid = _stored(keep, lambda N, u, e: _sum(N * u[None], axis=1) - e, s.N, s.u, s.e)
-    y = _stored(keep, lambda G, r: _sum(G * r[None], axis=1), s.G, jnp.where(s.used, resid, 0))
-    return s.u - _sum(s.N * y[:, None], axis=0), s.infeasible, s.it
 
 
 # ----------------------------------------------------------------------------------------------
@@ -863,5 +534,5 @@ def _least_violation(u_hat, A, b, lo, hi, boxed, native):
     lo1, hi1 = jnp.concatenate([lo, -inf], axis=1), jnp.concatenate([hi, inf], axis=1)
     tol = 1e3 * jnp.finfo(A.dtype).eps * scale * _INFEASIBLE_PENALTY
     # no compaction here: this rarely-taken path is not worth its extra compile time
-    u, _ = _gi(lift, bn, u1, lo1, hi1, tol, boxed, native, compact=False)
+    u, _ = solve(lift, bn, u1, lo1, hi1, tol, boxed, native, compact=False)
     return jnp.clip(u[:, :d], lo, hi)

@@ -28,10 +28,19 @@ namespace {
 
 constexpr int kMaxDim = 16;  // action dimension d; the least-violation problem uses d + 1
 
+// The solver's rounding thresholds, in ulps of the working type: one table, the Python solver's
+// (cbfrl/_active_set.py, TOLERANCES), passed in as attributes.
+struct Factors {
+  double ulps;      // the violation tolerance at an iterate: this many ulps of its magnitude
+  double blocking;  // a multiplier direction r_k above this many ulps blocks the step
+  double noise;     // a stuck problem converged if its worst violation is within this many tols
+};
+
 template <typename T>
 struct Problem {
   int m, d;
   bool boxed;
+  Factors f;
   const T* A;   // (m, d) rows, not yet normalised
   const T* b;   // (m,)
   const T* u0;  // (d,)
@@ -80,7 +89,7 @@ bool Solve(const Problem<T>& P, int64_t max_iter, T* C, T* e, T* out) {
     // tolerance at u: 1000 ulps of its magnitude, at least the floor
     T size = std::abs(u[0]);
     for (int i = 1; i < d; ++i) size = std::max(size, std::abs(u[i]));
-    const T tol = std::max(P.tol, T(1e3) * eps * (1 + sqrt_d * size));
+    const T tol = std::max(P.tol, T(P.f.ulps) * eps * (1 + sqrt_d * size));
     // the most violated row (first on ties)
     T best = -inf;
     int p_new = 0;
@@ -148,7 +157,7 @@ bool Solve(const Problem<T>& P, int64_t max_iter, T* C, T* e, T* out) {
     T t_part = inf;
     int k_drop = 0, free_slot = d - 1;
     for (int k = d - 1; k >= 0; --k) {
-      const bool blocking = used[k] && r[k] > T(1e3) * eps;
+      const bool blocking = used[k] && r[k] > T(P.f.blocking) * eps;
       const T ratio = blocking ? lam[k] / r[k] : inf;
       if (ratio <= t_part) {
         t_part = ratio;
@@ -160,7 +169,7 @@ bool Solve(const Problem<T>& P, int64_t max_iter, T* C, T* e, T* out) {
     if (std::isinf(t)) {
       // z = 0 and no multiplier can shrink: infeasible, unless every violation is at rounding
       // level (a row dependent on the active ones that the iterate's drift pushed just past)
-      const T noise = std::min(T(1e4) * tol, std::sqrt(eps) * tol / (T(1e3) * eps));
+      const T noise = std::min(T(P.f.noise) * tol, std::sqrt(eps) * tol / (T(P.f.ulps) * eps));
       if (!(worst <= noise)) infeasible = true;
       break;
     }
@@ -211,12 +220,12 @@ bool Solve(const Problem<T>& P, int64_t max_iter, T* C, T* e, T* out) {
 }
 
 template <typename T, int D>
-void SolveRange(int64_t begin, int64_t end, int m, int d, bool boxed, int64_t max_iter, const T* A,
-                const T* b, const T* u0, const T* lo, const T* hi, const T* tol, T* u,
+void SolveRange(int64_t begin, int64_t end, int m, int d, bool boxed, Factors f, int64_t max_iter,
+                const T* A, const T* b, const T* u0, const T* lo, const T* hi, const T* tol, T* u,
                 int32_t* infeasible) {
   std::vector<T> C(static_cast<size_t>(m) * d + 1), e(static_cast<size_t>(m) + 1);
   for (int64_t k = begin; k < end; ++k) {
-    Problem<T> P{m, d, boxed, A + k * m * d, b + k * m, u0 + k * d, lo + k * d, hi + k * d, tol[k]};
+    Problem<T> P{m, d, boxed, f, A + k * m * d, b + k * m, u0 + k * d, lo + k * d, hi + k * d, tol[k]};
     infeasible[k] = Solve<T, D>(P, max_iter, C.data(), e.data(), u + k * d);
   }
 }
@@ -224,12 +233,12 @@ void SolveRange(int64_t begin, int64_t end, int m, int d, bool boxed, int64_t ma
 // Compile-time dimensions for the common sizes (actions up to 8, and 9 for the lifted
 // least-violation problem); the generic loop for the rest.
 template <typename T>
-void SolveAny(int64_t begin, int64_t end, int m, int d, bool boxed, int64_t max_iter, const T* A,
-              const T* b, const T* u0, const T* lo, const T* hi, const T* tol, T* u,
+void SolveAny(int64_t begin, int64_t end, int m, int d, bool boxed, Factors f, int64_t max_iter,
+              const T* A, const T* b, const T* u0, const T* lo, const T* hi, const T* tol, T* u,
               int32_t* infeasible) {
 #define CBFRL_CASE(K) \
   case K:             \
-    return SolveRange<T, K>(begin, end, m, d, boxed, max_iter, A, b, u0, lo, hi, tol, u, infeasible);
+    return SolveRange<T, K>(begin, end, m, d, boxed, f, max_iter, A, b, u0, lo, hi, tol, u, infeasible);
   switch (d) {
     CBFRL_CASE(2)
     CBFRL_CASE(3)
@@ -240,7 +249,7 @@ void SolveAny(int64_t begin, int64_t end, int m, int d, bool boxed, int64_t max_
     CBFRL_CASE(8)
     CBFRL_CASE(9)
     default:
-      return SolveRange<T, 0>(begin, end, m, d, boxed, max_iter, A, b, u0, lo, hi, tol, u, infeasible);
+      return SolveRange<T, 0>(begin, end, m, d, boxed, f, max_iter, A, b, u0, lo, hi, tol, u, infeasible);
   }
 #undef CBFRL_CASE
 }
@@ -252,7 +261,8 @@ template <ffi::DataType DT>
 ffi::Error Project(ffi::ThreadPool pool, ffi::Buffer<DT> A, ffi::Buffer<DT> b, ffi::Buffer<DT> u0,
                    ffi::Buffer<DT> lo, ffi::Buffer<DT> hi, ffi::Buffer<DT> tol,
                    ffi::ResultBuffer<DT> u, ffi::ResultBuffer<ffi::S32> infeasible, bool boxed,
-                   int64_t max_iter) {
+                   int64_t max_iter, double ulps, double blocking, double noise) {
+  const Factors f{ulps, blocking, noise};
   using T = ffi::NativeType<DT>;
   // leading axes are the batch (vmap adds its own in front)
   auto dims = A.dimensions();
@@ -280,7 +290,7 @@ ffi::Error Project(ffi::ThreadPool pool, ffi::Buffer<DT> A, ffi::Buffer<DT> b, f
     for (;;) {
       const int64_t begin = shared->next.fetch_add(kBlock);
       if (begin >= B) break;
-      SolveAny<T>(begin, std::min(B, begin + kBlock), m, d, boxed, max_iter, pA, pb, pu0, plo,
+      SolveAny<T>(begin, std::min(B, begin + kBlock), m, d, boxed, f, max_iter, pA, pb, pu0, plo,
                   phi, ptol, pu, pinf);
     }
   };
@@ -314,7 +324,10 @@ ffi::Error Project(ffi::ThreadPool pool, ffi::Buffer<DT> A, ffi::Buffer<DT> b, f
       .Ret<ffi::Buffer<DT>>()           \
       .Ret<ffi::Buffer<ffi::S32>>()     \
       .Attr<bool>("boxed")              \
-      .Attr<int64_t>("max_iter")
+      .Attr<int64_t>("max_iter")        \
+      .Attr<double>("ulps")             \
+      .Attr<double>("blocking")         \
+      .Attr<double>("noise")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CbfrlProjectF64, Project<ffi::F64>, CBFRL_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CbfrlProjectF32, Project<ffi::F32>, CBFRL_BIND(ffi::F32));
