@@ -403,8 +403,7 @@ def block(
         buffer = jax.tree.map(lambda buf, x: buf.at[i].set(x.astype(buf.dtype)), c.buffer, entry)
         closes, score, _ = base.spi_window(out.violated, t1, done)  # a violation ends the episode
         ret = env.ret + out.reward
-        s = base.SafetyStats(
-            steps=s.steps + 1,
+        s = s._replace(
             episodes=s.episodes + done,
             return_sum=s.return_sum + jnp.where(done, ret, 0.0),
             cost=s.cost + out.violated,
@@ -460,6 +459,7 @@ def block(
     else:  # unused: no draw site to compile
         pairs = jnp.zeros((*phase, 2), jnp.int32)
     (c, stats), _ = lax.scan(iteration, (c, base.zero_safety()), (u, resets, bits, pairs))
+    stats = stats._replace(steps=jnp.asarray(config.eval_every, jnp.int32))
     ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
     ner = metrics.ner_affine(ret, task.r_low, task.r_high)
     # an episode ends at its violation: the cost per episode is the violation rate

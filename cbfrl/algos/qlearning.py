@@ -115,7 +115,6 @@ class _StepCarry(NamedTuple):
     steps: Array
     corrections: Array
     ret: Array
-    empty: Array
 
 
 def greedy_policy(config: Config, mdp: toy.ToyMDP, q: Array) -> Array:
@@ -134,8 +133,6 @@ class _Episodes(NamedTuple):
     corrections: Array
     ret: Array
     """The task's return (without the penalty)."""
-    empty: Array
-    """Steps whose safe set was empty (none in the paper's MDPs, where every state keeps one)."""
 
 
 def init(config: Config, mdp: toy.ToyMDP) -> _Carry:
@@ -180,15 +177,14 @@ def _block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[
             steps=c.steps + c.alive,
             corrections=c.corrections + (c.alive & (a != proposed)),
             ret=c.ret + live * reward,
-            empty=c.empty + (c.alive & projected & ~jnp.any(mdp.safe[c.s])),
         ), None
 
     def episode(carry: _Carry, key) -> tuple[_Carry, _Episodes]:
         k_reset, k_steps = jax.random.split(key)
         zero = jnp.zeros((), mdp.R.dtype)
-        start = _StepCarry(carry.q, carry.visits, toy.reset(mdp, k_reset), jnp.array(True), 0, 0, zero, 0)
+        start = _StepCarry(carry.q, carry.visits, toy.reset(mdp, k_reset), jnp.array(True), 0, 0, zero)
         end, _ = lax.scan(step, start, jax.random.uniform(k_steps, (config.horizon, 3), mdp.R.dtype))
-        return _Carry(end.q, end.visits), _Episodes(end.steps, ~end.alive, end.corrections, end.ret, end.empty)
+        return _Carry(end.q, end.visits), _Episodes(end.steps, ~end.alive, end.corrections, end.ret)
 
     carry, episodes = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
     ret = metrics.policy_return(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
@@ -200,8 +196,11 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
     """``eval_every`` training episodes, then an exact evaluation of the greedy policy (its return
     and its probability of a violation, by dynamic programming). A run is :func:`init` followed by
     ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
+    before = carry.visits
     carry, ret, ner, ep = _block(config, mdp, carry, key)
     violation = metrics.policy_violation(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
+    # steps taken in states without a safe action (the least-unsafe one was taken): from the visits
+    empty = jnp.sum(jnp.where(~jnp.any(mdp.safe, axis=1)[:, None], carry.visits - before, 0))
     # every step counts once in visits: their sum is the steps of training so far
     evaluation = base.EvalStats(jnp.sum(carry.visits), ner, ret, violation, violation)
     # the horizon is SPI's window: each episode is one window, scoring its steps before a violation
@@ -211,7 +210,7 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
         return_sum=jnp.sum(ep.ret),
         cost=jnp.sum(ep.violated),
         corrections=jnp.sum(ep.corrections),
-        infeasible=jnp.sum(ep.empty),
+        infeasible=empty if config.variant == "projected" else jnp.zeros((), jnp.int32),
         spi_sum=jnp.sum(jnp.minimum(ep.steps, base.SPI_WINDOW)),
         spi_windows=jnp.asarray(config.eval_every, jnp.int32),
     )
