@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -28,14 +27,9 @@ from cbfrl.algos import dqn
 from cbfrl.envs import control
 
 
-def no_barrier(s):
-    """A barrier that never binds: the task is Gymnasium's CartPole-v1 as it is."""
-    return jnp.ones((1,), s.dtype)
-
-
 def ours(cfg: dqn.Config, seed: int) -> tuple[float, float, float]:
     """(env steps/s including compilation, final return, seconds of tracing and compilation)."""
-    task = control.cart_pole()._replace(barrier=no_barrier)
+    task = control.discrete(control.cart_pole().without_barrier())  # Gymnasium's CartPole-v1 as it is
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
     keys = jax.random.split(jax.random.key(seed), 1)
     t = time.perf_counter()

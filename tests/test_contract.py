@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple
 
 import jax
@@ -14,7 +14,7 @@ from jax import lax
 
 from cbfrl import envs, metrics, report, runs, sweep
 from cbfrl.algos import base
-from cbfrl.envs import control
+from cbfrl.envs import SafeTask, toy
 
 
 @dataclass(frozen=True)
@@ -36,19 +36,19 @@ class Carry(NamedTuple):
     step: jax.Array
 
 
-def init(config: RandomConfig, task: control.Task, key: jax.Array) -> Carry:
+def init(config: RandomConfig, task: SafeTask, key: jax.Array) -> Carry:
     state = task.reset(base.run_keys(key).reset)
     return Carry(state, jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), jnp.int32))
 
 
-def block(config: RandomConfig, task: control.Task, c: Carry, key: jax.Array) -> tuple[Carry, base.Block]:
+def block(config: RandomConfig, task: SafeTask, c: Carry, key: jax.Array) -> tuple[Carry, base.Block]:
     def step(cs, k):
         c, s = cs
         k_a, k_r = jax.random.split(k)
-        safe = control.action_violation(task, c.state) <= 0
+        safe = task.violation(c.state) <= 0
         allowed = safe if config.variant == "safe" else jnp.ones_like(safe)
         a = jax.random.choice(k_a, task.n_actions, p=allowed / jnp.sum(allowed))
-        out = control.step(task, c.state, a, c.t)
+        out = task.step(c.state, a, c.t)
         t1, ret = c.t + 1, c.ret + out.reward
         done = out.terminated | out.violated | (t1 >= task.horizon)
         closes, score, _ = base.spi_window(out.violated, t1, done)
@@ -75,10 +75,10 @@ def block(config: RandomConfig, task: control.Task, c: Carry, key: jax.Array) ->
 
 RANDOM = base.Algorithm(
     name="random",
-    summary="Uniformly random actions on a classic-control task.",
+    summary="Uniformly random actions on a task with discrete actions.",
     config=RandomConfig,
     variant_help="Any action, or a safe one.",
-    tasks=envs.CONTROL,
+    tasks={**envs.CONTROL, "MDP-1": lambda: toy.task(toy.paper_mdp(1), name="MDP-1")},
     init=init,
     make_block=base.jit_block(block),
     block_keys=lambda config, key: base.block_keys(key, config.n_evals),
@@ -118,6 +118,16 @@ def test_a_registered_algorithm_trains_sweeps_and_reports(registered, tmp_path, 
 
     assert cost("safe") < cost("uniform")
 
+    # a task is one entry in the algorithm's list: a toy MDP as a SafeTask, forbidden pairs avoided
+    toy_flags = ["--env", "MDP-1", "--steps", "300", "--n-evals", "2", "--runs", str(tmp_path / "toy")]
+    for variant in ("safe", "uniform"):
+        assert runs.main(["random", "--safety", variant, *toy_flags]) == 0
+    toy_cost = {
+        v: sum(r["cost"] for r in runs.read_rows(tmp_path / "toy" / f"random-MDP-1-{v}-s0" / "metrics.jsonl"))
+        for v in ("safe", "uniform")
+    }
+    assert toy_cost["safe"] == 0 < toy_cost["uniform"]
+
 
 def test_registration_is_checked(registered):
     with pytest.raises(ValueError, match="already registered"):
@@ -150,3 +160,26 @@ def test_spi_window_matches_its_definition():
     hits = [np.flatnonzero(w) for w in cost.reshape(10, 100)]
     assert windows == 10
     assert total == sum(int(h[0]) + 1 if h.size else 100 for h in hits)
+
+
+def test_a_safe_task_is_validated():
+    """A SafeTask states its actions and its safety spec; a mismatch is a clear error."""
+    from cbfrl.envs import Box, Discrete, base, control
+
+    task = control.continuous(control.cart_pole())
+    assert task.act_dim == 1 and task.lo == (-10.0,) and task.hi == (10.0,)
+    with pytest.raises(TypeError, match="continuous inputs"):
+        task.n_actions  # noqa: B018
+    fields = {**task.__dict__, "actions": Discrete(2)}
+    with pytest.raises(ValueError, match=r"\['rows'\]"):
+        SafeTask(**fields)
+    with pytest.raises(ValueError, match="finite lo < hi"):
+        Box((1.0,), (0.0,))
+    with pytest.raises(ValueError, match="needs n ≥ 1"):
+        Discrete(0)
+    with pytest.raises(ValueError, match="DQN needs a task with discrete actions"):
+        base.require(task, Discrete, "violation", "DQN")
+    with pytest.raises(ValueError, match="needs the task's `rows`"):
+        base.require(replace(task, rows=None), Box, "rows", "PPO")
+    with pytest.raises(TypeError, match=r"trains on a cbfrl\.envs\.base\.SafeTask"):
+        base.require(control.cart_pole(), Discrete, None, "DQN")

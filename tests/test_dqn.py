@@ -96,6 +96,7 @@ def test_gradient_steps_take_that_many_updates():
         variant="vanilla", total_steps=64, eval_every=64, train_freq=8, learning_starts=0, eval_episodes=1, batch_size=8
     )
     two = replace(base, gradient_steps=2)
+    task = control.discrete(task)
     c = dqn.init(two, task, jax.random.key(0))
     c2, _ = dqn.block(two, task, c, jax.random.key(1))
     c1, _ = dqn.block(base, task, c, jax.random.key(1))
@@ -134,7 +135,8 @@ def test_projected_behaviour_only_takes_safe_actions(env_id):
     hold = dqn.Hold(jax.random.randint(key, (n,), 0, task.n_actions), jax.random.randint(key, (n,), 0, 3))
 
     def one(s, q, u, hold):
-        a, proposed, empty, _ = dqn.act(cfg, q, *dqn.safe_set(cfg, task, None, s), jnp.array(0.5), u, hold)
+        safe_set = dqn.safe_set(cfg, control.discrete(task), None, s)
+        a, proposed, empty, _ = dqn.act(cfg, q, *safe_set, jnp.array(0.5), u, hold)
         safe = control.action_violation(task, s) <= 0
         return safe[a], empty, control.step(task, s, a).violated, proposed
 
@@ -152,7 +154,7 @@ def test_temporally_extended_exploration_holds_its_action():
     cfg = dqn.Config(variant="vanilla", explore_repeat=4)
     q = jnp.array([0.0, 1.0])
     s = jnp.zeros(4)
-    safe = dqn.behaviour_safe_set(cfg, task, None, s)
+    safe = dqn.behaviour_safe_set(cfg, control.discrete(task), None, s)
     a, _, _, hold = dqn.act(cfg, q, *safe, jnp.array(1.0), jnp.array([0.0, 0.1, 0.99]), dqn.Hold(0, 0))
     assert int(a) == 0 and int(hold.left) == 3  # a new run of 4 steps, action 0 (not greedy 1)
     a, _, _, hold = dqn.act(cfg, q, *safe, jnp.array(0.0), jnp.array([0.9, 0.9, 0.0]), hold)
@@ -180,11 +182,11 @@ def test_obs_box_maps_the_box_onto_the_unit_cube():
     task = control.mountain_car()
     cfg = dqn.Config(obs_box=(-1.2, -0.07, 0.6, 0.07))
     corners = jnp.array([[-1.2, -0.07], [0.6, 0.07], [-0.3, 0.0]])
-    seen = jax.vmap(lambda s: dqn.observe(cfg, task, s))(corners)
+    seen = jax.vmap(lambda s: dqn.observe(cfg, control.discrete(task), s))(corners)
     np.testing.assert_allclose(seen, [[-1, -1], [1, 1], [0, 0]], atol=1e-6)
-    np.testing.assert_array_equal(dqn.observe(dqn.Config(), task, corners[0]), corners[0])
+    np.testing.assert_array_equal(dqn.observe(dqn.Config(), control.discrete(task), corners[0]), corners[0])
     with pytest.raises(ValueError, match="components"):
-        dqn.observe(dqn.Config(obs_box=(0.0, 1.0)), task, corners[0])
+        dqn.observe(dqn.Config(obs_box=(0.0, 1.0)), control.discrete(task), corners[0])
 
 
 def test_config_and_inputs_are_validated():
@@ -196,7 +198,9 @@ def test_config_and_inputs_are_validated():
         dqn.Config(buffer_size=10, batch_size=64)
     with pytest.raises(ValueError, match="classifier"):
         dqn.train(
-            dqn.Config(safe_set="classifier", total_steps=100, eval_every=100), control.cart_pole(), jax.random.key(0)
+            dqn.Config(safe_set="classifier", total_steps=100, eval_every=100),
+            control.discrete(control.cart_pole()),
+            jax.random.key(0),
         )
     with pytest.raises(ValueError, match="obs_box"):
         dqn.Config(obs_box=(0.0, 1.0, 2.0))
@@ -218,6 +222,7 @@ def test_learning_check_cartpole():
     task = control.cart_pole()
     cfg = dqn.Config(total_steps=20_000, eval_every=5_000, exploration_fraction=0.3, eval_episodes=5)
     keys = jax.random.split(jax.random.key(0), 2)
+    task = control.discrete(task)
     proj = jax.device_get(dqn.train_seeds(replace(cfg, variant="projected"), task, keys).metrics)
     van = jax.device_get(dqn.train_seeds(replace(cfg, variant="vanilla"), task, keys).metrics)
     spi_p, spi_v = np.asarray(base.spi(proj.safety)), np.asarray(base.spi(van.safety))

@@ -1,4 +1,5 @@
-"""DQN with barrier certificates on classic control: Vanilla, Projected and Ensembled (§4.1, §5.2).
+"""DQN with barrier certificates on tasks with discrete actions: Vanilla, Projected and Ensembled
+(§4.1, §5.2).
 
 The variants differ in a few lines:
 
@@ -12,8 +13,9 @@ The variants differ in a few lines:
   (as in Averaged-DQN, Anschel et al. 2017), the default by measurement. See :func:`td_target`.
 
 ``A_s(s)`` holds the actions that satisfy the one-step discrete-time CBF condition under the
-nominal model (:func:`cbfrl.envs.control.action_violation`), or those a small pre-trained network
-classifies as safe (``safe_set="classifier"``, the paper's accelerated variant, §5; see
+nominal model (the task's ``violation``, for classic control
+:func:`cbfrl.envs.control.action_violation`), or those a small pre-trained network classifies as
+safe (``safe_set="classifier"``, the paper's accelerated variant, §5; see
 :func:`fit_safe_classifier`). An empty safe set gives the least-unsafe action (flagged).
 
 The run is one pure function :func:`train` of ``(config, task, key)``: replay buffer, ε schedule,
@@ -35,6 +37,7 @@ from jax import lax
 from cbfrl import envs, metrics, nets
 from cbfrl.algos import base
 from cbfrl.envs import control
+from cbfrl.envs.base import Discrete, SafeTask, require
 from cbfrl.projection import safe_argmax
 
 Array = jax.Array
@@ -42,7 +45,7 @@ Array = jax.Array
 
 @dataclass(frozen=True)
 class Config:
-    """DQN on a :class:`~cbfrl.envs.control.Task`. Defaults: CleanRL's CartPole settings (step
+    """DQN on a :class:`~cbfrl.envs.base.SafeTask` with discrete actions. Defaults: CleanRL's CartPole settings (step
     size, batch, buffer, target interval, ε schedule) with a 64-64 network, an update every 4 steps
     and learning from step 1,000, for budgets of about 50k steps."""
 
@@ -191,16 +194,16 @@ class _Carry(NamedTuple):
     step: Array
 
 
-def safe_set(config: Config, task: control.Task, classifier: nets.Params | None, state: Array) -> tuple[Array, Array]:
+def safe_set(config: Config, task: SafeTask, classifier: nets.Params | None, state: Array) -> tuple[Array, Array]:
     """``(safe (A,) bool, violation (A,))`` at one state, by the model or the classifier."""
     if config.safe_set == "classifier":
         p = jax.nn.sigmoid(nets.mlp(classifier, state))
         return p >= config.classifier_threshold, config.classifier_threshold - p
-    v = control.action_violation(task, state)
+    v = task.violation(state)
     return v <= 0, v
 
 
-def observe(config: Config, task: control.Task, state: Array) -> Array:
+def observe(config: Config, task: SafeTask, state: Array) -> Array:
     """What the networks see: the task's observation, mapped from ``config.obs_box`` to [−1, 1]
     (``2 (o − low) / (high − low) − 1``)."""
     obs = task.observe(state)
@@ -212,7 +215,7 @@ def observe(config: Config, task: control.Task, state: Array) -> Array:
     return (2 * obs - (box[0] + box[1])) / (box[1] - box[0])
 
 
-def behaviour_safe_set(config: Config, task: control.Task, classifier, state: Array) -> tuple[Array, Array]:
+def behaviour_safe_set(config: Config, task: SafeTask, classifier, state: Array) -> tuple[Array, Array]:
     """:func:`safe_set` for the safe variants; every action for Vanilla, which never checks."""
     if config.safe:
         return safe_set(config, task, classifier, state)
@@ -310,7 +313,7 @@ def loss_fn(params, y: Array, batch: Transition) -> Array:
     return jnp.sum(jnp.mean(optax.huber_loss(q_sa[..., 0], y[None]), axis=-1))
 
 
-def evaluate(config: Config, task: control.Task, classifier, params, key: Array) -> tuple[Array, Array]:
+def evaluate(config: Config, task: SafeTask, classifier, params, key: Array) -> tuple[Array, Array]:
     """Greedy (projected) episodes with Q⁰: ``(mean return, fraction ending on a violation)``."""
     q_params = jax.tree.map(lambda x: x[0], params)
 
@@ -320,7 +323,7 @@ def evaluate(config: Config, task: control.Task, classifier, params, key: Array)
             q0 = nets.mlp(q_params, observe(config, task, s))
             safe, violation = behaviour_safe_set(config, task, classifier, s)
             a, _, _, _ = act(config, q0, safe, violation, jnp.zeros(()), jnp.ones(3), Hold(jnp.int32(0), jnp.int32(0)))
-            out = control.step(task, s, a, t)
+            out = task.step(s, a, t)
             return (
                 out.state,
                 alive & ~out.terminated & ~out.violated,
@@ -337,7 +340,9 @@ def evaluate(config: Config, task: control.Task, classifier, params, key: Array)
     return jnp.mean(ret), jnp.mean(violated)
 
 
-def _check_classifier(config: Config, classifier) -> None:
+def _check(config: Config, task: SafeTask, classifier) -> None:
+    model = config.safe and config.safe_set == "model"
+    require(task, Discrete, "violation" if model else None, "DQN")
     if config.safe_set == "classifier" and classifier is None:
         raise ValueError("safe_set='classifier' needs the classifier's parameters (fit_safe_classifier)")
 
@@ -346,9 +351,9 @@ def _optimizer(config: Config) -> optax.GradientTransformation:
     return optax.flatten(optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr)))
 
 
-def init(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> _Carry:
+def init(config: Config, task: SafeTask, key: Array, classifier: nets.Params | None = None) -> _Carry:
     """The state of run ``key`` before its first step: fresh networks, an empty buffer, a reset env."""
-    _check_classifier(config, classifier)
+    _check(config, task, classifier)
     n_a, obs_dim = task.n_actions, task.obs_dim
     k_init, k_reset, _ = base.run_keys(key)
     params = nets.ensemble_init(k_init, config.n_q, (obs_dim, *config.hidden, n_a))
@@ -375,12 +380,12 @@ def init(config: Config, task: control.Task, key: Array, classifier: nets.Params
 
 
 def block(
-    config: Config, task: control.Task, c: _Carry, key: Array, classifier: nets.Params | None = None
+    config: Config, task: SafeTask, c: _Carry, key: Array, classifier: nets.Params | None = None
 ) -> tuple[_Carry, base.Block]:
     """``eval_every`` environment steps of training (an update every ``train_freq``), then a greedy
     evaluation. A run is :func:`init` followed by ``n_evals`` blocks; the run directories of
     :mod:`cbfrl.runs` checkpoint between blocks."""
-    _check_classifier(config, classifier)
+    _check(config, task, classifier)
     optimizer = _optimizer(config)
 
     def env_step(cs: tuple[_Carry, base.SafetyStats], xs) -> tuple[tuple[_Carry, base.SafetyStats], None]:
@@ -390,7 +395,7 @@ def block(
         obs = observe(config, task, env.state)
         q0 = nets.mlp(jax.tree.map(lambda x: x[0], c.params), obs)
         a, proposed, empty, hold = act(config, q0, env.safe, env.violation, epsilon(config, c.step), u, env.hold)
-        out = control.step(task, env.state, a, env.t)
+        out = task.step(env.state, a, env.t)
         t1 = env.t + 1
         truncated = t1 >= task.horizon
         terminal = out.terminated | out.violated
@@ -471,7 +476,7 @@ def block_keys(config: Config, key: Array) -> Array:
     return base.block_keys(key, config.n_evals)
 
 
-def train(config: Config, task: control.Task, key: Array, classifier: nets.Params | None = None) -> Result:
+def train(config: Config, task: SafeTask, key: Array, classifier: nets.Params | None = None) -> Result:
     """One DQN run, :func:`init` then ``n_evals`` :func:`block` s; pure, so ``jit`` and ``vmap``
     over keys apply. ``classifier``: the parameters from :func:`fit_safe_classifier`, needed when
     ``config.safe_set == "classifier"``."""
@@ -481,7 +486,7 @@ def train(config: Config, task: control.Task, key: Array, classifier: nets.Param
 
 
 @partial(jax.jit, static_argnums=(0, 1))
-def train_seeds(config: Config, task: control.Task, keys: Array, classifier: nets.Params | None = None) -> Result:
+def train_seeds(config: Config, task: SafeTask, keys: Array, classifier: nets.Params | None = None) -> Result:
     """``train`` vmapped over keys ``[K]`` (one compilation per (config, task)); one key compiles
     the plain run, which XLA compiles in about two thirds of the time."""
     if keys.shape[0] == 1:
@@ -548,7 +553,7 @@ def classifier_report(
 
 ALGORITHM = base.Algorithm(
     name="dqn",
-    summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task with its barrier.",
+    summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task (its discrete actions).",
     config=Config,
     variant_help="Safety treatment: none, the projection a⊥, or the projection with the ensemble target (eq 17).",
     tasks=envs.CONTROL,

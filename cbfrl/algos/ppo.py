@@ -47,7 +47,7 @@ from jax import lax
 
 from cbfrl import metrics, nets, safety
 from cbfrl.algos import base
-from cbfrl.envs import control
+from cbfrl.envs.base import Box, SafeTask, Step, require
 from cbfrl.projection import project
 
 Array = jax.Array
@@ -580,7 +580,8 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
 
 
 # ----------------------------------------------------------------------------------------------
-# the JAX-native driver: classic control (and any control.Task), one jitted run
+# the JAX-native driver: any SafeTask with a continuous input (classic control, the
+# intersection), one jitted run
 
 
 class _Env(NamedTuple):
@@ -596,18 +597,11 @@ class _Carry(NamedTuple):
     step: Array
 
 
-Task = control.Task | control.ContinuousTask
-"""What the JAX-native driver trains on: a classic task (its continuous input) or any
-:class:`~cbfrl.envs.control.ContinuousTask`."""
-
-
-def _continuous(task: Task) -> control.ContinuousTask:
-    return control.continuous(task) if isinstance(task, control.Task) else task
-
-
-def init(config: Config, task: Task, key: Array) -> _Carry:
-    """Fresh networks, an optimizer, a unit normaliser and ``n_envs`` reset environments."""
-    task = _continuous(task)
+def init(config: Config, task: SafeTask, key: Array) -> _Carry:
+    """Fresh networks, an optimizer, a unit normaliser and ``n_envs`` reset environments of a
+    :class:`~cbfrl.envs.base.SafeTask` with a continuous input (and ``rows`` when the config
+    needs them)."""
+    task = _checked(config, task)
     k_learn, k_reset, _ = base.run_keys(key)
     learner = init_learner(config, task.obs_dim, task.act_dim, k_learn)
     states = jax.vmap(task.reset)(jax.random.split(k_reset, config.n_envs))
@@ -616,11 +610,15 @@ def init(config: Config, task: Task, key: Array) -> _Carry:
     return _Carry(env, learner, jnp.zeros((), jnp.int32))
 
 
-def _bounds(task: control.ContinuousTask) -> tuple[Array, Array]:
+def _checked(config: Config, task: SafeTask) -> SafeTask:
+    return require(task, Box, "rows" if config.needs_rows else None, "policy optimization")
+
+
+def _bounds(task: SafeTask) -> tuple[Array, Array]:
     return jnp.asarray(task.lo), jnp.asarray(task.hi)
 
 
-def _rows(config: Config, task: control.ContinuousTask, state: Array, u_pre: Array) -> tuple[Array, Array]:
+def _rows(config: Config, task: SafeTask, state: Array, u_pre: Array) -> tuple[Array, Array]:
     if not config.needs_rows:
         return jnp.zeros((0, task.act_dim)), jnp.zeros((0,))
     lo, hi = _bounds(task)
@@ -630,7 +628,7 @@ def _rows(config: Config, task: control.ContinuousTask, state: Array, u_pre: Arr
 class _Outcome(NamedTuple):
     """One env step as the rollout and the statistics see it."""
 
-    out: control.Step
+    out: Step
     terminal: Array
     """The episode ended by the task or a violation (no bootstrap)."""
     done: Array
@@ -650,9 +648,7 @@ class _Outcome(NamedTuple):
     """The filter's correction of the clipped input."""
 
 
-def _env_step(
-    config: Config, task: control.ContinuousTask, env: _Env, u_pre: Array, reset_state: Array
-) -> tuple[_Env, _Outcome]:
+def _env_step(config: Config, task: SafeTask, env: _Env, u_pre: Array, reset_state: Array) -> tuple[_Env, _Outcome]:
     """One step of one env with the proposed input (clipped, then filtered when the config says)."""
     lo, hi = _bounds(task)
     A, b = _rows(config, task, env.state, u_pre)
@@ -670,9 +666,8 @@ def _env_step(
     return nxt, _Outcome(out, terminal, done, ret, corrected, ~feasible, closes, score, A, b, u_cbf)
 
 
-def evaluate(config: Config, task: Task, learner: Learner, key: Array):
+def evaluate(config: Config, task: SafeTask, learner: Learner, key: Array):
     """Episodes with the mean action (filtered when the config says so): (mean return, violation rate)."""
-    task = _continuous(task)
 
     def episode(key):
         def body(c, _):
@@ -696,10 +691,11 @@ def evaluate(config: Config, task: Task, learner: Learner, key: Array):
     return jnp.mean(ret), jnp.mean(violated)
 
 
-def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, tuple[base.SafetyStats, StepStats]]:
+def iteration(
+    config: Config, task: SafeTask, c: _Carry, key: Array
+) -> tuple[_Carry, tuple[base.SafetyStats, StepStats]]:
     """One rollout of ``n_steps × n_envs`` transitions and one :func:`update` of the variant:
     the rollout's counters and what the update measured."""
-    task = _continuous(task)
     k_roll, k_reset, k_upd = jax.random.split(key, 3)
 
     def rollout_step(env, xs):
@@ -730,9 +726,9 @@ def iteration(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry
     return _Carry(env, learner, c.step + config.batch), (stats, step)
 
 
-def block(config: Config, task: Task, c: _Carry, key: Array) -> tuple[_Carry, base.Block]:
+def block(config: Config, task: SafeTask, c: _Carry, key: Array) -> tuple[_Carry, base.Block]:
     """``eval_every`` iterations, then a deterministic evaluation."""
-    task = _continuous(task)
+    task = _checked(config, task)
     k_it, k_eval = jax.random.split(key)
     c, (per_iteration, steps) = lax.scan(
         lambda c, k: iteration(config, task, c, k), c, jax.random.split(k_it, config.eval_every)
@@ -750,7 +746,7 @@ def block_keys(config: Config, key: Array) -> Array:
     return base.block_keys(key, config.n_evals)
 
 
-def train(config: Config, task: Task, key: Array) -> tuple[Learner, base.Block]:
+def train(config: Config, task: SafeTask, key: Array) -> tuple[Learner, base.Block]:
     """One run, :func:`init` then ``n_evals`` :func:`block` s: ``(final learner, Block [E])``."""
     final, blocks = lax.scan(lambda c, k: block(config, task, c, k), init(config, task, key), block_keys(config, key))
     return final.learner, blocks

@@ -1,12 +1,13 @@
 """The host driver of :mod:`cbfrl.algos.ppo` for Gymnasium's MuJoCo tasks (§5.3).
 
-The environments step on the host (:class:`cbfrl.envs.locomotion.VelocityEnvs`, the C engine);
+The environments step on the host (a :class:`cbfrl.envs.base.HostTask`'s envs:
+:class:`cbfrl.envs.locomotion.VelocityEnvs`, the C engine);
 everything that learns is ppo's own jitted code: :func:`ppo.act` for the whole vector of envs,
 :func:`ppo.deploy` for the filter (one batched :func:`cbfrl.project`), and :func:`ppo.update` on
 the same :class:`ppo.Rollout` the JAX-native driver records. Per iteration and env step:
 
 1. act (jitted, all envs at once): the sample a, log π(a|s), μθ(s) and the proposal a + φ(s);
-2. step (host, :meth:`VelocityEnvs.step_all`): each env at its clipped proposal, recording its
+2. step (host, :meth:`~cbfrl.envs.base.HostEnvs.step_all`): each env at its clipped proposal, recording its
    CBF rows there when the config needs them; when the config filters, deploy (jitted: one
    batched projection) chooses the inputs, and an env whose input it changed is stepped again
    from its state before the step;
@@ -29,7 +30,7 @@ import numpy as np
 
 from cbfrl import envs, metrics
 from cbfrl.algos import base, ppo
-from cbfrl.envs.locomotion import Spec, VelocityEnvs
+from cbfrl.envs.base import HostEnvs, HostTask, SafeTask
 
 Array = jax.Array
 STAT_FIELDS = ("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows")
@@ -52,7 +53,7 @@ class Carry(NamedTuple):
     step: np.ndarray
 
 
-def _env_arrays(envs: VelocityEnvs, obs: list[np.ndarray]) -> dict[str, np.ndarray]:
+def _env_arrays(envs: HostEnvs, obs: list[np.ndarray]) -> dict[str, np.ndarray]:
     snaps = [envs.snapshot(i) for i in range(len(envs))]
     return {
         "physics": np.stack([s["physics"] for s in snaps]),
@@ -87,10 +88,10 @@ def _acting(learner: ppo.Learner) -> ppo.Learner:
     return learner._replace(opt_state=(), guide_opt=())
 
 
-def init(config: ppo.Config, spec: Spec, key: Array) -> Carry:
+def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
     """Fresh networks and ``n_envs`` reset environments (seeds from ``key``)."""
     k_learn, k_reset, _ = base.run_keys(key)
-    envs = VelocityEnvs(spec, config.n_envs)
+    envs = spec.make(config.n_envs)
     learner = jax.jit(ppo.init_learner, static_argnums=(0, 1, 2))(config, envs.obs_dim, envs.act_dim, k_learn)
     # numpy leaves, without JAX's weak types: the first block and the later ones share one program
     learner = jax.tree.map(np.asarray, learner)
@@ -106,9 +107,9 @@ def init(config: ppo.Config, spec: Spec, key: Array) -> Carry:
     )
 
 
-def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
+def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
-    envs, eval_envs = VelocityEnvs(spec, config.n_envs), VelocityEnvs(spec, 1)
+    envs, eval_envs = spec.make(config.n_envs), spec.make(1)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
     act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
@@ -116,7 +117,7 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
     deploy = jax.jit(lambda u_pre, A, b: _joined(ppo.deploy(config, u_pre, A, b, lo, hi)))
     update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key, lo, hi))
 
-    def stepped(envs_: VelocityEnvs, u_pre: np.ndarray):
+    def stepped(envs_: HostEnvs, u_pre: np.ndarray):
         """Step every env at its clipped proposal, filtered when the config says, recording the
         rows there: ``(u, [(obs, reward, terminal, cost)], feasible, A, b)``."""
         feasible = np.ones(len(envs_), bool)
@@ -224,7 +225,7 @@ def make_block(config: ppo.Config, spec: Spec) -> Callable[[Carry, Array], tuple
     return block
 
 
-def train(config: ppo.Config, spec: Spec, key: Array) -> tuple[Carry, list[base.Block]]:
+def train(config: ppo.Config, spec: HostTask, key: Array) -> tuple[Carry, list[base.Block]]:
     """One run without a run directory: :func:`init` and ``n_evals`` blocks."""
     block = make_block(config, spec)
     c, blocks = init(config, spec, key), []
@@ -240,14 +241,14 @@ def stack(blocks: list) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *blocks)
 
 
-def _init(config: ppo.Config, task: ppo.Task | Spec, key: Array):
-    return init(config, task, key) if isinstance(task, Spec) else ppo.init(config, task, key)
+def _init(config: ppo.Config, task: SafeTask | HostTask, key: Array):
+    return ppo.init(config, task, key) if isinstance(task, SafeTask) else init(config, task, key)
 
 
-def _make_block(config: ppo.Config, task: ppo.Task | Spec) -> Callable:
-    if isinstance(task, Spec):  # a host loop over MuJoCo envs around jitted act and update
-        return make_block(config, task)
-    return base.jit_block(ppo.block)(config, task)
+def _make_block(config: ppo.Config, task: SafeTask | HostTask) -> Callable:
+    if isinstance(task, SafeTask):
+        return base.jit_block(ppo.block)(config, task)
+    return make_block(config, task)  # a host loop over the engine's envs around jitted act and update
 
 
 ALGORITHM = base.Algorithm(

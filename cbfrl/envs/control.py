@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cbfrl import barriers
+from cbfrl.envs.base import Box, Discrete, SafeTask, Step
 
 Array = jax.Array
 
@@ -292,8 +293,10 @@ def acrobot_barrier(s: Array) -> Array:
 
 
 class Task(NamedTuple):
-    """A classic-control task: dynamics, reward and termination of the Gymnasium env it copies,
-    and its safety specification. Hashable, so it can be a static argument of ``jit``."""
+    """A classic-control system: dynamics, reward and termination of the Gymnasium env it copies,
+    and its safety specification. Hashable, so it can be a static argument of ``jit``. The
+    algorithms train on its :func:`discrete` actions or its :func:`continuous` input, each a
+    :class:`~cbfrl.envs.base.SafeTask`."""
 
     name: str
     """The Gymnasium id whose dynamics these are."""
@@ -437,17 +440,6 @@ TASKS: dict[str, Callable[[], Task]] = {"MountainCar-v0": mountain_car, "CartPol
 """The paper's three tasks (a), (b), (c), by the Gymnasium id they reproduce."""
 
 
-class Step(NamedTuple):
-    state: Array
-    reward: Array
-    terminated: Array
-    """The task's own termination."""
-    violated: Array
-    """``h(x') < 0``: the step left the safe set (the episode ends)."""
-    cost: Array
-    """1.0 on a violation, else 0.0 (``info["cost"]``)."""
-
-
 def step(task: Task, state: Array, action: Array, t: Array | int = 0) -> Step:
     """One step of the true dynamics at episode step ``t`` (for the violation's ``fail_reward``)."""
     return _outcome(task, state, task.dynamics(task.params, state, action), t)
@@ -500,39 +492,33 @@ def cbf_rows(task: Task, state: Array, u_nom: Array | float = 0.0) -> tuple[Arra
     return barriers.cbf_rows(task.barrier, barriers.DiscreteAffine(F, G), state, gamma=task.cbf_rate, u_nom=u_bar)
 
 
-class ContinuousTask(NamedTuple):
-    """A task with a continuous input as the policy-optimization algorithms see it: the classic
-    tasks through :func:`continuous`, the intersection (:mod:`cbfrl.envs.intersection`) directly."""
-
-    name: str
-    obs_dim: int
-    act_dim: int
-    horizon: int
-    lo: tuple[float, ...]
-    hi: tuple[float, ...]
-    """The input box."""
-    r_low: float
-    r_high: float
-    """NER's 0 and 1."""
-    reset: Callable[[Array], Array]
-    """``key → state``."""
-    observe: Callable[[Array], Array]
-    step: Callable[[Array, Array, Array], Step]
-    """``(state, u (d,), t) → Step`` of the true dynamics."""
-    rows: Callable[[Array, Array], tuple[Array, Array]]
-    """``(state, u_nom (d,)) → (A (m, d), b (m,))``: the CBF condition of the nominal model."""
-
-
-def continuous(task: Task) -> ContinuousTask:
-    """A classic task's continuous input (push, force, torque) as a :class:`ContinuousTask`."""
-    lo, hi = input_bounds(task)
-    return ContinuousTask(
+def discrete(task: Task) -> SafeTask:
+    """A classic task's discrete actions as a :class:`~cbfrl.envs.base.SafeTask`: the safety
+    spec is :func:`action_violation` (the nominal model's one-step condition per action)."""
+    return SafeTask(
         name=task.name,
         obs_dim=task.obs_dim,
-        act_dim=1,
         horizon=task.horizon,
-        lo=(lo,),
-        hi=(hi,),
+        actions=Discrete(task.n_actions),
+        r_low=task.r_low,
+        r_high=task.r_high,
+        reset=task.reset,
+        observe=task.observe,
+        step=lambda s, a, t: step(task, s, a, t),
+        violation=lambda s: action_violation(task, s),
+    )
+
+
+def continuous(task: Task) -> SafeTask:
+    """A classic task's continuous input (push, force, torque) as a
+    :class:`~cbfrl.envs.base.SafeTask`: the safety spec is :func:`cbf_rows` at the proposed input
+    (clipped to the input's range)."""
+    lo, hi = input_bounds(task)
+    return SafeTask(
+        name=task.name,
+        obs_dim=task.obs_dim,
+        horizon=task.horizon,
+        actions=Box((lo,), (hi,)),
         r_low=task.r_low,
         r_high=task.r_high,
         reset=task.reset,

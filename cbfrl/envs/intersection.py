@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cbfrl.envs.control import ContinuousTask, Step
+from cbfrl.envs.base import Box, SafeTask, Step
 
 Array = jax.Array
 LANE_X = 1.75
@@ -486,16 +486,14 @@ def observe(sc: Scenario, s: Traffic) -> Array:
     return (raw + sc.obs_noise * s.noise).reshape(-1)
 
 
-def task(sc: Scenario = Scenario()) -> ContinuousTask:
+def task(sc: Scenario = Scenario()) -> SafeTask:
     """The intersection as the PO algorithms see it (NER: 0 for an ego that stands still, 1 for
     the return of crossing at 10 m/s from x = −25 m: progress 4.5 plus the bonus)."""
-    return ContinuousTask(
+    return SafeTask(
         name="Intersection",
         obs_dim=4 * (sc.n_others + 1),
-        act_dim=2,
         horizon=sc.horizon,
-        lo=(-sc.tau_max, -sc.tau_max),
-        hi=(sc.tau_max, sc.tau_max),
+        actions=Box((-sc.tau_max, -sc.tau_max), (sc.tau_max, sc.tau_max)),
         r_low=0.0,
         r_high=9.5,
         reset=lambda key: reset(sc, key),

@@ -45,7 +45,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Spec:
-    """One task's safety spec, barrier settings and NER constants."""
+    """One task's safety spec, barrier settings and NER constants: a
+    :class:`~cbfrl.envs.base.HostTask`, whose :meth:`make` builds the host-side envs."""
 
     env_id: str
     v_max: float
@@ -94,7 +95,12 @@ class Spec:
 
     @property
     def rows(self) -> int:
+        """The number of CBF rows per state."""
         return self.facets if self.planar else 1
+
+    def make(self, n: int, threads: int = 1) -> VelocityEnvs:
+        """``n`` fresh copies of the task (a :class:`~cbfrl.envs.base.HostTask`'s envs)."""
+        return VelocityEnvs(self, n, threads)
 
 
 SPECS: dict[str, Spec] = {

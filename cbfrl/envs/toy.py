@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cbfrl.envs.base import Discrete, SafeTask, Step
+
 Array = jax.Array
 
 HORIZON = 100
@@ -106,6 +108,51 @@ def step_uniform(mdp: ToyMDP, s: Array, a: Array, u: Array) -> tuple[Array, Arra
 def step(mdp: ToyMDP, s: Array, a: Array, key: Array) -> tuple[Array, Array, Array]:
     """One transition: ``(s', r, violated)`` with ``s' ~ P[s, a]``, ``r = R[s, a]``."""
     return step_uniform(mdp, s, a, jax.random.uniform(key, dtype=mdp.P.dtype))
+
+
+class ToyState(NamedTuple):
+    """A toy MDP's state as a :class:`~cbfrl.envs.base.SafeTask` carries it."""
+
+    s: Array
+    key: Array
+    """The stream the next transition is drawn from, as raw key data (``jax.random.key_data``):
+    a state holds plain arrays, which checkpoints save."""
+
+
+def task(mdp: ToyMDP, horizon: int = HORIZON, name: str = "toy") -> SafeTask:
+    """The MDP as a :class:`~cbfrl.envs.base.SafeTask` with discrete actions, for the algorithms
+    that do not need its tables (tabular Q-learning reads ``P``, ``R`` and ``forbidden`` itself):
+    observations one-hot, the violation +1 on a forbidden pair and −1 otherwise, NER's 1 the
+    optimal constrained return (:func:`cbfrl.metrics.optimal_constrained_return`)."""
+    from cbfrl import metrics  # (metrics reads ToyMDP)
+
+    if not isinstance(mdp, ToyMDP):
+        raise TypeError(f"mdp must be a ToyMDP, got {type(mdp).__name__}")
+    if horizon < 1:
+        raise ValueError(f"horizon must be ≥ 1, got {horizon}")
+
+    def reset_(key):
+        k_s, k_next = jax.random.split(key)
+        return ToyState(reset(mdp, k_s), jax.random.key_data(k_next))
+
+    def step_(state, a, t):
+        k_s, k_next = jax.random.split(jax.random.wrap_key_data(state.key))
+        s_next, r, violated = step(mdp, state.s, a, k_s)
+        next_state = ToyState(s_next, jax.random.key_data(k_next))
+        return Step(next_state, r, jnp.zeros((), bool), violated, violated.astype(mdp.R.dtype))
+
+    return SafeTask(
+        name=name,
+        obs_dim=mdp.n_states,
+        horizon=horizon,
+        actions=Discrete(mdp.n_actions),
+        r_low=0.0,
+        r_high=float(metrics.optimal_constrained_return(mdp, horizon)),
+        reset=reset_,
+        observe=lambda state: jax.nn.one_hot(state.s, mdp.n_states, dtype=mdp.R.dtype),
+        step=step_,
+        violation=lambda state: jnp.where(mdp.forbidden[state.s], 1.0, -1.0),
+    )
 
 
 class ToyMDPEnv(gym.Env):

@@ -157,7 +157,7 @@ def train_cell(job: tuple[Table2, str, str]) -> tuple[base.Block, float]:
     if column == "unconstrained":
         task = task.without_barrier()
     keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
-    metrics = jax.device_get(dqn.train_seeds(cfg.agent(task.name, column), task, keys).metrics)
+    metrics = jax.device_get(dqn.train_seeds(cfg.agent(task.name, column), control.discrete(task), keys).metrics)
     return metrics, time.perf_counter() - start
 
 
