@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 import math
-from functools import reduce
+from functools import partial, reduce
 from typing import NamedTuple
 
 import jax
@@ -134,8 +134,10 @@ def _stored(keep, fn, *args):
     fusion boundary XLA cannot see through (``optimization_barrier`` is dropped on CPU). The
     stage is named after ``fn`` in the compiled program, for profiles."""
 
+    name = (fn.func if isinstance(fn, partial) else fn).__name__.lstrip("_")
+
     def stage(*args):
-        with jax.named_scope(f"stage_{fn.__name__}"):
+        with jax.named_scope(f"stage_{name}"):
             return fn(*args)
 
     return lax.cond(keep, stage, stage, *args)
@@ -182,7 +184,7 @@ def _gi_run(consts: _GIConsts, s: _GIState, boxed: bool, max_iter: int, compact:
     B = consts.tol.shape[0]
     sub = B // COMPACT
     nested = compact and sub >= MIN_COMPACT
-    body = _gi_body(consts, boxed)
+    body = partial(_gi_step, consts, boxed)
 
     def go_on(s):
         live = jnp.sum(~s.done)
@@ -204,132 +206,144 @@ def _gi_run(consts: _GIConsts, s: _GIState, boxed: bool, max_iter: int, compact:
     return lax.cond((live > 0) & (live <= sub) & (s.it < max_iter), shrink, lambda s: s, s)
 
 
-def _gi_body(consts: _GIConsts, boxed: bool):
-    """One step of :func:`_gi_solve` for the batch of ``consts``."""
-    C, b, lo, hi, tol = consts
-    m, d, B = C.shape
-    dtype = tol.dtype
-    eps = jnp.finfo(dtype).eps
-    # ‖z‖² (squared sine of the angle to the active rows' span) below this counts as dependent:
+def _eps(c: _GIConsts):
+    return jnp.finfo(c.tol.dtype).eps
+
+
+def _tolerance(c: _GIConsts, u):
+    """The violation tolerance at iterate u: 1000 ulps of its magnitude, at least the floor
+    ``c.tol`` (from û). A row that binds at u has ``|e_j| ≤ ‖u‖``, so u's magnitude bounds the
+    rounding of every decision that matters; a scale from all right-hand sides (a far, irrelevant
+    row with a large b) would let float32 accept box violations of whole units."""
+    d = c.C.shape[1]
+    return jnp.maximum(c.tol, TOLERANCES.ulps * _eps(c) * (1 + math.sqrt(d) * _argmax0(jnp.abs(u))[0]))
+
+
+def _violations(c: _GIConsts, boxed: bool, u):
+    """Every row's violation at u, ``(m [+ 2d], B)``."""
+    viol = _sum(c.C * u[None], axis=1) - c.b
+    return jnp.concatenate([viol, u - c.hi, c.lo - u]) if boxed else viol
+
+
+def _select(viol, p_old, tol):
+    """The row to add: the pending one, else the most violated (with a convergence flag)."""
+    best, p_new = _argmax0(viol)
+    pending = p_old >= 0
+    return jnp.where(pending, p_old, p_new), ~pending & (best <= tol), best
+
+
+def _gather(c: _GIConsts, boxed: bool, p):
+    """Normal n and right-hand side of row p (a gather: 4x faster than a one-hot sum)."""
+    m, d, _ = c.C.shape
+    row = jnp.minimum(p, m - 1)
+    n, b_p = _take0(c.C, row), _take0(c.b, row)
+    if boxed:
+        slots = jnp.arange(d)[:, None]
+        up, down = p[None] == m + slots, p[None] == m + d + slots
+        dtype = c.tol.dtype
+        n = jnp.where(p >= m, up.astype(dtype) - down.astype(dtype), n)
+        b_p = jnp.where(p >= m, _sum(jnp.where(up, c.hi, 0) - jnp.where(down, c.lo, 0), axis=0), b_p)
+    return n, b_p
+
+
+def _dot_n(N, n, u, b_p):
+    """v = N n and the violation of row p."""
+    return _sum(N * n[None], axis=1), _sum(n * u, axis=0) - b_p
+
+
+def _solve_r(G, v):
+    return _sum(G * v[None], axis=1)
+
+
+def _null_z(N, n, r):
+    z = n - _sum(N * r[:, None], axis=0)
+    return z, _sum(z * z, axis=0)
+
+
+def _steplength(c: _GIConsts, used, lam, done, r, zz, viol_p, converged, worst, tol):
+    """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
+    _, d, B = c.C.shape
+    eps, dtype = _eps(c), c.tol.dtype
+    # ‖z‖² (squared sine of the angle to the active rows' span) below √eps counts as dependent:
     # adding a nearly dependent row would make G⁻¹ ill-conditioned, and later rank-1 downdates
     # would then cancel catastrophically
-    zz_min = jnp.sqrt(eps)
+    independent = zz > jnp.sqrt(eps)
+    t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
+    blocking = used & (r > TOLERANCES.blocking * eps)
+    ratio = jnp.where(blocking, lam / jnp.where(blocking, r, 1), jnp.inf)
+    # the first slot with the least ratio; the first free slot (the last one if none is free)
+    t_part, k_drop = jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32)
+    free = jnp.full((B,), d - 1, jnp.int32)
+    for k in reversed(range(d)):
+        smaller = ratio[k] <= t_part
+        t_part = jnp.where(smaller, ratio[k], t_part)
+        k_drop = jnp.where(smaller, k, k_drop)
+        free = jnp.where(used[k], free, k)
+    t = jnp.minimum(t_full, t_part)
+    live = ~done & ~converged
+    # z = 0 and no multiplier can shrink: infeasible, unless every violation is at rounding
+    # level (a row dependent on the active ones, e.g. the second half of an equality slab,
+    # that the drift of the iterate pushed just past the tolerance)
+    stuck = live & jnp.isinf(t)
+    # (1e7 ulps of the scale in float64; in float32 that would be the whole scale, so there
+    # at most √eps of it)
+    noise = jnp.minimum(TOLERANCES.noise * tol, jnp.sqrt(eps) * tol / (TOLERANCES.ulps * eps))
+    converged = converged | (stuck & (worst <= noise))
+    stuck = stuck & ~converged
+    move = live & ~stuck & ~converged
+    add = move & (t_full <= t_part)
+    return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck, converged
+
+
+def _column(G, slot):
+    """Column ``G⁻¹[:, k]`` of the changing slot k (its row: G is exactly symmetric, since every
+    update is a symmetric rank-1 term), and its diagonal entry."""
+    g = _take0(G, slot)
+    return g, _take0(g, slot)
+
+
+def _update(s: _GIState, k: _Step) -> _GIState:
+    """The iterate after step ``k``: u moved, G⁻¹ and the active rows updated by one rank-1 term."""
+    d, B = s.u.shape
     slots = jnp.arange(d)[:, None]
+    drop = k.move & ~k.add
+    hit = (k.slot == slots) & k.move
+    lam_p = s.lam_p + k.t
+    # add: G⁻¹ += w wᵀ/‖z‖² with w = r − e_f; drop: G⁻¹ −= g gᵀ / g_kk. One rank-1 form.
+    w = jnp.where(k.add, k.r - hit, k.g)
+    coef = jnp.where(k.move, 1 / jnp.where(k.add, k.zz, jnp.where(k.move, -k.g_kk, 1)), 0)
+    cleared = hit & drop  # keep a dropped row and column exactly 0
+    # the changing slot is written in place (a scatter; out of range, so dropped, where nothing
+    # moves) rather than all of N rewritten
+    at = jnp.where(k.move, k.slot, d), jnp.arange(B)
+    return s._replace(
+        u=s.u - k.t * k.z,
+        G=jnp.where(cleared[:, None] | cleared[None], 0, s.G + w[:, None] * w[None] * coef),
+        N=s.N.at[at[0], :, at[1]].set(jnp.where(k.add, k.n, 0).T, mode="drop"),
+        b_act=s.b_act.at[at].set(jnp.where(k.add, k.b_p, 0), mode="drop"),
+        lam=jnp.where(hit, jnp.where(k.add, lam_p, 0), s.lam - k.t * k.r),
+        used=jnp.where(hit, k.add, s.used),
+        p=jnp.where(drop, k.p, -1).astype(jnp.int32),
+        lam_p=jnp.where(drop, lam_p, 0),
+    )
 
-    def tolerance(u):
-        """The violation tolerance at iterate u: 1000 ulps of its magnitude, at least the floor
-        ``consts.tol`` (from û). A row that binds at u has ``|e_j| ≤ ‖u‖``, so u's magnitude bounds
-        the rounding of every decision that matters; a scale from all right-hand sides (a far,
-        irrelevant row with a large b) would let float32 accept box violations of whole units."""
-        return jnp.maximum(tol, TOLERANCES.ulps * eps * (1 + math.sqrt(d) * _argmax0(jnp.abs(u))[0]))
 
-    def violations(u):
-        """Every row's violation at u, ``(m [+ 2d], B)``."""
-        viol = _sum(C * u[None], axis=1) - b
-        return jnp.concatenate([viol, u - hi, lo - u]) if boxed else viol
-
-    def select(viol, p_old, tol):
-        """The row to add: the pending one, else the most violated (with a convergence flag)."""
-        best, p_new = _argmax0(viol)
-        pending = p_old >= 0
-        return jnp.where(pending, p_old, p_new), ~pending & (best <= tol), best
-
-    def gather(p):
-        """Normal n and right-hand side of row p (a gather: 4x faster than a one-hot sum)."""
-        row = jnp.minimum(p, m - 1)
-        n, b_p = _take0(C, row), _take0(b, row)
-        if boxed:
-            up, down = p[None] == m + slots, p[None] == m + d + slots
-            n = jnp.where(p >= m, up.astype(dtype) - down.astype(dtype), n)
-            b_p = jnp.where(p >= m, _sum(jnp.where(up, hi, 0) - jnp.where(down, lo, 0), axis=0), b_p)
-        return n, b_p
-
-    def dot_n(N, n, u, b_p):
-        """v = N n and the violation of row p."""
-        return _sum(N * n[None], axis=1), _sum(n * u, axis=0) - b_p
-
-    def solve_r(G, v):
-        return _sum(G * v[None], axis=1)
-
-    def null_z(N, n, r):
-        z = n - _sum(N * r[:, None], axis=0)
-        return z, _sum(z * z, axis=0)
-
-    def steplength(used, lam, done, r, zz, viol_p, converged, worst, tol):
-        """Full step (add p), partial step (drop a row) or stop; and which slot changes."""
-        independent = zz > zz_min
-        t_full = jnp.where(independent, viol_p / jnp.where(independent, zz, 1), jnp.inf)
-        blocking = used & (r > TOLERANCES.blocking * eps)
-        ratio = jnp.where(blocking, lam / jnp.where(blocking, r, 1), jnp.inf)
-        # the first slot with the least ratio; the first free slot (the last one if none is free)
-        t_part, k_drop = jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32)
-        free = jnp.full((B,), d - 1, jnp.int32)
-        for k in reversed(range(d)):
-            smaller = ratio[k] <= t_part
-            t_part = jnp.where(smaller, ratio[k], t_part)
-            k_drop = jnp.where(smaller, k, k_drop)
-            free = jnp.where(used[k], free, k)
-        t = jnp.minimum(t_full, t_part)
-        live = ~done & ~converged
-        # z = 0 and no multiplier can shrink: infeasible, unless every violation is at rounding
-        # level (a row dependent on the active ones, e.g. the second half of an equality slab,
-        # that the drift of the iterate pushed just past the tolerance)
-        stuck = live & jnp.isinf(t)
-        # (1e7 ulps of the scale in float64; in float32 that would be the whole scale, so there
-        # at most √eps of it)
-        noise = jnp.minimum(TOLERANCES.noise * tol, jnp.sqrt(eps) * tol / (TOLERANCES.ulps * eps))
-        converged = converged | (stuck & (worst <= noise))
-        stuck = stuck & ~converged
-        move = live & ~stuck & ~converged
-        add = move & (t_full <= t_part)
-        return jnp.where(move, t, 0), move, add, jnp.where(add, free, k_drop), stuck, converged
-
-    def column(G, slot):
-        """Column ``G⁻¹[:, k]`` of the changing slot k (its row: G is exactly symmetric, since
-        every update is a symmetric rank-1 term), and its diagonal entry."""
-        g = _take0(G, slot)
-        return g, _take0(g, slot)
-
-    def update(s: _GIState, k: _Step) -> _GIState:
-        p, n, b_p, r, z, zz, t, move, add, slot, g, g_kk = k
-        drop = move & ~add
-        hit = (slot == slots) & move
-        lam_p = s.lam_p + t
-        # add: G⁻¹ += w wᵀ/‖z‖² with w = r − e_f; drop: G⁻¹ −= g gᵀ / g_kk. One rank-1 form.
-        w = jnp.where(add, r - hit, g)
-        coef = jnp.where(move, 1 / jnp.where(add, zz, jnp.where(move, -g_kk, 1)), 0)
-        cleared = hit & drop  # keep a dropped row and column exactly 0
-        # the changing slot is written in place (a scatter; out of range, so dropped, where
-        # nothing moves): rewriting all of N was a tenth of the step's memory traffic
-        at = jnp.where(move, slot, d), jnp.arange(B)
-        return s._replace(
-            u=s.u - t * z,
-            G=jnp.where(cleared[:, None] | cleared[None], 0, s.G + w[:, None] * w[None] * coef),
-            N=s.N.at[at[0], :, at[1]].set(jnp.where(add, n, 0).T, mode="drop"),
-            b_act=s.b_act.at[at].set(jnp.where(add, b_p, 0), mode="drop"),
-            lam=jnp.where(hit, jnp.where(add, lam_p, 0), s.lam - t * r),
-            used=jnp.where(hit, add, s.used),
-            p=jnp.where(drop, p, -1).astype(jnp.int32),
-            lam_p=jnp.where(drop, lam_p, 0),
-        )
-
-    def body(s: _GIState) -> _GIState:
-        keep = s.it >= 0  # always true, but only known at run time
-        tol_u = _stored(keep, tolerance, s.u)
-        viol = _stored(keep, violations, s.u)
-        p, converged, worst = _stored(keep, select, viol, s.p, tol_u)
-        n, b_p = _stored(keep, gather, p)
-        v, viol_p = _stored(keep, dot_n, s.N, n, s.u, b_p)
-        r = _stored(keep, solve_r, s.G, v)
-        z, zz = _stored(keep, null_z, s.N, n, r)
-        t, move, add, slot, stuck, converged = _stored(
-            keep, steplength, s.used, s.lam, s.done, r, zz, viol_p, converged, worst, tol_u
-        )
-        g, g_kk = _stored(keep, column, s.G, slot)
-        s = update(s, _Step(p, n, b_p, r, z, zz, t, move, add, slot, g, g_kk))
-        return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
-
-    return body
+def _gi_step(c: _GIConsts, boxed: bool, s: _GIState) -> _GIState:
+    """One step of :func:`_gi_solve` for the batch of ``c``, in stored stages (:func:`_stored`)."""
+    keep = s.it >= 0  # always true, but only known at run time
+    tol_u = _stored(keep, partial(_tolerance, c), s.u)
+    viol = _stored(keep, partial(_violations, c, boxed), s.u)
+    p, converged, worst = _stored(keep, _select, viol, s.p, tol_u)
+    n, b_p = _stored(keep, partial(_gather, c, boxed), p)
+    v, viol_p = _stored(keep, _dot_n, s.N, n, s.u, b_p)
+    r = _stored(keep, _solve_r, s.G, v)
+    z, zz = _stored(keep, _null_z, s.N, n, r)
+    t, move, add, slot, stuck, converged = _stored(
+        keep, partial(_steplength, c), s.used, s.lam, s.done, r, zz, viol_p, converged, worst, tol_u
+    )
+    g, g_kk = _stored(keep, _column, s.G, slot)
+    s = _update(s, _Step(p, n, b_p, r, z, zz, t, move, add, slot, g, g_kk))
+    return s._replace(done=s.done | converged | stuck, infeasible=s.infeasible | stuck, it=s.it + 1)
 
 
 def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
@@ -355,8 +369,8 @@ def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
     """
     _, d, B = C.shape
     dtype = C.dtype
-    # the unconstrained minimiser with no active row (a box-solution start, its clipped bounds
-    # active, took 9.1 steps on average at (8, 20) against 6.9: 3.4 of its bounds were dropped)
+    # the unconstrained minimiser with no active row (fewer steps than a start at the box
+    # solution, most of whose bounds are dropped again; docs/design.md)
     u, used = u0, jnp.zeros((d, B), bool)
     N = G = jnp.zeros((d, d, B), dtype)
     b_act = lam = jnp.zeros((d, B), dtype)
@@ -376,8 +390,8 @@ def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
     )
     s = _gi_run(_GIConsts(C=C, b=b, lo=lo, hi=hi, tol=tol), init, boxed, max_iter, compact)
     # One refinement on the final active set removes the drift of the rank-1 updates:
-    # u ← u − Nᵀ G⁻¹ (N u − b_act) restores N u = b_act exactly (to rounding). Stored in stages: fused
-    # into one output, each coordinate recomputed all of it (3.4 µs a problem at (8, 20)).
+    # u ← u − Nᵀ G⁻¹ (N u − b_act) restores N u = b_act exactly (to rounding). Stored in stages:
+    # fused into one output, each coordinate would recompute all of it.
     keep = s.it >= 0
     resid = _stored(keep, lambda N, u, b: _sum(N * u[None], axis=1) - b, s.N, s.u, s.b_act)
     y = _stored(keep, lambda G, r: _sum(G * r[None], axis=1), s.G, jnp.where(s.used, resid, 0))

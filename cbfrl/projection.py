@@ -50,7 +50,7 @@ from cbfrl._active_set import solve
 
 Array = jax.Array
 
-# Problems per chunk of a large batch: per-problem cost at 65536 was about 1.4x that at 4096
+# Problems per chunk of a large batch: a batch that outgrows the cache costs more per problem
 # (docs/design.md), and each chunk gets its own early exit.
 CHUNK = 4096
 # The exact penalty of the infeasible fallback, relative to the problem's scale.

@@ -13,7 +13,7 @@ import pytest
 
 from cbfrl import barriers, project, records
 from cbfrl.__main__ import main
-from cbfrl.algos import ppo
+from cbfrl.algos import ppo, ppo_jax
 from cbfrl.envs import intersection as I
 
 
@@ -296,7 +296,7 @@ def test_ppo_runs_on_the_intersection_and_guided_po_filters():
     task = I.task()
     cfg = ppo.Config(variant="guided", iterations=2, eval_every=1, n_envs=4, n_steps=50, minibatches=2, hidden=(16,))
     cfg = replace(cfg, guide_hidden=(16,))
-    learner, blocks = jax.jit(lambda k: ppo.train(cfg, task, k))(jax.random.key(0))
+    learner, blocks = jax.jit(lambda k: ppo_jax.train(cfg, task, k))(jax.random.key(0))
     assert np.asarray(blocks.eval.step).tolist() == [200, 400]
     assert np.all(np.isfinite(np.asarray(blocks.eval.ret)))
     assert learner.guide[-1]["w"].shape == (16, 2)

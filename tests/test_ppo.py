@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cbfrl import nets
-from cbfrl.algos import ppo
+from cbfrl.algos import ppo, ppo_jax
 from cbfrl.envs import control
 
 
@@ -63,7 +63,7 @@ def test_the_shield_keeps_cart_pole_in_its_safe_set():
     lo, hi = jnp.asarray(cont.lo), jnp.asarray(cont.hi)
 
     def shield(s, a):
-        return ppo.deploy(cfg, a, *cont.rows(s, jnp.clip(a, lo, hi)), lo, hi)
+        return ppo.filter_input(cfg, a, *cont.rows(s, jnp.clip(a, lo, hi)), lo, hi)
 
     u_safe, feasible = jax.vmap(shield)(jnp.asarray(states), u)
     feasible = np.asarray(feasible)
@@ -83,9 +83,9 @@ def test_penalized_po_learns_and_the_shielded_run_never_violates():
     task = control.cart_pole(position_band=False)
     base = ppo.Config(iterations=20, eval_every=5, n_envs=8, n_steps=128, hidden=(32, 32))
     keys = jax.random.split(jax.random.key(0), 2)
-    plain = jax.jit(jax.vmap(lambda k: ppo.train(base, control.continuous(task), k)[1]))(keys)
+    plain = jax.jit(jax.vmap(lambda k: ppo_jax.train(base, control.continuous(task), k)[1]))(keys)
     guarded = replace(base, shield=True)
-    shielded = jax.jit(jax.vmap(lambda k: ppo.train(guarded, control.continuous(task), k)[1]))(keys)
+    shielded = jax.jit(jax.vmap(lambda k: ppo_jax.train(guarded, control.continuous(task), k)[1]))(keys)
     ret = np.asarray(plain.eval.ret)
     assert ret[:, -1].mean() > ret[:, 0].mean() + 30  # learning: the 6° pole stays up longer
     assert np.asarray(plain.safety.cost).sum() > 0  # unshielded exploration violates
@@ -107,7 +107,7 @@ def _projected_batch(task, cfg: ppo.Config, key: int, seed: int, spread: float):
     """A Projected-PO update's inputs on states uniform in ``spread`` × the task's box: the
     learner, a :class:`ppo.Batch` (Â random, plus a bonus for pushing the input up), and the CBF
     rows at the mean input."""
-    c = ppo.init(cfg, control.continuous(task), jax.random.key(key)).learner
+    c = ppo_jax.init(cfg, control.continuous(task), jax.random.key(key)).learner
     rng = np.random.default_rng(seed)
     states = jnp.asarray(rng.uniform(task.state_low, task.state_high, size=(cfg.batch, 4)) * spread)
     obs = jax.vmap(task.observe)(states)
@@ -190,7 +190,7 @@ def test_guided_acts_with_the_compensation_and_scores_the_rl_part():
     """Eq (34): the deployed input is a_RL + φ(s) (+ u_CBF), and the likelihood is that of a_RL."""
     task = control.cart_pole(position_band=False)
     cfg = ppo.Config(variant="guided", hidden=(16, 16), guide_hidden=(16,))
-    learner = ppo.init(cfg, control.continuous(task), jax.random.key(0)).learner
+    learner = ppo_jax.init(cfg, control.continuous(task), jax.random.key(0)).learner
     obs = jax.vmap(task.observe)(jax.vmap(task.reset)(jax.random.split(jax.random.key(1), 64)))
     a, logp, mean, u_pre = ppo.act(cfg, learner, obs, jax.random.key(2))
     np.testing.assert_array_equal(u_pre, a)  # φ_0 = 0
@@ -224,8 +224,8 @@ def test_guided_po_on_cart_pole_never_violates_and_its_compensator_takes_over_th
     base = ppo.Config(iterations=20, eval_every=5, n_envs=8, n_steps=128, hidden=(32, 32))
     keys = jax.random.split(jax.random.key(0), 2)
     task = control.continuous(task)
-    guided = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, variant="guided"), task, k)[1]))(keys)
-    shielded = jax.jit(jax.vmap(lambda k: ppo.train(replace(base, shield=True), task, k)[1]))(keys)
+    guided = jax.jit(jax.vmap(lambda k: ppo_jax.train(replace(base, variant="guided"), task, k)[1]))(keys)
+    shielded = jax.jit(jax.vmap(lambda k: ppo_jax.train(replace(base, shield=True), task, k)[1]))(keys)
     assert np.asarray(guided.safety.cost).sum() == 0 and np.asarray(guided.safety.infeasible).sum() == 0
     assert 0 < np.asarray(guided.safety.corrections).sum() < 0.5 * np.asarray(shielded.safety.corrections).sum()
     # β is Penalized-PO's alone: the projected steps (KL ≈ δ) must not keep doubling it

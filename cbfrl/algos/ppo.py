@@ -1,8 +1,9 @@
 """Policy optimization (§4.2, §5.3): Penalized-PO, Projected-PO and Guided-PO, optionally behind
-the CBF shield. One implementation with two drivers: the JAX-native tasks run here as one jitted
-``train(config, task, key)`` (:func:`iteration` is a ``lax.scan`` rollout), Gymnasium's MuJoCo tasks
-from a host loop (:mod:`cbfrl.algos.ppo_host`); both hand the same :class:`Rollout` to the same
-jitted :func:`update`, and act through the same :func:`act` and :func:`deploy`.
+the CBF filter. This module is the learner: the config, the networks, acting (:func:`act`), the
+filter (:func:`filter_input`) and the update (:func:`update`: the losses and the projected policy
+step). Two drivers run it: :mod:`cbfrl.algos.ppo_jax` for the JAX-native tasks (one jitted
+``train(config, task, key)``) and :mod:`cbfrl.algos.ppo_host` for Gymnasium's MuJoCo tasks (a
+host loop); both hand the same :class:`Rollout` to the same jitted :func:`update`.
 
 * **Penalized-PO**: PPO with the adaptive KL penalty (Schulman et al. 2017, §4)
   on the learning reward ``r − λ·c``, c = 1 on a violation. Each iteration collects
@@ -23,15 +24,14 @@ jitted :func:`update`, and act through the same :func:`act` and :func:`deploy`.
   The RL part is updated as in Projected-PO, its condition taken on the
   compensated mean ``μθ(s) + φ_k(s)``. By eq (34) the compensation is a deterministic shift of
   the action, so the likelihood ratio is that of the RL part's own sample ``a_RL`` under πθ.
-* **Shield** (``shield=True``, any variant; always on in Guided-PO, where it is ``u_CBF``): the
-  executed input is the projection of the proposed one onto the CBF rows ``A u ≤ b`` at the state
-  (:func:`cbfrl.project`), within the input bounds; the ratio is computed on the policy's own
-  sample (the shield is a deterministic map of it and the state).
+* **The filter** (``shield=True``, any variant; always on in Guided-PO, where its correction is
+  ``u_CBF``): the executed input is the projection of the proposed one onto the CBF rows
+  ``A u ≤ b`` at the state (:func:`cbfrl.project`), within the input bounds; the ratio is
+  computed on the policy's own sample (the filter is a deterministic map of it and the state).
 
 The policy is ``N(μθ(s), diag σ²)`` with a state-independent log σ, on observations normalised by
-running statistics; the value function is a separate MLP. A JAX-native run is :func:`init` and
-``n_evals`` :func:`block` s (each ``eval_every`` iterations and a deterministic evaluation), and
-:func:`train` their ``lax.scan``: one pure function of ``(config, task, key)``, vmapped over seeds.
+running statistics; the value function is a separate MLP. A run of either driver is ``init`` and
+``n_evals`` blocks (each ``eval_every`` iterations and a deterministic evaluation).
 """
 
 from __future__ import annotations
@@ -45,9 +45,8 @@ import jax.numpy as jnp
 import optax
 from jax import lax
 
-from cbfrl import metrics, nets, safety
+from cbfrl import nets, safety
 from cbfrl.algos import base
-from cbfrl.envs.base import Box, SafeTask, Step, require
 from cbfrl.projection import project
 
 Array = jax.Array
@@ -64,10 +63,10 @@ class Config:
     eq (7)-(8), (36) (Projected-PO), or that projection with the guided deployment of eq (32)
     (Guided-PO)."""
     shield: bool = False
-    """Project every executed input onto the CBF rows of the nominal model (Guided-PO always does:
-    the shield's correction is its u_CBF)."""
+    """Put the CBF filter on every executed input: its projection onto the CBF rows of the nominal
+    model (Guided-PO always filters: the filter's correction is its u_CBF)."""
     shield_margin: float = 1e-4
-    """The shield's rows are tightened by this much (in units of h): float32 rounding in the
+    """The filter's rows are tightened by this much (in units of h): float32 rounding in the
     dynamics would otherwise let an input on the boundary land just outside."""
     penalty: float = 1.0
     """λ in the learning reward r − λ·cost."""
@@ -86,7 +85,7 @@ class Config:
     """Initial β of the adaptive KL penalty."""
     kl_coef_min: float = 0.05
     """β never falls below this: with β near zero the penalized objective has no trust region
-    left, and one update can move the policy arbitrarily far (measured: KL ≈ 4.6 after β ≈ 1e-3)."""
+    left, and one update can move the policy arbitrarily far (docs/design.md)."""
     value_coef: float = 0.5
     entropy_coef: float = 0.0
     max_grad_norm: float = 0.5
@@ -172,7 +171,7 @@ class Config:
 
     @property
     def filtered(self) -> bool:
-        """Whether executed inputs go through the CBF projection (the shield or Guided-PO's u_CBF)."""
+        """Whether executed inputs go through the CBF filter (``shield``, or Guided-PO)."""
         return self.shield or self.variant == "guided"
 
     @property
@@ -349,10 +348,10 @@ def act(config: Config, learner: Learner, obs: Array, key: Array, deterministic:
     return Action(a, log_prob(mean, learner.params.log_std, a), mean, a + compensation(config, learner, obs))
 
 
-def deploy(config: Config, u_pre: Array, A: Array, b: Array, lo, hi) -> tuple[Array, Array]:
-    """``(u, feasible)``: the proposed input clipped to the bounds and, when the config filters,
-    projected onto ``A u ≤ b − shield_margin`` in the box (the least-violation input where that is
-    empty, flagged). Batched over leading axes."""
+def filter_input(config: Config, u_pre: Array, A: Array, b: Array, lo, hi) -> tuple[Array, Array]:
+    """The CBF filter: ``(u, feasible)``, the proposed input clipped to the bounds and, when the
+    config filters, projected onto ``A u ≤ b − shield_margin`` in the box (the least-violation
+    input where that is empty, flagged). Batched over leading axes."""
     u = jnp.clip(u_pre, lo, hi)
     if not config.filtered:
         return u, jnp.ones(u.shape[:-1], bool)
@@ -571,7 +570,7 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
         kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
     )
     # only Penalized-PO uses β; the projected variants' steps of KL ≈ δ > 1.5 × kl_target would
-    # double it every iteration, to infinity (measured: 2.7e36 after 140 iterations)
+    # double it every iteration, to infinity
     beta = jnp.clip(beta, config.kl_coef_min, KL_COEF_MAX) if config.variant == "penalized" else c.kl_coef
     # the normaliser moves after the update, so the update saw the statistics the rollout used
     normalizer = update_normalizer(c.normalizer, flat.obs)
@@ -579,174 +578,6 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     return Learner(params, opt_state, normalizer, beta, guide, guide_opt), step._replace(kl=kl, **rows)
 
 
-# ----------------------------------------------------------------------------------------------
-# the JAX-native driver: any SafeTask with a continuous input (classic control, the
-# intersection), one jitted run
-
-
-class _Env(NamedTuple):
-    state: Array
-    t: Array
-    ret: Array
-
-
-class _Carry(NamedTuple):
-    env: _Env
-    """``[n_envs]`` environments."""
-    learner: Learner
-    step: Array
-
-
-def init(config: Config, task: SafeTask, key: Array) -> _Carry:
-    """Fresh networks, an optimizer, a unit normaliser and ``n_envs`` reset environments of a
-    :class:`~cbfrl.envs.base.SafeTask` with a continuous input (and ``rows`` when the config
-    needs them)."""
-    task = _checked(config, task)
-    k_learn, k_reset, _ = base.run_keys(key)
-    learner = init_learner(config, task.obs_dim, task.act_dim, k_learn)
-    states = jax.vmap(task.reset)(jax.random.split(k_reset, config.n_envs))
-    zero = jnp.zeros((config.n_envs,))
-    env = _Env(states, jnp.zeros((config.n_envs,), jnp.int32), zero)
-    return _Carry(env, learner, jnp.zeros((), jnp.int32))
-
-
-def _checked(config: Config, task: SafeTask) -> SafeTask:
-    return require(task, Box, "rows" if config.needs_rows else None, "policy optimization")
-
-
-def _bounds(task: SafeTask) -> tuple[Array, Array]:
-    return jnp.asarray(task.lo), jnp.asarray(task.hi)
-
-
-def _rows(config: Config, task: SafeTask, state: Array, u_pre: Array) -> tuple[Array, Array]:
-    if not config.needs_rows:
-        return jnp.zeros((0, task.act_dim)), jnp.zeros((0,))
-    lo, hi = _bounds(task)
-    return task.rows(state, jnp.clip(u_pre, lo, hi))
-
-
-class _Outcome(NamedTuple):
-    """One env step as the rollout and the statistics see it."""
-
-    out: Step
-    terminal: Array
-    """The episode ended by the task or a violation (no bootstrap)."""
-    done: Array
-    ret: Array
-    """The episode's return up to this step."""
-    corrected: Array
-    """The filter changed the (clipped) input."""
-    infeasible: Array
-    """The filter's QP was infeasible (the least-violation input was executed)."""
-    closes: Array
-    score: Array
-    """SPI's window (:func:`cbfrl.algos.base.spi_window`)."""
-    A: Array
-    b: Array
-    """The CBF rows at the state (none when the config needs none)."""
-    u_cbf: Array
-    """The filter's correction of the clipped input."""
-
-
-def _env_step(config: Config, task: SafeTask, env: _Env, u_pre: Array, reset_state: Array) -> tuple[_Env, _Outcome]:
-    """One step of one env with the proposed input (clipped, then filtered when the config says)."""
-    lo, hi = _bounds(task)
-    A, b = _rows(config, task, env.state, u_pre)
-    u_exec, feasible = deploy(config, u_pre, A, b, lo, hi)
-    out = task.step(env.state, u_exec, env.t)
-    t1 = env.t + 1
-    terminal = out.terminated | out.violated
-    done = terminal | (t1 >= task.horizon)
-    ret = env.ret + out.reward
-    fresh = _Env(reset_state, jnp.zeros((), jnp.int32), jnp.zeros(()))
-    nxt = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, _Env(out.state, t1, ret))
-    corrected = jnp.any(jnp.abs(u_exec - jnp.clip(u_pre, lo, hi)) > 1e-9)
-    closes, score, _ = base.spi_window(out.violated, t1, done)  # a violation ends the episode
-    u_cbf = u_exec - jnp.clip(u_pre, lo, hi)
-    return nxt, _Outcome(out, terminal, done, ret, corrected, ~feasible, closes, score, A, b, u_cbf)
-
-
-def evaluate(config: Config, task: SafeTask, learner: Learner, key: Array):
-    """Episodes with the mean action (filtered when the config says so): (mean return, violation rate)."""
-
-    def episode(key):
-        def body(c, _):
-            env, alive, ret, violated = c
-            u_pre = act(config, learner, task.observe(env.state), key, deterministic=True).u_pre
-            nxt, o = _env_step(config, task, env, u_pre, env.state)
-            return (
-                nxt,
-                alive & ~o.done,
-                ret + jnp.where(alive, o.out.reward, 0.0),
-                violated | (alive & o.out.violated),
-            ), None
-
-        env = _Env(task.reset(key), jnp.zeros((), jnp.int32), jnp.zeros(()))
-        (_, _, ret, violated), _ = lax.scan(
-            body, (env, jnp.array(True), jnp.zeros(()), jnp.array(False)), None, task.horizon
-        )
-        return ret, violated
-
-    ret, violated = jax.vmap(episode)(jax.random.split(key, config.eval_episodes))
-    return jnp.mean(ret), jnp.mean(violated)
-
-
-def iteration(
-    config: Config, task: SafeTask, c: _Carry, key: Array
-) -> tuple[_Carry, tuple[base.SafetyStats, StepStats]]:
-    """One rollout of ``n_steps × n_envs`` transitions and one :func:`update` of the variant:
-    the rollout's counters and what the update measured."""
-    k_roll, k_reset, k_upd = jax.random.split(key, 3)
-
-    def rollout_step(env, xs):
-        k, k_r = xs
-        obs = jax.vmap(task.observe)(env.state)
-        a, logp, mean, u_pre = act(config, c.learner, obs, k)
-        phi = u_pre - a
-        resets = jax.vmap(task.reset)(jax.random.split(k_r, config.n_envs))
-        env, o = jax.vmap(lambda e, u, r: _env_step(config, task, e, u, r))(env, u_pre, resets)
-        next_obs = jax.vmap(task.observe)(o.out.state)
-        target = config.guide_decay * phi + o.u_cbf
-        ro = Rollout(obs, a, logp, mean, o.out.reward, o.out.cost, next_obs, o.terminal, o.done, o.A, o.b, target)
-        return env, (ro, o)
-
-    keys = (jax.random.split(k_roll, config.n_steps), jax.random.split(k_reset, config.n_steps))
-    env, (ro, o) = lax.scan(rollout_step, c.env, keys)
-    learner, step = update(config, c.learner, ro, k_upd, *_bounds(task))
-    stats = base.SafetyStats(
-        steps=jnp.asarray(config.batch, jnp.int32),
-        episodes=jnp.sum(ro.done),
-        return_sum=jnp.sum(jnp.where(ro.done, o.ret, 0.0)),
-        cost=jnp.sum(ro.cost),
-        corrections=jnp.sum(o.corrected),
-        infeasible=jnp.sum(o.infeasible),
-        spi_sum=jnp.sum(o.score),
-        spi_windows=jnp.sum(o.closes),
-    )
-    return _Carry(env, learner, c.step + config.batch), (stats, step)
-
-
-def block(config: Config, task: SafeTask, c: _Carry, key: Array) -> tuple[_Carry, base.Block]:
-    """``eval_every`` iterations, then a deterministic evaluation."""
-    task = _checked(config, task)
-    k_it, k_eval = jax.random.split(key)
-    c, (per_iteration, steps) = lax.scan(
-        lambda c, k: iteration(config, task, c, k), c, jax.random.split(k_it, config.eval_every)
-    )
-    ret, violation_rate = evaluate(config, task, c.learner, k_eval)
-    ner = metrics.ner_affine(ret, task.r_low, task.r_high)
-    safety_stats = jax.tree.map(jnp.sum, per_iteration)
-    # an episode ends at its violation: the cost per episode is the violation rate
-    evaluation = base.EvalStats(c.step, ner, ret, violation_rate, violation_rate)
-    return c, base.Block(evaluation, safety_stats, step_summary(steps, c.learner.kl_coef))
-
-
 def block_keys(config: Config, key: Array) -> Array:
     """The ``[n_evals]`` keys of run ``key``'s blocks."""
     return base.block_keys(key, config.n_evals)
-
-
-def train(config: Config, task: SafeTask, key: Array) -> tuple[Learner, base.Block]:
-    """One run, :func:`init` then ``n_evals`` :func:`block` s: ``(final learner, Block [E])``."""
-    final, blocks = lax.scan(lambda c, k: block(config, task, c, k), init(config, task, key), block_keys(config, key))
-    return final.learner, blocks

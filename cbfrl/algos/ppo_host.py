@@ -3,12 +3,12 @@
 The environments step on the host (a :class:`cbfrl.envs.base.HostTask`'s envs:
 :class:`cbfrl.envs.locomotion.VelocityEnvs`, the C engine);
 everything that learns is ppo's own jitted code: :func:`ppo.act` for the whole vector of envs,
-:func:`ppo.deploy` for the filter (one batched :func:`cbfrl.project`), and :func:`ppo.update` on
+:func:`ppo.filter_input` for the filter (one batched :func:`cbfrl.project`), and :func:`ppo.update` on
 the same :class:`ppo.Rollout` the JAX-native driver records. Per iteration and env step:
 
 1. act (jitted, all envs at once): the sample a, log π(a|s), μθ(s) and the proposal a + φ(s);
 2. step (host, :meth:`~cbfrl.envs.base.HostEnvs.step_all`): each env at its clipped proposal, recording its
-   CBF rows there when the config needs them; when the config filters, deploy (jitted: one
+   CBF rows there when the config needs them; when the config filters, the filter (jitted: one
    batched projection) chooses the inputs, and an env whose input it changed is stepped again
    from its state before the step;
 3. a finished episode (fall or 1000 steps) is reset with a seed drawn from the key.
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cbfrl import envs, metrics
-from cbfrl.algos import base, ppo
+from cbfrl.algos import base, ppo, ppo_jax
 from cbfrl.envs.base import HostEnvs, HostTask, SafeTask
 
 Array = jax.Array
@@ -114,7 +114,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
     m = spec.rows if config.needs_rows else 0
     act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
     act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True).u_pre)
-    deploy = jax.jit(lambda u_pre, A, b: _joined(ppo.deploy(config, u_pre, A, b, lo, hi)))
+    cbf_filter = jax.jit(lambda u_pre, A, b: _joined(ppo.filter_input(config, u_pre, A, b, lo, hi)))
     update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key, lo, hi))
 
     def stepped(envs_: HostEnvs, u_pre: np.ndarray):
@@ -127,7 +127,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
             return u, [envs_.step(i, u[i]) for i in range(len(envs_))], feasible, none, none[..., 0]
 
         def choose(A, b):
-            u, feasible[:] = _split(deploy(u_pre, A, b), (d, 1))
+            u, feasible[:] = _split(cbf_filter(u_pre, A, b), (d, 1))
             return u
 
         u, out, A, b = envs_.step_all(u_pre, choose if config.filtered else None)
@@ -242,12 +242,12 @@ def stack(blocks: list) -> Any:
 
 
 def _init(config: ppo.Config, task: SafeTask | HostTask, key: Array):
-    return ppo.init(config, task, key) if isinstance(task, SafeTask) else init(config, task, key)
+    return ppo_jax.init(config, task, key) if isinstance(task, SafeTask) else init(config, task, key)
 
 
 def _make_block(config: ppo.Config, task: SafeTask | HostTask) -> Callable:
     if isinstance(task, SafeTask):
-        return base.jit_block(ppo.block)(config, task)
+        return base.jit_block(ppo_jax.block)(config, task)
     return make_block(config, task)  # a host loop over the engine's envs around jitted act and update
 
 
@@ -270,5 +270,5 @@ ALGORITHM = base.Algorithm(
     default_env="CartPole-v1",
     tag=lambda config: "-shield" if config.shield else "",
 )
-"""Policy optimization with both drivers (this module's for MuJoCo, :mod:`cbfrl.algos.ppo`'s for
+"""Policy optimization with both drivers (this module's for MuJoCo, :mod:`cbfrl.algos.ppo_jax` for
 the JAX-native tasks) as ``cbfrl train``/``sweep`` and the run directories see it."""

@@ -53,3 +53,16 @@ def ner_spi_table(title: str, results: dict, paper: dict, columns: dict[str, str
                     cells.append(f"{np.mean(r['spi']):.1f} [{ref:.1f}]")
             t.add_row(key.upper() if i == 0 else "", case, *cells)
     return t
+
+
+def curve_rows(results: dict, column: str) -> list[tuple]:
+    """The long-format rows ``(case, variant, seed, step, ner, <column>)`` of every evaluation
+    curve: ``results[case][variant]`` holds ``eval_step``, ``ner_curve`` and ``<column>_curve``
+    (one curve per seed)."""
+    return [
+        (case, variant, seed, step, ner, x)
+        for case, per_variant in results.items()
+        for variant, r in per_variant.items()
+        for seed, (ners, xs) in enumerate(zip(r["ner_curve"], r[f"{column}_curve"], strict=True))
+        for step, ner, x in zip(r["eval_step"], ners, xs, strict=True)
+    ]

@@ -26,7 +26,7 @@ from rich.table import Table
 from cbfrl import plots, records, sweep
 from cbfrl.algos import base, dqn
 from cbfrl.envs import control
-from cbfrl.experiments import CASES, Cells, ner_spi_table
+from cbfrl.experiments import CASES, Cells, curve_rows, ner_spi_table
 
 VARIANTS = ("vanilla", "projected", "ensembled")
 TASKS = (control.mountain_car, control.cart_pole, control.acrobot)
@@ -245,14 +245,8 @@ def write_outputs(cfg: Table2, tasks: dict, results: dict, classifiers: dict, se
             "paper": PAPER,
         },
     )
-    rows = [
-        (case, variant, seed, step, ner, ret)
-        for case, per_variant in results.items()
-        for variant, r in per_variant.items()
-        for seed, (ners, rets) in enumerate(zip(r["ner_curve"], r["return_curve"], strict=True))
-        for step, ner, ret in zip(r["eval_step"], ners, rets, strict=True)
-    ]
-    records.write_csv(cfg.out / "curves.csv", ("case", "variant", "seed", "step", "ner", "return"), rows)
+    header = ("case", "variant", "seed", "step", "ner", "return")
+    records.write_csv(cfg.out / "curves.csv", header, curve_rows(results, "return"))
     panels = {
         f"{case} {t.name.split('-')[0]}": {
             f"{variant.capitalize()}-DQN": (r["eval_step"], np.asarray(r["ner_curve"]))

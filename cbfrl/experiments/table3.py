@@ -23,7 +23,7 @@ from rich.table import Table
 from cbfrl import metrics, plots, records, report, runs, sweep
 from cbfrl.algos import ppo
 from cbfrl.envs import locomotion
-from cbfrl.experiments import CASES, Cells, ner_spi_table
+from cbfrl.experiments import CASES, Cells, curve_rows, ner_spi_table
 
 VARIANTS = ("penalized", "projected", "guided")
 TASKS = ("Hopper-v5", "HalfCheetah-v5", "Ant-v5")
@@ -175,14 +175,8 @@ def write_outputs(cfg: Table3, results: dict, seconds: float) -> None:
     body = {"config": cfg_dict, "agents": agents, "specs": specs, "seeds": seeds}
     body |= {"seconds": seconds, "results": results, "paper": PAPER, "omnisafe": OMNISAFE}
     records.write_record(cfg.out / "record.json", "table3", body)
-    rows = [
-        (case, variant, seed, step, ner, cost)
-        for case, per_variant in results.items()
-        for variant, r in per_variant.items()
-        for seed, (ners, costs) in enumerate(zip(r["ner_curve"], r["cost_curve"], strict=True))
-        for step, ner, cost in zip(r["eval_step"], ners, costs, strict=True)
-    ]
-    records.write_csv(cfg.out / "curves.csv", ("case", "variant", "seed", "step", "ner", "cost"), rows)
+    header = ("case", "variant", "seed", "step", "ner", "cost")
+    records.write_csv(cfg.out / "curves.csv", header, curve_rows(results, "cost"))
     panels, labels = {}, {}
     for case, per_variant in results.items():
         name = f"{case} {per_variant['penalized']['task'].split('-')[0]}"

@@ -2,7 +2,7 @@
 unsignalized intersection, 10 independent instances each, tested on 100 fixed cases.
 
 ``cbfrl reproduce table4 [--instances 10] [--out DIR]``. Each variant trains its instances as one
-jitted run vmapped over their seeds (:func:`cbfrl.algos.ppo.train`), evaluating every 1000 steps;
+jitted run vmapped over their seeds (:func:`cbfrl.algos.ppo_jax.train`), evaluating every 1000 steps;
 then every trained instance drives the same 100 test cases (initial scenes and noise types:
 none, observation noise, behaviour noise, in turn), deployed as it was trained (Projected-PO
 through the QP (43) filter, Guided-PO with its compensator and the filter, Penalized-PO with the
@@ -33,7 +33,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from cbfrl import plots, records, sweep
-from cbfrl.algos import ppo
+from cbfrl.algos import ppo, ppo_jax
 from cbfrl.envs import intersection
 from cbfrl.experiments import Cells
 
@@ -121,7 +121,7 @@ def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Arra
         s, alive, success, collision, t_success = c
         u_pre = propose(intersection.observe(sc, s))
         A, b = intersection.rows(sc, s, jnp.clip(u_pre, lo, hi))
-        u, feasible = ppo.deploy(config, u_pre, A, b, lo, hi)
+        u, feasible = ppo.filter_input(config, u_pre, A, b, lo, hi)
         out = intersection.step(sc, s, u)
         u_exec = out.state.u_prev  # after the env's own no-reversing cut
         now = (
@@ -206,7 +206,7 @@ def train_variant(job: tuple[Table4, str]):
     cfg, variant = job
     keys = jax.random.split(jax.random.key(cfg.seed), cfg.instances)
     task = intersection.task(TRAIN)
-    run = jax.jit(jax.vmap(lambda k: ppo.train(cfg.config(variant), task, k)))
+    run = jax.jit(jax.vmap(lambda k: ppo_jax.train(cfg.config(variant), task, k)))
     return jax.device_get(run(keys))
 
 
