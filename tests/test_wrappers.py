@@ -44,7 +44,8 @@ def test_box_actions_are_projected_and_the_base_env_receives_the_projection():
     received = np.array(base.received)[:, 0]
     proposed = np.array([i["proposed_action"][0] for i in infos])
     corrections = np.array([i["correction"] for i in infos])
-    np.testing.assert_allclose(np.abs(received - proposed), corrections, atol=1e-5)
+    np.testing.assert_allclose(np.abs(received - np.clip(proposed, -10, 10)), corrections, atol=1e-5)
+    assert all(i["clipped"] == 0.0 for i in infos)  # the agent samples inside the box
     assert np.all(np.abs(received) <= 10.0 + 1e-6)
     assert corrections.max() > 1.0  # the filter did change actions
     # under the exact model a violation can only follow an infeasible projection
@@ -103,7 +104,7 @@ def test_user_supplied_rows_from_a_barrier_and_model():
 
     rows_fn = jax.jit(lambda x: barriers.cbf_rows(h, model, x, gamma=0.5))
     env = Recorder(SingleIntegrator())
-    filt = SafetyFilter(env, rows=lambda x: tuple(np.asarray(r) for r in rows_fn(jnp.asarray(x))))
+    filt = SafetyFilter(env, rows=lambda x, u: tuple(np.asarray(r) for r in rows_fn(jnp.asarray(x))))
     filt.reset(seed=0)
     for _ in range(50):
         _, _, _, _, info = filt.step(np.array([1.0, -1.0]))
@@ -124,11 +125,11 @@ def test_clear_errors():
     env = SingleIntegrator()
     with pytest.raises(ValueError, match="rows"):
         SafetyFilter(env)
-    bad = SafetyFilter(SingleIntegrator(), rows=lambda x: (np.ones((1, 3)), np.ones(1)))
+    bad = SafetyFilter(SingleIntegrator(), rows=lambda x, u: (np.ones((1, 3)), np.ones(1)))
     bad.reset()
     with pytest.raises(ValueError, match="rows must give"):
         bad.step(np.zeros(2))
-    ok = SafetyFilter(SingleIntegrator(), rows=lambda x: (np.ones((1, 2)), np.ones(1)))
+    ok = SafetyFilter(SingleIntegrator(), rows=lambda x, u: (np.ones((1, 2)), np.ones(1)))
     with pytest.raises(RuntimeError, match="reset"):
         ok.step(np.zeros(2))
     ok.reset()
@@ -136,3 +137,108 @@ def test_clear_errors():
         ok.step(np.zeros(3))
     with pytest.raises(ValueError, match="violation"):
         SafetyFilter(gym.make("CartPole-v1"))
+
+
+DT = 0.1
+
+
+class DoubleIntegrator(gym.Env):
+    """A point mass in the plane, ``p' = p + v dt + ½ u dt²``, ``v' = v + u dt``, |u_i| ≤ 1; the
+    cost is 1 outside the box |p_i| ≤ 1."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.zeros(4)
+        return self.x.copy(), {}
+
+    def step(self, u):
+        p, v = self.x[:2], self.x[2:]
+        self.x = np.concatenate([p + v * DT + 0.5 * np.asarray(u) * DT**2, v + np.asarray(u) * DT])
+        return self.x.copy(), 0.0, False, False, {"cost": float(np.any(np.abs(self.x[:2]) > 1.0))}
+
+
+def braking_rows():
+    """The discrete-time rows of the braking-distance barrier ``1 ∓ (p + v|v|/2)`` (the box kept
+    with room to stop at full braking), linearised at the proposal: h is not affine in u."""
+
+    def h(x):
+        brake = x[2:] * jnp.abs(x[2:]) / 2
+        return jnp.concatenate([1 - x[:2] - brake, 1 + x[:2] + brake])
+
+    F = lambda x: jnp.concatenate([x[:2] + x[2:] * DT, x[2:]])  # noqa: E731
+    G = lambda x: jnp.concatenate([0.5 * DT**2 * jnp.eye(2), DT * jnp.eye(2)])  # noqa: E731
+    with jax.enable_x64(True):
+        fn = jax.jit(lambda x, u: barriers.cbf_rows(h, barriers.DiscreteAffine(F, G), x, gamma=0.3, u_nom=u))
+
+    def rows(x, u):
+        with jax.enable_x64(True):
+            return tuple(np.asarray(r) for r in fn(jnp.asarray(x), jnp.asarray(u)))
+
+    return rows
+
+
+def steps_outside(env, n, seed=0):
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    out = 0
+    for _ in range(n):
+        env.step(env.action_space.sample())
+        out += np.max(np.abs(env.unwrapped.x[:2])) > 1.0
+    return out
+
+
+def test_rows_that_are_not_affine_in_u_hold_where_the_action_lands():
+    """A random agent leaves the box in most steps; the rows linearised once at its proposal let
+    it out in some; re-linearised at the filtered action (the default), never."""
+    rows = braking_rows()
+    n = 3000
+    assert steps_outside(DoubleIntegrator(), n) > n // 2
+    assert steps_outside(SafetyFilter(DoubleIntegrator(), rows=rows, refine=0), n) > 0
+    assert steps_outside(SafetyFilter(DoubleIntegrator(), rows=rows), n) == 0
+
+
+class SafetyGymnasiumStandIn(SingleIntegrator):
+    """Safety-Gymnasium's step: ``(obs, reward, cost, terminated, truncated, info)``."""
+
+    def step(self, u):
+        obs, reward, terminated, truncated, info = super().step(u)
+        return obs, reward, info.pop("cost"), terminated, truncated, info
+
+
+def test_safety_gymnasium_steps_keep_their_cost():
+    model = barriers.DiscreteAffine(F=lambda x: x, G=lambda x: 0.1 * jnp.eye(2))
+    rows_fn = jax.jit(lambda x: barriers.cbf_rows(lambda x: jnp.concatenate([0.5 - x, 0.5 + x]), model, x, gamma=0.5))
+
+    def rows(x, u):
+        return tuple(np.asarray(r) for r in rows_fn(jnp.asarray(x)))
+
+    raw = SafetyGymnasiumStandIn()
+    raw.reset(seed=0)
+    for _ in range(10):
+        *_, cost, _, _, info = raw.step(np.array([1.0, 1.0]))
+    assert cost == 1.0 and "cost" not in info  # unfiltered, it leaves the box
+    env = SafetyFilter(SafetyGymnasiumStandIn(), rows=rows)
+    env.reset(seed=0)
+    for _ in range(10):
+        out = env.step(np.array([1.0, 1.0]))
+        assert len(out) == 6
+        _, _, cost, _, _, info = out
+        assert cost == 0.0 and info["cost"] == 0.0 and info["feasible"]
+    assert info["correction"] > 0
+
+
+def test_clipping_is_not_a_correction_and_bad_rows_are_named():
+    """An action outside the box is clipped (``clipped``); ``correction`` is the filter's own part."""
+    free = SafetyFilter(SingleIntegrator(), rows=lambda x, u: (np.zeros((1, 2)), np.ones(1)))
+    free.reset()
+    *_, info = free.step(np.array([3.0, 0.0]))
+    assert info["clipped"] == pytest.approx(2.0) and info["correction"] == 0.0
+    nan = SafetyFilter(SingleIntegrator(), rows=lambda x, u: (np.full((1, 2), np.nan), np.ones(1)))
+    nan.reset()
+    with pytest.raises(ValueError, match="rows function returned NaN"):
+        nan.step(np.zeros(2))
+    with pytest.raises(ValueError, match="refine"):
+        SafetyFilter(SingleIntegrator(), rows=lambda x, u: (np.ones((1, 2)), np.ones(1)), refine=-1)

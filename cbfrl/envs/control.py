@@ -572,7 +572,7 @@ class ControlEnv(gym.Env):
             self._step = jax.jit(lambda s, u, t: step_continuous(task, s, u[0], t))
         else:
             self._step = jax.jit(lambda s, a, t: step(task, s, a, t))
-        self._rows = jax.jit(lambda s: cbf_rows(task, s))
+        self._rows = jax.jit(lambda s, u: cbf_rows(task, s, u))
         self._violation = jax.jit(lambda s: action_violation(task, s))
         self._state = np.zeros(len(task.state_low))
         self._t = 0
@@ -588,10 +588,12 @@ class ControlEnv(gym.Env):
         """The current (float64) state, the argument of the barrier and the model."""
         return self._state.copy()
 
-    def safety_rows(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The CBF condition at ``state`` as rows ``A u ≤ b`` in the continuous input (:func:`cbf_rows`)."""
+    def safety_rows(self, state: np.ndarray, u_hat: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The CBF condition at ``state`` as rows ``A u ≤ b`` in the continuous input, linearised
+        at the proposed input ``u_hat`` (:func:`cbf_rows`)."""
         with jax.enable_x64(True):
-            A, b = self._rows(jnp.asarray(state, jnp.float64))
+            u = jnp.reshape(jnp.asarray(u_hat, jnp.float64), (-1,))
+            A, b = self._rows(jnp.asarray(state, jnp.float64), u[0])
             return np.asarray(A), np.asarray(b)
 
     def action_violation(self, state: np.ndarray) -> np.ndarray:

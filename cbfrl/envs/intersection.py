@@ -542,7 +542,7 @@ class IntersectionEnv(gym.Env):
         self._reset = jax.jit(lambda k: reset(sc, k))
         self._step = jax.jit(lambda s, u: step(sc, s, u))
         self._observe = jax.jit(lambda s: observe(sc, s))
-        self._rows = jax.jit(lambda s: rows(sc, s))
+        self._rows = jax.jit(lambda s, u: rows(sc, s, u))
         self._state: Traffic | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -555,8 +555,11 @@ class IntersectionEnv(gym.Env):
             raise RuntimeError("call reset() first")
         return self._state
 
-    def safety_rows(self, state: Traffic) -> tuple[np.ndarray, np.ndarray]:
-        A, b = self._rows(state)
+    def safety_rows(self, state: Traffic, u_hat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """QP (43)'s rows at ``state``, the crossing rows linearised at the proposal ``u_hat``
+        (zero when None)."""
+        u = np.zeros(2, np.float32) if u_hat is None else np.asarray(u_hat, np.float32)
+        A, b = self._rows(state, jnp.asarray(u))
         return np.asarray(A, np.float64), np.asarray(b, np.float64)
 
     def step(self, action):
