@@ -11,7 +11,10 @@ Unfinished runs are included up to their last row and marked.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,17 +59,33 @@ class Group(NamedTuple):
     variant: str
 
 
+def _differences(configs: list) -> list[str]:
+    """Per config, ``field=value`` of the fields in which the configs differ (comma-separated)."""
+    fields = [f.name for f in dataclasses.fields(configs[0])]
+    varying = [f for f in fields if len({repr(getattr(c, f)) for c in configs}) > 1]
+    return [", ".join(f"{f}={getattr(c, f)!r}" for f in varying) for c in configs]
+
+
 def groups(data: list[RunData]) -> dict[Group, list[RunData]]:
-    """Runs by (algorithm, env, safety treatment); a tagged config (a shielded PO run) is its own
-    treatment. Sorted by algorithm, env and the order of the config's treatments."""
-    out: dict[Group, list[RunData]] = defaultdict(list)
-    rank = {}
+    """Runs by (algorithm, env, safety treatment) and config: seeds of one config are averaged,
+    runs of different configs never are (their rows name the fields that differ). A tagged config
+    (a shielded PO run) is its own treatment. Sorted by algorithm, env, the order of the config's
+    treatments."""
+    by_config: dict[tuple, dict] = defaultdict(dict)
     for r in data:
         if r.rows:
             tag = r.run.algorithm.tag(r.run.config).replace("-", "+")
-            g = Group(r.run.algo, r.run.env, r.run.variant + tag)
-            out[g].append(r)
-            rank[g] = g.algo, g.env, r.run.algorithm.variants.index(r.run.variant), g.variant
+            key = (r.run.algo, r.run.env, r.run.variant + tag)
+            by_config[key].setdefault(repr(r.run.config), []).append(r)
+    out: dict[Group, list[RunData]] = {}
+    rank = {}
+    for (algo, env, variant), per_config in by_config.items():
+        runs_ = list(per_config.values())
+        labels = _differences([rs[0].run.config for rs in runs_]) if len(runs_) > 1 else [""]
+        for rs, label in zip(runs_, labels, strict=True):
+            g = Group(algo, env, f"{variant} ({label})" if label else variant)
+            out[g] = rs
+            rank[g] = algo, env, rs[0].run.algorithm.variants.index(rs[0].run.variant), g.variant
     return dict(sorted(out.items(), key=lambda kv: rank[kv[0]]))
 
 
@@ -141,7 +160,8 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
     data = load_runs(paths)
     by_group = groups(data)
     if not by_group:
-        raise ValueError(f"no run with metrics under {', '.join(map(str, paths))}")
+        where = ", ".join(map(str, paths))
+        raise ValueError(f"no run directory with metrics under {where} (a folder of `cbfrl train` or `sweep` runs)")
     out = Path(out)
     lines = [
         "# cbfrl report",
@@ -193,7 +213,8 @@ class Report:
     paths: tyro.conf.Positional[tuple[Path, ...]]
     """Run directories or folders that hold them (searched recursively)."""
     out: Path | None = None
-    """Where report.md and the PNGs go (default: the first path)."""
+    """Where report.md and the PNGs go (default: the one path given, or the folder that holds
+    all of them)."""
     last: int = 3
     """NER and return average each run's last this-many evaluations."""
 
@@ -207,7 +228,13 @@ class Report:
 def main(argv: list[str]) -> int:
     spec = tyro.cli(Report, args=argv, prog="cbfrl report")
     console = Console()
-    path = write_report(list(spec.paths), spec.out or spec.paths[0], spec.last)
-    console.print(summary_table(load_runs(list(spec.paths)), spec.last))
+    paths = list(spec.paths)
+    out = spec.out or (paths[0] if len(paths) == 1 else Path(os.path.commonpath([p.resolve() for p in paths])))
+    try:
+        path = write_report(paths, out, spec.last)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"cbfrl report: {e}", file=sys.stderr)
+        return 2
+    console.print(summary_table(load_runs(paths), spec.last))
     console.print(f"report: {path}")
     return 0

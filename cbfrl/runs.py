@@ -15,7 +15,10 @@ counters, and the block keys (the RNG). Layout::
 Everything on disk is data (JSON, npz without pickle) written atomically. A run killed at any
 moment resumes from its last checkpoint: rows after the checkpoint are dropped and recomputed, and
 since every block is a deterministic function of (carry, key), the resumed run's rows equal an
-uninterrupted run's bit for bit (on the same machine and versions).
+uninterrupted run's bit for bit (on the same machine and versions). An unreadable last
+checkpoint (a truncated file) is skipped with a warning for the one before. Ctrl-C stops a run
+after its current block, checkpointed, and prints the command that continues it (a second
+Ctrl-C stops at once).
 """
 
 from __future__ import annotations
@@ -25,7 +28,10 @@ import io
 import json
 import os
 import re
+import signal
+import threading
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
 from pathlib import Path
@@ -231,6 +237,49 @@ def _checkpoints(d: Path) -> list[Path]:
     return sorted(p for p in (d / "checkpoints").glob("block-*.npz") if _CKPT.search(p.name))
 
 
+_UNREADABLE = (zipfile.BadZipFile, EOFError, OSError, json.JSONDecodeError, KeyError)
+"""What a truncated or corrupted checkpoint file raises when read (a mismatch of config or
+version is a ValueError, and is not a reason to fall back to an older one)."""
+
+
+def _latest_checkpoint(d: Path, template, console: Console) -> tuple[Any, np.ndarray, dict] | None:
+    """The newest readable checkpoint of run directory ``d``; an unreadable one is skipped with a
+    warning (the run then resumes from the one before and recomputes the blocks in between)."""
+    for path in reversed(_checkpoints(d)):
+        try:
+            return load_checkpoint(path, template)
+        except _UNREADABLE as e:
+            console.print(f"{path}: unreadable ({type(e).__name__}: {e}); trying the one before", soft_wrap=True)
+    return None
+
+
+class Interrupted(Exception):
+    """A run stopped by Ctrl-C after its current block was checkpointed."""
+
+
+class _StopOnInterrupt:
+    """While active (in the main thread), the first Ctrl-C asks the run to stop after the current
+    block; a second one interrupts at once."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def _handle(self, signum, frame):
+        self.requested = True
+        signal.signal(signal.SIGINT, self._previous)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None and not self.requested:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
 # ----------------------------------------------------------------------------------------------
 # the host loop
 
@@ -279,11 +328,11 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
 
     prog = _program(run)
     carry, keys, done = prog.init, prog.keys, 0
-    ckpts = _checkpoints(d)
-    if resume and ckpts:
-        carry, key_data, header = load_checkpoint(ckpts[-1], prog.init)
+    loaded = _latest_checkpoint(d, prog.init, console) if resume else None
+    if loaded is not None:
+        carry, key_data, header = loaded
         if not np.array_equal(key_data, np.asarray(jax.random.key_data(prog.keys))):
-            raise ValueError(f"{ckpts[-1]}: its RNG keys are not this run's (seed {run.seed})")
+            raise ValueError(f"{d}: the checkpoint's RNG keys are not this run's (seed {run.seed})")
         done = header["blocks_done"]
         console.print(f"{d}: resuming after block {done} of {len(keys)}", soft_wrap=True)
     metrics_path = d / "metrics.jsonl"
@@ -294,18 +343,23 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
     start = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} blocks"))
     columns += (TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, disable=not progress, transient=True) as bar:
+    with _StopOnInterrupt() as stop, Progress(*columns, console=console, disable=not progress, transient=True) as bar:
         task_bar = bar.add_task(f"{run.algo} {run.variant} {run.env} seed {run.seed}", total=len(keys), last="")
         bar.update(task_bar, completed=done)
         for i in range(done, len(keys)):
             carry, out = prog.block(carry, keys[i])
             metrics_row = row(i, jax.device_get(out))
             _append_row(metrics_path, metrics_row)
-            if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys):
+            if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys) or stop.requested:
                 save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
                 for old in _checkpoints(d)[:-2]:
                     old.unlink(missing_ok=True)
             bar.update(task_bar, completed=i + 1, last=f"step {metrics_row['step']}  NER {metrics_row['ner']:.3f}")
+            if stop.requested and i + 1 < len(keys):
+                raise Interrupted(
+                    f"{d}: interrupted after block {i + 1} of {len(keys)} (checkpointed); "
+                    f"continue with `cbfrl train --resume {d}`"
+                )
     summary = {
         "format": "cbfrl.run-summary",
         "version": VERSION,
@@ -406,6 +460,9 @@ def main(argv: list[str]) -> int:
     except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders
         console.print(f"cbfrl train: {e}", soft_wrap=True)
         return 2
+    except Interrupted as e:
+        console.print(f"cbfrl train: {e}", soft_wrap=True)
+        return 130
     last = read_rows(d / "metrics.jsonl")[-1]
     spi = "n/a" if last["spi"] is None else f"{last['spi']:.1f}"
     print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, cost {last['cost']}, SPI {spi}")

@@ -16,3 +16,13 @@ def kill_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float =
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
+
+
+def interrupt_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float = 300) -> None:
+    """SIGINT (Ctrl-C) ``proc`` once ``rows`` has ``n`` lines; fail if it ends first."""
+    deadline = time.monotonic() + timeout
+    while not (rows.exists() and len(rows.read_text().splitlines()) >= n):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)

@@ -51,6 +51,11 @@ def test_record_format_is_checked(tmp_path):
     with pytest.raises(ValueError, match="not a cbfrl run record"):
         records.read_record(path)
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files behind
+    # the file has an ordinary new file's mode (the temporary file's 0600 would hide runs from
+    # collaborators), in a process with a group-readable umask
+    script = "import os, sys; os.umask(0o022); from cbfrl import records; records.write_atomic(sys.argv[1], b'x')"
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "shared.txt")], check=True)
+    assert (tmp_path / "shared.txt").stat().st_mode & 0o777 == 0o644
 
 
 def test_reproduce_table2_tiny_budget_writes_record_curves_and_figure(tmp_path):

@@ -183,3 +183,21 @@ def test_a_safe_task_is_validated():
         base.require(replace(task, rows=None), Box, "rows", "PPO")
     with pytest.raises(TypeError, match=r"trains on a cbfrl\.envs\.base\.SafeTask"):
         base.require(control.cart_pole(), Discrete, None, "DQN")
+
+
+def test_report_keeps_configs_apart_and_fails_in_one_line(registered, tmp_path, capsys):
+    """Two runs of one seed with different budgets are two rows, not a mean over "seeds"; the
+    report goes to the folder holding both; bad paths are one line each."""
+    for steps in (200, 300):
+        flags = ["--env", "CartPole-v1", "--steps", str(steps), "--n-evals", "2", "--seed", "0"]
+        assert runs.main(["random", *flags, "--runs", str(tmp_path / "runs"), "--name", f"r{steps}"]) == 0
+    assert report.main([str(tmp_path / "runs" / "r200"), str(tmp_path / "runs" / "r300")]) == 0
+    text = (tmp_path / "runs" / "report.md").read_text()
+    assert "| random | CartPole-v1 | uniform (steps=200) | 1 |" in text
+    assert "| random | CartPole-v1 | uniform (steps=300) | 1 |" in text
+    capsys.readouterr()
+    assert report.main([str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err.strip() == f"cbfrl report: {tmp_path / 'nope'} does not exist"
+    (tmp_path / "empty").mkdir()
+    assert report.main([str(tmp_path / "empty")]) == 2
+    assert "no run directory with metrics" in capsys.readouterr().err

@@ -13,7 +13,7 @@ import pytest
 from cbfrl import report, runs, sweep
 from cbfrl.__main__ import main
 from cbfrl.algos import ppo, qlearning
-from tests.processes import kill_after_rows
+from tests.processes import interrupt_after_rows, kill_after_rows
 
 # a small DQN run: 12 blocks of 500 steps, a few seconds after compilation
 DQN_FLAGS = [
@@ -165,3 +165,28 @@ def test_parallel_map_checks_and_orders():
         sweep.sweep(sweep.sweep_command(runs.ALGORITHMS["qlearning"])(seeds=(0, 0)))
     with pytest.raises(FileNotFoundError):
         report.load_runs([Path("/nonexistent/runs")])
+
+
+def test_ctrl_c_checkpoints_the_block_and_a_corrupt_checkpoint_falls_back(tmp_path):
+    """SIGINT mid-run: the process ends with 130 after the current block, checkpointed, and says how to
+    continue; the resumed run equals an uninterrupted one. A truncated latest checkpoint is skipped
+    with a warning for the one before, whose later rows are recomputed."""
+    reference = _train(tmp_path, "reference")
+    stopped = _train(tmp_path, "stopped")
+    rows = tmp_path / "stopped" / "metrics.jsonl"
+    interrupt_after_rows(stopped, rows, 2)
+    _, err = stopped.communicate(timeout=300)
+    assert stopped.returncode == 130, err
+    assert f"continue with `cbfrl train --resume {tmp_path / 'stopped'}`" in " ".join(err.split())
+    done = len(runs.read_rows(rows))
+    assert 2 <= done < 12 and runs._checkpoints(tmp_path / "stopped")[-1].name == f"block-{done:06d}.npz"
+    _, err = reference.communicate(timeout=300)
+    assert reference.returncode == 0, err
+
+    ckpts = runs._checkpoints(tmp_path / "stopped")
+    assert len(ckpts) == 2
+    ckpts[-1].write_bytes(ckpts[-1].read_bytes()[:1000])  # torn
+    resumed = subprocess.run(_cbfrl("train", "--resume", str(tmp_path / "stopped")), capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "unreadable" in resumed.stderr and f"resuming after block {done - 1}" in resumed.stderr
+    assert rows.read_text() == (tmp_path / "reference" / "metrics.jsonl").read_text()
