@@ -1,4 +1,4 @@
-"""Helpers for the tests that kill a training process mid-run."""
+"""Helpers for the tests that stop a training process mid-run."""
 
 import signal
 import subprocess
@@ -6,23 +6,24 @@ import time
 from pathlib import Path
 
 
-def kill_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float = 300) -> None:
-    """SIGKILL ``proc`` once ``rows`` (a metrics.jsonl) has ``n`` lines; fail if it ends first."""
+def _wait_for_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float) -> None:
+    """Wait until ``rows`` (a metrics.jsonl) has ``n`` lines; fail if ``proc`` ends first."""
     deadline = time.monotonic() + timeout
     while not (rows.exists() and len(rows.read_text().splitlines()) >= n):
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline
         time.sleep(0.01)
+
+
+def kill_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float = 300) -> None:
+    """SIGKILL ``proc`` once ``rows`` has ``n`` lines."""
+    _wait_for_rows(proc, rows, n, timeout)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
 
 
 def interrupt_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: float = 300) -> None:
-    """SIGINT (Ctrl-C) ``proc`` once ``rows`` has ``n`` lines; fail if it ends first."""
-    deadline = time.monotonic() + timeout
-    while not (rows.exists() and len(rows.read_text().splitlines()) >= n):
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    """SIGINT (Ctrl-C) ``proc`` once ``rows`` has ``n`` lines."""
+    _wait_for_rows(proc, rows, n, timeout)
     proc.send_signal(signal.SIGINT)
