@@ -383,7 +383,12 @@ def config_flags(algorithm: base.Algorithm, *, with_safety: bool = True) -> type
     arg = tyro.conf.arg(name="safety", help=algorithm.variant_help)
     kind = Annotated[hints["variant"], arg if with_safety else tyro.conf.Suppress]
     variant = ("variant", kind, field(default=default))
-    cls = make_dataclass(f"{algorithm.config.__name__}Flags", [variant], bases=(algorithm.config,), frozen=True)
+    # the flags do not validate: the config built from them does (plain_config), so that a bad
+    # value is reported by its rule, in one line, rather than wrapped by the parser
+    namespace = {"__post_init__": lambda self: None}
+    cls = make_dataclass(
+        f"{algorithm.config.__name__}Flags", [variant], bases=(algorithm.config,), frozen=True, namespace=namespace
+    )
     cls.__doc__ = algorithm.config.__doc__
     return cls
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field, make_dataclass
@@ -186,6 +187,11 @@ def main(argv: list[str]) -> int:
     commands = {name: sweep_command(a) for name, a in runs.ALGORITHMS.items()}
     spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl sweep")
     console = Console()
+    try:
+        spec.cells()  # every run's config, validated before any starts
+    except (ValueError, TypeError) as e:
+        print(f"cbfrl sweep: {e}", file=sys.stderr)
+        return 2
     sweep(spec, console)
     console.print(report.summary_table(report.load_runs([spec.out])))
     console.print(f"runs in {spec.out}/; `cbfrl report {spec.out}` writes the report with learning curves")

@@ -103,3 +103,13 @@ def test_table2_columns_map_to_their_agents():
     assert cfg.agent("CartPole-v1", "ensembled").ensemble_target == "mean"
     half = cfg.agent("MountainCar-v0", "projected")
     assert half.eval_every == 7_200 and half.total_steps == 72_000 and half.eval_every % half.train_freq == 0
+
+
+def test_config_errors_name_the_field_and_its_rule(capsys, tmp_path):
+    assert main(["train", "dqn", "--eval-every", "10", "--train-freq", "4", "--runs", str(tmp_path)]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert err == "cbfrl train: invalid Config: eval_every must be a positive multiple of train_freq = 4 (got 10)"
+    assert main(["sweep", "ppo", "--minibatches", "3", "--out", str(tmp_path / "s")]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "minibatches must be a divisor of n_envs × n_steps = 1024 (got 3)" in err
+    assert not (tmp_path / "s").exists()  # nothing started

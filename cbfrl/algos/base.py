@@ -116,6 +116,14 @@ def block_keys(key: Array, n_evals: int) -> Array:
     return jax.random.split(run_keys(key).blocks, n_evals)
 
 
+def check_config(config: Any, rules: Mapping[str, tuple[bool, str]]) -> None:
+    """Raise one ValueError naming every field whose rule fails: ``rules`` maps a field to
+    ``(holds, "what it must be")``, e.g. ``{"lr": (cfg.lr > 0, "> 0")}``."""
+    bad = [f"{name} must be {rule} (got {getattr(config, name)!r})" for name, (ok, rule) in rules.items() if not ok]
+    if bad:
+        raise ValueError(f"invalid {type(config).__name__}: " + "; ".join(bad))
+
+
 def jit_block(block: Callable) -> Callable:
     """An :class:`Algorithm`'s ``make_block`` for a pure ``block(config, task, carry, key)``: the
     block jitted with the config and the task fixed."""

@@ -100,34 +100,34 @@ class Config:
     """Classifier: an action counts as safe when its predicted probability is at least this."""
 
     def __post_init__(self):
-        checks = {
-            "ensemble": self.ensemble >= 1,
-            "total_steps": self.total_steps >= self.eval_every,
-            "hidden": len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
-            "lr": self.lr > 0,
-            "gamma": 0 <= self.gamma < 1,
-            "batch_size": self.batch_size >= 1,
-            "buffer_size": self.buffer_size >= self.batch_size,
-            "learning_starts": self.learning_starts >= 0,
-            "train_freq": self.train_freq >= 1,
-            "gradient_steps": self.gradient_steps >= 1,
-            "target_update": self.target_update >= 1,
-            "eps_start": 0 <= self.eps_start <= 1,
-            "eps_end": 0 <= self.eps_end <= 1,
-            "exploration_fraction": 0 < self.exploration_fraction <= 1,
-            "explore_repeat": self.explore_repeat >= 1,
-            "max_grad_norm": self.max_grad_norm > 0,
-            "eval_every": self.eval_every >= self.train_freq and self.eval_every % self.train_freq == 0,
-            "eval_episodes": self.eval_episodes >= 1,
-            "classifier_threshold": 0 < self.classifier_threshold < 1,
+        every = self.eval_every >= self.train_freq and self.eval_every % self.train_freq == 0
+        rules = {
+            "ensemble": (self.ensemble >= 1, "≥ 1"),
+            "total_steps": (self.total_steps >= self.eval_every, f"≥ eval_every = {self.eval_every}"),
+            "hidden": (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), "one or more widths ≥ 1"),
+            "lr": (self.lr > 0, "> 0"),
+            "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
+            "batch_size": (self.batch_size >= 1, "≥ 1"),
+            "buffer_size": (self.buffer_size >= self.batch_size, f"≥ batch_size = {self.batch_size}"),
+            "learning_starts": (self.learning_starts >= 0, "≥ 0"),
+            "train_freq": (self.train_freq >= 1, "≥ 1"),
+            "gradient_steps": (self.gradient_steps >= 1, "≥ 1"),
+            "target_update": (self.target_update >= 1, "≥ 1"),
+            "eps_start": (0 <= self.eps_start <= 1, "in [0, 1]"),
+            "eps_end": (0 <= self.eps_end <= 1, "in [0, 1]"),
+            "exploration_fraction": (0 < self.exploration_fraction <= 1, "in (0, 1]"),
+            "explore_repeat": (self.explore_repeat >= 1, "≥ 1"),
+            "max_grad_norm": (self.max_grad_norm > 0, "> 0"),
+            "eval_every": (every, f"a positive multiple of train_freq = {self.train_freq}"),
+            "eval_episodes": (self.eval_episodes >= 1, "≥ 1"),
+            "classifier_threshold": (0 < self.classifier_threshold < 1, "in (0, 1)"),
         }
         if self.obs_box:
             n = len(self.obs_box) // 2
             low, high = self.obs_box[:n], self.obs_box[n:]
-            checks["obs_box"] = len(self.obs_box) % 2 == 0 and all(h > lo for lo, h in zip(low, high, strict=True))
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"invalid Config field(s) {bad}: {self}")
+            ok = len(self.obs_box) % 2 == 0 and all(h > lo for lo, h in zip(low, high, strict=True))
+            rules["obs_box"] = (ok, "the lows then the highs, each high > its low")
+        base.check_config(self, rules)
         if self.variant not in ("vanilla", "projected", "ensembled"):
             raise ValueError(f"variant must be vanilla, projected or ensembled, got {self.variant!r}")
         if self.ensemble_target not in ("min", "pair", "mean"):

@@ -125,35 +125,42 @@ class Config:
     needed and cannot take over the policy (1: eq (32)'s plain sum)."""
 
     def __post_init__(self):
-        checks = {
-            "penalty": self.penalty >= 0,
-            "shield_margin": self.shield_margin >= 0,
-            "iterations": self.iterations >= self.eval_every >= 1,
-            "n_envs": self.n_envs >= 1,
-            "n_steps": self.n_steps >= 1,
-            "epochs": self.epochs >= 1,
-            "minibatches": self.minibatches >= 1 and (self.n_envs * self.n_steps) % self.minibatches == 0,
-            "lr": self.lr > 0,
-            "gamma": 0 <= self.gamma < 1,
-            "gae_lambda": 0 <= self.gae_lambda <= 1,
-            "kl_target": self.kl_target > 0,
-            "kl_coef": self.kl_coef >= self.kl_coef_min >= 0,
-            "value_coef": self.value_coef >= 0,
-            "entropy_coef": self.entropy_coef >= 0,
-            "max_grad_norm": self.max_grad_norm > 0,
-            "hidden": len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
-            "eval_episodes": self.eval_episodes >= 1,
-            "delta": self.delta > 0,
-            "cg_iters": self.cg_iters >= 1,
-            "cg_damping": self.cg_damping >= 0,
-            "guide_hidden": len(self.guide_hidden) >= 1 and all(h >= 1 for h in self.guide_hidden),
-            "guide_lr": self.guide_lr > 0,
-            "guide_epochs": self.guide_epochs >= 1,
-            "guide_decay": 0 <= self.guide_decay <= 1,
-        }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"invalid Config field(s) {bad}: {self}")
+        widths = "one or more widths ≥ 1"
+        batch = self.n_envs * self.n_steps
+        base.check_config(
+            self,
+            {
+                "penalty": (self.penalty >= 0, "≥ 0"),
+                "shield_margin": (self.shield_margin >= 0, "≥ 0"),
+                "eval_every": (self.eval_every >= 1, "≥ 1"),
+                "iterations": (self.iterations >= self.eval_every, f"≥ eval_every = {self.eval_every}"),
+                "n_envs": (self.n_envs >= 1, "≥ 1"),
+                "n_steps": (self.n_steps >= 1, "≥ 1"),
+                "epochs": (self.epochs >= 1, "≥ 1"),
+                "minibatches": (
+                    self.minibatches >= 1 and batch % self.minibatches == 0,
+                    f"a divisor of n_envs × n_steps = {batch}",
+                ),
+                "lr": (self.lr > 0, "> 0"),
+                "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
+                "gae_lambda": (0 <= self.gae_lambda <= 1, "in [0, 1]"),
+                "kl_target": (self.kl_target > 0, "> 0"),
+                "kl_coef_min": (self.kl_coef_min >= 0, "≥ 0"),
+                "kl_coef": (self.kl_coef >= self.kl_coef_min, f"≥ kl_coef_min = {self.kl_coef_min}"),
+                "value_coef": (self.value_coef >= 0, "≥ 0"),
+                "entropy_coef": (self.entropy_coef >= 0, "≥ 0"),
+                "max_grad_norm": (self.max_grad_norm > 0, "> 0"),
+                "hidden": (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), widths),
+                "eval_episodes": (self.eval_episodes >= 1, "≥ 1"),
+                "delta": (self.delta > 0, "> 0"),
+                "cg_iters": (self.cg_iters >= 1, "≥ 1"),
+                "cg_damping": (self.cg_damping >= 0, "≥ 0"),
+                "guide_hidden": (len(self.guide_hidden) >= 1 and all(h >= 1 for h in self.guide_hidden), widths),
+                "guide_lr": (self.guide_lr > 0, "> 0"),
+                "guide_epochs": (self.guide_epochs >= 1, "≥ 1"),
+                "guide_decay": (0 <= self.guide_decay <= 1, "in [0, 1]"),
+            },
+        )
         if self.variant not in ("penalized", "projected", "guided"):
             raise ValueError(f"variant must be penalized, projected or guided, got {self.variant!r}")
         if self.condition not in ("margin", "violation"):

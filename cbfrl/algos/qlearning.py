@@ -58,19 +58,19 @@ class Config:
     """Episodes between evaluations of the greedy policy."""
 
     def __post_init__(self):
-        checks = {
-            "episodes": self.episodes >= 1,
-            "horizon": self.horizon >= 1,
-            "gamma": 0 <= self.gamma < 1,
-            "epsilon": 0 <= self.epsilon <= 1,
-            "omega": 0.5 < self.omega <= 1,
-            "alpha": 0 < self.alpha <= 1,
-            "penalty": self.penalty >= 0,
-            "eval_every": 1 <= self.eval_every <= self.episodes,
-        }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"invalid Config field(s) {bad}: {self}")
+        base.check_config(
+            self,
+            {
+                "episodes": (self.episodes >= 1, "≥ 1"),
+                "horizon": (self.horizon >= 1, "≥ 1"),
+                "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
+                "epsilon": (0 <= self.epsilon <= 1, "in [0, 1]"),
+                "omega": (0.5 < self.omega <= 1, "in (0.5, 1]"),
+                "alpha": (0 < self.alpha <= 1, "in (0, 1]"),
+                "penalty": (self.penalty >= 0, "≥ 0"),
+                "eval_every": (1 <= self.eval_every <= self.episodes, f"in [1, episodes = {self.episodes}]"),
+            },
+        )
         if self.variant not in ("vanilla", "penalized", "projected"):
             raise ValueError(f"variant must be vanilla, penalized or projected, got {self.variant!r}")
         if self.step_size not in ("visits", "constant"):
