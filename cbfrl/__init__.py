@@ -13,6 +13,17 @@ from cbfrl.projection import (
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str):
+    # cbfrl.train is cbfrl.runs.train, imported on first use: the run machinery brings every
+    # algorithm and environment (MuJoCo included), which `import cbfrl` should not pay for
+    if name == "train":
+        from cbfrl.runs import train
+
+        return train
+    raise AttributeError(f"module 'cbfrl' has no attribute {name!r}")
+
+
 __all__ = [
     "ControlAffine",
     "DiscreteAffine",
@@ -27,4 +38,5 @@ __all__ = [
     "project_halfspace",
     "safe_argmax",
     "safe_mask",
+    "train",
 ]

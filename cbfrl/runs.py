@@ -24,6 +24,7 @@ Ctrl-C stops at once).
 from __future__ import annotations
 
 import functools
+import importlib
 import io
 import json
 import os
@@ -35,7 +36,7 @@ import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal, NamedTuple, get_type_hints
+from typing import Annotated, Any, NamedTuple, get_type_hints
 
 import jax
 import numpy as np
@@ -71,6 +72,45 @@ def _algorithm(name: str) -> base.Algorithm:
     return ALGORITHMS[name]
 
 
+_IMPORT_PATH = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
+
+
+def make_task(algorithm: base.Algorithm, env: str) -> Any:
+    """The task of ``env``: one of the algorithm's own ids, or ``"module:function"``, the import
+    path of a function of no arguments that builds the task (a user's
+    :class:`~cbfrl.envs.base.SafeTask`; run directories store the path, so resuming rebuilds it)."""
+    if env in algorithm.tasks:
+        return algorithm.tasks[env]()
+    if not _IMPORT_PATH.fullmatch(env):
+        raise ValueError(
+            f"env {env!r} is not one {algorithm.name} runs on: choose from {sorted(algorithm.tasks)}, "
+            "or give the import path module:function of a function that builds your task"
+        )
+    module, _, name = env.partition(":")
+    try:
+        build = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"env {env!r}: cannot import it ({e})") from None
+    if not callable(build):
+        raise ValueError(f"env {env!r} is not a function (it is a {type(build).__name__})")
+    return build()
+
+
+def env_id(env: str | Callable[[], Any]) -> str:
+    """An env argument as a run stores it: an id or import path as given; a module-level function
+    as its import path."""
+    if isinstance(env, str):
+        return env
+    module, name = getattr(env, "__module__", None), getattr(env, "__qualname__", "")
+    if not callable(env) or module in (None, "__main__") or not name.isidentifier():
+        raise ValueError(
+            f"env must be an env id, an import path module:function, or a module-level function of an "
+            f"importable module (a run stores how to rebuild its task; a script's own functions are "
+            f"__main__'s: give 'script_module:function'), got {env!r}"
+        )
+    return f"{module}:{name}"
+
+
 # ----------------------------------------------------------------------------------------------
 # what a run is
 
@@ -91,8 +131,8 @@ class Run:
 
     def __post_init__(self):
         algorithm = _algorithm(self.algo)
-        if self.env not in algorithm.tasks:
-            raise ValueError(f"env {self.env!r} is not one {self.algo} runs on; choose from {sorted(algorithm.tasks)}")
+        if self.env not in algorithm.tasks and not _IMPORT_PATH.fullmatch(self.env):
+            make_task(algorithm, self.env)  # raises, naming the ids
         if type(self.config) is not algorithm.config:
             want = algorithm.config
             raise TypeError(f"a {self.algo} run needs a {want.__module__}.Config, got {type(self.config).__name__}")
@@ -180,7 +220,7 @@ def _jitted_block(algo: str, env: str, config) -> Callable:
     """The algorithm's block for (env, config), built once per process: a resumed run (or the
     next run of a sweep with the same settings) reuses the compiled program."""
     algorithm = ALGORITHMS[algo]
-    return algorithm.make_block(config, algorithm.tasks[env]())
+    return algorithm.make_block(config, make_task(algorithm, env))
 
 
 def _host(carry):
@@ -189,7 +229,7 @@ def _host(carry):
 
 def _program(run: Run) -> _Program:
     key, algorithm = jax.random.key(run.seed), run.algorithm
-    init = algorithm.init(run.config, algorithm.tasks[run.env](), key)
+    init = algorithm.init(run.config, make_task(algorithm, run.env), key)
     return _Program(_host(init), _jitted_block(run.algo, run.env, run.config), algorithm.block_keys(run.config, key))
 
 
@@ -398,9 +438,17 @@ def plain_config(algorithm: base.Algorithm, flags, **changes):
     return algorithm.config(**{f.name: getattr(flags, f.name) for f in fields(algorithm.config)} | changes)
 
 
+def _folder_name(name: str) -> str:
+    if not re.fullmatch(r"[\w.-]+", name) or name in (".", ".."):
+        raise ValueError(f"name must be a plain folder name (letters, digits, _ . -), got {name!r}")
+    return name
+
+
 def run_name(algorithm: base.Algorithm, env: str, config, seed: int) -> str:
-    """The default run directory name: ``<algo>-<env>-<safety>[<tag>]-s<seed>``."""
-    return f"{algorithm.name}-{env}-{config.variant}{algorithm.tag(config)}-s{seed}"
+    """The default run directory name: ``<algo>-<env>-<safety>[<tag>]-s<seed>`` (a user's task by
+    its function's name)."""
+    label = env.rpartition(":")[2]
+    return f"{algorithm.name}-{label}-{config.variant}{algorithm.tag(config)}-s{seed}"
 
 
 @dataclass(frozen=True)
@@ -417,16 +465,16 @@ class _RunOptions:
     def run(self) -> Run:
         algorithm = ALGORITHMS[self.algo]
         config = plain_config(algorithm, self.config)
-        name = self.name or run_name(algorithm, self.env, config, self.seed)
-        if not re.fullmatch(r"[\w.-]+", name) or name in (".", ".."):
-            raise ValueError(f"name must be a plain folder name (letters, digits, _ . -), got {name!r}")
+        name = _folder_name(self.name or run_name(algorithm, self.env, config, self.seed))
         return Run(algorithm.name, self.env, self.seed, config, self.runs / name, self.checkpoint_every)
 
 
 def train_command(algorithm: base.Algorithm) -> type:
     """``cbfrl train <algorithm>``'s flags, a dataclass whose ``run()`` is the :class:`Run`."""
     flags = config_flags(algorithm)
-    env = Annotated[Literal[tuple(algorithm.tasks)], tyro.conf.arg(help="Environment id.")]  # type: ignore[valid-type]
+    ids = ", ".join(algorithm.tasks)
+    env_help = f"Environment id ({ids}), or module:function, a function that builds your own task."
+    env = Annotated[str, tyro.conf.arg(help=env_help, metavar="ENV")]
     cls = make_dataclass(
         f"Train{algorithm.name.title()}",
         [
@@ -439,6 +487,47 @@ def train_command(algorithm: base.Algorithm) -> type:
     )
     cls.__doc__ = algorithm.summary
     return cls
+
+
+class Trained(NamedTuple):
+    """What :func:`train` returns."""
+
+    dir: Path
+    """The run directory (config.json, metrics.jsonl, checkpoints, summary.json)."""
+    rows: list[dict]
+    """Its ``metrics.jsonl`` rows, one per evaluation block."""
+
+
+def train(
+    algorithm: str,
+    env: str | Callable[[], Any],
+    config: Any = None,
+    *,
+    seed: int = 0,
+    runs: Path | str = "runs",
+    name: str | None = None,
+    checkpoint_every: int = 1,
+    resume: bool = False,
+    progress: bool = True,
+) -> Trained:
+    """Train a registered algorithm (``"dqn"``, ``"ppo"``, ``"qlearning"``, …) in a run directory,
+    as ``cbfrl train`` does.
+
+    ``env``: one of the algorithm's env ids, an import path ``"module:function"``, or a
+    module-level function that builds the task (a :class:`~cbfrl.envs.base.SafeTask`: DQN takes
+    one with discrete actions and ``violation``, PPO one with a Box input and ``rows``); the run
+    stores its import path, so ``cbfrl train --resume`` rebuilds it. ``config``: the algorithm's
+    Config (default: its defaults). The directory is ``runs/name`` (default
+    ``<algo>-<env>-<safety>-s<seed>``, the env's function name for a user's task); with
+    ``resume``, a run already there continues after its last checkpoint (a finished one is
+    returned as it is) instead of being refused."""
+    algo = _algorithm(algorithm)
+    env = env_id(env)
+    config = algo.config() if config is None else config
+    name = _folder_name(name or run_name(algo, env, config, seed))
+    run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every)
+    d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress)
+    return Trained(d, read_rows(d / "metrics.jsonl"))
 
 
 def resume(path: Path, console: Console | None = None, progress: bool = True) -> Path:

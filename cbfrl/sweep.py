@@ -135,13 +135,13 @@ def sweep_command(algorithm: base.Algorithm) -> type:
     """``cbfrl sweep <algorithm>``'s flags: envs × safety treatments × seeds."""
     flags = runs.config_flags(algorithm, with_safety=False)
     variants = algorithm.variants
-    env_ids = Literal[tuple(algorithm.tasks)]  # type: ignore[valid-type]
-    env_help = tyro.conf.arg(help="Environment ids.")
+    ids = ", ".join(algorithm.tasks)
+    env_help = tyro.conf.arg(help=f"Environment ids ({ids}), or module:function paths of your own tasks.")
     help_safety = tyro.conf.arg(help=f"Safety treatments (see cbfrl train {algorithm.name} --help).")
     cls = make_dataclass(
         f"Sweep{algorithm.name.title()}",
         [
-            ("envs", Annotated[tuple[env_ids, ...], env_help], field(default=(algorithm.env,))),
+            ("envs", Annotated[tuple[str, ...], env_help], field(default=(algorithm.env,))),
             ("safety", Annotated[tuple[Literal[variants], ...], help_safety], field(default=variants)),
             ("config", Annotated[flags, tyro.conf.OmitArgPrefixes], field(default_factory=flags)),
         ],

@@ -118,8 +118,7 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
         runs.Run("dqn", "CartPole-v1", 0, run.config, tmp_path / "x")
     with pytest.raises(ValueError, match="checkpoint_every"):
         runs.Run("qlearning", "MDP-1", 0, run.config, tmp_path / "x", checkpoint_every=0)
-    with pytest.raises(SystemExit):
-        main(["train", "dqn", "--env", "Pendulum-v1"])
+    assert main(["train", "dqn", "--env", "Pendulum-v1"]) == 2  # not a task of dqn's, nor an import path
     assert main(["train", "qlearning", "--name", "../elsewhere"]) == 2
     assert main(["train", "qlearning", "--runs", str(tmp_path), "--name", "q"]) == 2  # exists: --resume it
     assert main(["train", "--resume"]) == 2

@@ -65,6 +65,10 @@ class Config:
     shield: bool = False
     """Put the CBF filter on every executed input: its projection onto the CBF rows of the nominal
     model (Guided-PO always filters: the filter's correction is its u_CBF)."""
+    filter_refine: int = 0
+    """JAX-native tasks: the filter linearises the rows again at the filtered input and projects
+    the proposal anew, this many times (for a condition that is not affine in u; rows at the
+    proposal alone can let such a condition break by their linearisation error)."""
     shield_margin: float = 1e-4
     """The filter's rows are tightened by this much (in units of h): float32 rounding in the
     dynamics would otherwise let an input on the boundary land just outside."""
@@ -132,6 +136,7 @@ class Config:
             {
                 "penalty": (self.penalty >= 0, "≥ 0"),
                 "shield_margin": (self.shield_margin >= 0, "≥ 0"),
+                "filter_refine": (self.filter_refine >= 0, "≥ 0"),
                 "eval_every": (self.eval_every >= 1, "≥ 1"),
                 "iterations": (self.iterations >= self.eval_every, f"≥ eval_every = {self.eval_every}"),
                 "n_envs": (self.n_envs >= 1, "≥ 1"),

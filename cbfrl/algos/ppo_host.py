@@ -109,6 +109,8 @@ def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
 
 def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
+    if config.filter_refine:
+        raise ValueError("filter_refine is for JAX-native tasks: a host task's rows come from its probes at the proposal")
     envs, eval_envs = spec.make(config.n_envs), spec.make(1)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
@@ -241,11 +243,18 @@ def stack(blocks: list) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *blocks)
 
 
+def _kind(task: Any) -> None:
+    if not isinstance(task, SafeTask | HostTask):
+        raise TypeError(f"ppo trains on a SafeTask with a Box input or on a HostTask, got {type(task).__name__}")
+
+
 def _init(config: ppo.Config, task: SafeTask | HostTask, key: Array):
+    _kind(task)
     return ppo_jax.init(config, task, key) if isinstance(task, SafeTask) else init(config, task, key)
 
 
 def _make_block(config: ppo.Config, task: SafeTask | HostTask) -> Callable:
+    _kind(task)
     if isinstance(task, SafeTask):
         return base.jit_block(ppo_jax.block)(config, task)
     return make_block(config, task)  # a host loop over the engine's envs around jitted act and update

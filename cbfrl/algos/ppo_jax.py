@@ -93,6 +93,10 @@ def _env_step(config: ppo.Config, task: SafeTask, env: _Env, u_pre: Array, reset
     lo, hi = _bounds(task)
     A, b = _rows(config, task, env.state, u_pre)
     u_exec, feasible = ppo.filter_input(config, u_pre, A, b, lo, hi)
+    for _ in range(config.filter_refine if config.filtered else 0):
+        # the rows again where the filtered input lands (a condition not affine in u); the
+        # rollout keeps the rows at the proposal, the ones the policy's own condition is taken on
+        u_exec, feasible = ppo.filter_input(config, u_pre, *task.rows(env.state, u_exec), lo, hi)
     out = task.step(env.state, u_exec, env.t)
     t1 = env.t + 1
     terminal = out.terminated | out.violated
