@@ -553,7 +553,7 @@ def classifier_report(
 
 ALGORITHM = base.Algorithm(
     name="dqn",
-    summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task (its discrete actions).",
+    summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task or your own (discrete actions).",
     config=Config,
     variant_help="Safety treatment: none, the projection a⊥, or the projection with the ensemble target (eq 17).",
     tasks=envs.CONTROL,

@@ -264,8 +264,8 @@ ALGORITHM = base.Algorithm(
     name="ppo",
     summary=(
         "Train Penalized-, Projected- or Guided-PO on a classic-control task's continuous input, the "
-        "intersection, or a MuJoCo locomotion task with its velocity limit, optionally behind the "
-        "per-step CBF shield (--shield)."
+        "intersection, a MuJoCo locomotion task with its velocity limit, or your own task (--env "
+        "module:function), optionally behind the per-step CBF filter (--shield)."
     ),
     config=ppo.Config,
     variant_help=(
