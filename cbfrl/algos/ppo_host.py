@@ -110,7 +110,7 @@ def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
 def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
     if config.filter_refine:
-        raise ValueError("filter_refine is for JAX-native tasks: a host task's rows come from its probes at the proposal")
+        raise ValueError("filter_refine is for JAX-native tasks: a host task's rows come from probes at the proposal")
     envs, eval_envs = spec.make(config.n_envs), spec.make(1)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
