@@ -557,6 +557,9 @@ def main(argv: list[str]) -> int:
     except Interrupted as e:
         console.print(f"cbfrl train: {e}", soft_wrap=True)
         return 130
+    except KeyboardInterrupt:  # before the blocks began (building the program), or a second Ctrl-C
+        console.print("cbfrl train: interrupted; `cbfrl train --resume <run dir>` continues from its last checkpoint")
+        return 130
     last = read_rows(d / "metrics.jsonl")[-1]
     spi = "n/a" if last["spi"] is None else f"{last['spi']:.1f}"
     print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, cost {last['cost']}, SPI {spi}")

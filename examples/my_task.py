@@ -5,9 +5,8 @@ the braking-distance barrier ``h = 1 − x − v|v| / (2 a_max)`` (the cart can 
 the wall), as CBF rows linearised at the input the agent proposes. cbfrl's policy optimisation
 then trains on it:
 
-    python examples/my_task.py                      # Guided-PO, a short run, then its numbers
-    cbfrl train ppo --env my_task:make --safety guided --iterations 40   # the same from the CLI
-                                                    # (with examples/ on PYTHONPATH)
+    python examples/my_task.py       # Guided-PO, a short run (about a minute), then its numbers
+    PYTHONPATH=examples cbfrl train ppo --env my_task:make --safety guided --filter-refine 2
 """
 
 from __future__ import annotations
