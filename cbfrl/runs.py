@@ -75,17 +75,22 @@ def _algorithm(name: str) -> base.Algorithm:
 _IMPORT_PATH = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
 
 
+def _check_env(algorithm: base.Algorithm, env: str) -> None:
+    """``env`` names one of the algorithm's tasks or has the shape of an import path."""
+    if env not in algorithm.tasks and not _IMPORT_PATH.fullmatch(env):
+        raise ValueError(
+            f"env {env!r} is not one {algorithm.name} runs on: choose from {sorted(algorithm.tasks)}, "
+            "or give the import path module:function of a function that builds your task"
+        )
+
+
 def make_task(algorithm: base.Algorithm, env: str) -> Any:
     """The task of ``env``: one of the algorithm's own ids, or ``"module:function"``, the import
     path of a function of no arguments that builds the task (a user's
     :class:`~cbfrl.envs.base.SafeTask`; run directories store the path, so resuming rebuilds it)."""
     if env in algorithm.tasks:
         return algorithm.tasks[env]()
-    if not _IMPORT_PATH.fullmatch(env):
-        raise ValueError(
-            f"env {env!r} is not one {algorithm.name} runs on: choose from {sorted(algorithm.tasks)}, "
-            "or give the import path module:function of a function that builds your task"
-        )
+    _check_env(algorithm, env)
     module, _, name = env.partition(":")
     try:
         build = getattr(importlib.import_module(module), name)
@@ -131,8 +136,7 @@ class Run:
 
     def __post_init__(self):
         algorithm = _algorithm(self.algo)
-        if self.env not in algorithm.tasks and not _IMPORT_PATH.fullmatch(self.env):
-            make_task(algorithm, self.env)  # raises, naming the ids
+        _check_env(algorithm, self.env)
         if type(self.config) is not algorithm.config:
             want = algorithm.config
             raise TypeError(f"a {self.algo} run needs a {want.__module__}.Config, got {type(self.config).__name__}")
@@ -445,10 +449,9 @@ def _folder_name(name: str) -> str:
 
 
 def run_name(algorithm: base.Algorithm, env: str, config, seed: int) -> str:
-    """The default run directory name: ``<algo>-<env>-<safety>[<tag>]-s<seed>`` (a user's task by
-    its function's name)."""
-    label = env.rpartition(":")[2]
-    return f"{algorithm.name}-{label}-{config.variant}{algorithm.tag(config)}-s{seed}"
+    """The default run directory name: ``<algo>-<env>-<safety>[<tag>]-s<seed>`` (a user's task
+    ``module:function`` as ``module.function``)."""
+    return f"{algorithm.name}-{env.replace(':', '.')}-{config.variant}{algorithm.tag(config)}-s{seed}"
 
 
 @dataclass(frozen=True)
@@ -518,7 +521,7 @@ def train(
     one with discrete actions and ``violation``, PPO one with a Box input and ``rows``); the run
     stores its import path, so ``cbfrl train --resume`` rebuilds it. ``config``: the algorithm's
     Config (default: its defaults). The directory is ``runs/name`` (default
-    ``<algo>-<env>-<safety>-s<seed>``, the env's function name for a user's task); with
+    ``<algo>-<env>-<safety>-s<seed>``, ``module.function`` for a user's task); with
     ``resume``, a run already there continues after its last checkpoint (a finished one is
     returned as it is) instead of being refused."""
     algo = _algorithm(algorithm)

@@ -124,14 +124,18 @@ class SafetyFilter(gym.ActionWrapper):
             # that dtype can cost, so a policy riding the boundary (h = 0) is not pushed past it
             scale = max(1.0, float(np.abs(space.low).max()), float(np.abs(space.high).max()))
             eps = np.finfo(space.dtype).eps if space.dtype != np.float64 else 0.0
+
+            def filtered(A, b):
+                return project(u_hat, A, b - np.abs(A).sum(axis=1) * eps * scale, lo, hi)
+
             A, b = self._rows_at(x, clipped)
-            res = project(u_hat, A, b - np.abs(A).sum(axis=1) * eps * scale, lo, hi)
+            res = filtered(A, b)
             for _ in range(self._refine):
                 A_k, b_k = self._rows_at(x, np.asarray(res.u, np.float64))
                 if np.array_equal(A_k, A) and np.array_equal(b_k, b):
                     break  # the rows do not depend on where they are linearised
                 A, b = A_k, b_k
-                res = project(u_hat, A, b - np.abs(A).sum(axis=1) * eps * scale, lo, hi)
+                res = filtered(A, b)
             u = np.asarray(res.u, dtype=space.dtype)
             self._record = {
                 "correction": float(np.linalg.norm(u.astype(np.float64) - clipped)),

@@ -27,7 +27,7 @@ def test_a_users_task_trains_through_the_python_api(tmp_path):
     """Guided-PO's filter keeps the cart off the wall once its rows are re-linearised where the
     input lands; linearised only at the proposal, the braking barrier (not affine in u) breaks."""
     refined = cbfrl.train("ppo", my_task.make, _with(2), runs=tmp_path)
-    assert refined.dir == tmp_path / "ppo-make-guided-s0"
+    assert refined.dir == tmp_path / "ppo-my_task.make-guided-s0"
     assert [r["step"] for r in refined.rows] == [1280, 2560]
     assert sum(r["cost"] for r in refined.rows) == 0 and sum(r["infeasible"] for r in refined.rows) == 0
     assert all(r["eval_cost"] == 0 for r in refined.rows)
@@ -44,7 +44,7 @@ def test_a_users_task_from_the_command_line_and_resumed(tmp_path):
     cmd = [sys.executable, "-m", "cbfrl", "train", "ppo", *flags]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
-    d = tmp_path / "ppo-make-guided-s0"
+    d = tmp_path / "ppo-my_task.make-guided-s0"
     assert len(runs.read_rows(d / "metrics.jsonl")) == 2
     cmd = [sys.executable, "-m", "cbfrl", "train", "--resume", str(d)]
     resumed = subprocess.run(cmd, capture_output=True, text=True, env=env)
