@@ -1,6 +1,6 @@
 """Race cbfrl.project against clarabel, daqp, osqp and quadprog in one run.
 
-    python benchmarks/projection.py [--batches 1 64 4096 65536] [--ref-problems 2000]
+    python benchmarks/projection.py [--batches 1 64 4096 65536] [--ref-problems 2000] [--single-only]
 
 The problem: ``argmin ‖u − û‖² s.t. A u ≤ b, −1 ≤ u ≤ 1`` for (action dim d, rows m), instances of
 the "random" kind of ``tests/qp_instances.py`` (rows through a box point with margins, û ~ U(−2, 2)^d,
@@ -9,10 +9,17 @@ inputs built before the clock starts, reusing their workspaces where the API all
 faster of ``Model.update`` and ``daqp.solve``; OSQP ``update``); each is timed on up to
 ``--ref-problems`` problems of the batch and reported per problem. Ours is one call on the whole
 batch from numpy (validation, transfer, the jitted solve and the copy back; compilation excluded,
-done once before; a single numpy problem goes to DAQP on the host), and once more from arrays
+done once before; a single numpy problem is solved on the host, one call to the C++ kernel), and once more from arrays
 already on the device ("on-device", as inside a training loop). On CPU the general case runs in
 the C++ kernel; "jax" is the same call on the pure-JAX solver (the path elsewhere). Speed-up: the fastest reference's
 time per problem over ours. Errors are max |u − u_daqp| over the timed problems. Float64.
+
+Then one problem at a time, as a Gymnasium wrapper meets it: ``cbfrl.project`` on one numpy
+problem against ``daqp.solve`` on the same problem (its inputs built before the clock starts), and
+the per-step overhead of ``cbfrl.SafetyFilter`` (filtered step minus the bare env step, on an env
+whose step costs nothing and rows that cost nothing, so only the filter is timed), each as a ratio
+to DAQP's call. The three are timed in rounds, interleaved, best round counted (the machine is
+shared and noisy).
 """
 
 from __future__ import annotations
@@ -20,8 +27,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
+import gymnasium as gym
 import jax
 import numpy as np
 
@@ -31,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cbfrl  # noqa: E402
 from cbfrl import _native  # noqa: E402
 from cbfrl.envs import intersection  # noqa: E402
+from cbfrl.wrappers import SafetyFilter  # noqa: E402
 from tests.qp_instances import Instances, generate  # noqa: E402
 
 FAMILIES = [(1, 1), (2, 4), (2, 16), (6, 8), (8, 20)]
@@ -171,6 +181,66 @@ def time_ours(args, repeats: int, solver: str = "auto") -> float:
     return best
 
 
+class _NullEnv(gym.Env):
+    """An env whose step costs nothing: what a filter adds to it is the filter's own cost."""
+
+    def __init__(self, d: int):
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (d,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+        self._obs = np.zeros(1)
+
+    def reset(self, *, seed=None, options=None):
+        return self._obs, {}
+
+    def step(self, action):
+        return self._obs, 0.0, False, False, {}
+
+
+def single_problem(families, rounds: int = 30, calls: int = 300) -> None:
+    """cbfrl.project on one numpy problem and SafetyFilter's overhead per step, against daqp.solve."""
+    import daqp
+
+    print("\none problem from numpy (µs a call, best of rounds): cbfrl.project against daqp.solve,")
+    print("and SafetyFilter's step minus the bare env step (rows that cost nothing)")
+    print(f"{'(d, m)':>8} {'project':>8} {'daqp':>8} {'ratio':>6} {'filter':>8} {'ratio':>6}")
+    rng = np.random.default_rng(1)
+    for d, m in families:
+        inst = generate(rng, 64, d, m, kinds=("random",))
+        feasible = np.flatnonzero(np.asarray(cbfrl.project(*inst[:5]).feasible))
+        i = int(feasible[0])
+        u_hat, A, b, lo, hi = (np.ascontiguousarray(x[i]) for x in inst[:5])
+        H, f = np.eye(d), -u_hat
+        upper, lower = np.concatenate([hi, b]), np.concatenate([lo, np.full(m, -1e30)])
+        action = u_hat.astype(np.float32)
+        bare = _NullEnv(d)
+        filtered = SafetyFilter(_NullEnv(d), rows=lambda x, u, A=A, b=b: (A, b))
+        bare.reset()
+        filtered.reset()
+        ref = daqp.solve(H, f, A, upper, lower)[0]
+        err = float(np.abs(cbfrl.project(u_hat, A, b, lo, hi).u - ref).max())
+        if err > 1e-9:
+            raise RuntimeError(f"({d}, {m}): cbfrl.project differs from DAQP by {err}")
+        work = {
+            "project": partial(cbfrl.project, u_hat, A, b, lo, hi),
+            "daqp": partial(daqp.solve, H, f, A, upper, lower),
+            "filtered": partial(filtered.step, action),
+            "bare": partial(bare.step, action),
+        }
+        best = dict.fromkeys(work, np.inf)
+        for _ in range(rounds):
+            for name, call in work.items():
+                t = time.perf_counter()
+                for _ in range(calls):
+                    call()
+                best[name] = min(best[name], (time.perf_counter() - t) / calls)
+        overhead = best["filtered"] - best["bare"]
+        print(
+            f"{f'({d}, {m})':>8} {best['project'] * 1e6:>8.2f} {best['daqp'] * 1e6:>8.2f}"
+            f" {best['project'] / best['daqp']:>5.2f}x {overhead * 1e6:>8.2f} {overhead / best['daqp']:>5.2f}x",
+            flush=True,
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096, 65536])
@@ -182,7 +252,12 @@ def main() -> None:
         default=[*(f"{d},{m}" for d, m in FAMILIES), "intersection"],
         help="d,m of random instances, or 'intersection' (QP 43 at visited scenes of the case study)",
     )
+    parser.add_argument("--single-only", action="store_true", help="only the one-problem table (project, filter)")
     args = parser.parse_args()
+    single = [(2, 4), (6, 8), (8, 20)]
+    if args.single_only:
+        single_problem(single)
+        return
     rng = np.random.default_rng(0)
     kernel = "the C++ kernel" if _native.available() else "the JAX solver (no kernel)"
     print(f"ours: cbfrl.project, the general case by {kernel}; 'jax µs': the same call on the JAX solver")
@@ -233,6 +308,7 @@ def main() -> None:
         f"\ncost per problem at batch {big} (µs): "
         + ", ".join(f"({d},{m}) {t * 1e6:.2f}" for d, m, b, t, _, _ in rows if b == big)
     )
+    single_problem(single)
 
 
 if __name__ == "__main__":

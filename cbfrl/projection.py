@@ -38,6 +38,8 @@ Shapes follow the broadcasting rule ``û: (..., d)``, ``A: (..., m, d)``, ``b: (
 
 from __future__ import annotations
 
+import math
+import threading
 from functools import partial, reduce
 from typing import Literal, NamedTuple
 
@@ -46,7 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from cbfrl._active_set import solve
+from cbfrl import _native
+from cbfrl._active_set import _NATIVE_MAX_DIM, TOLERANCES, solve
 
 Array = jax.Array
 
@@ -103,8 +106,8 @@ def project(
     Args:
       u_hat: (..., d) the nominal (RL) actions û.
       A: (..., m, d) constraint rows; m may be 0.
-      b: (..., m) right-hand sides.
-      lo, hi: (..., d), scalars or None (unbounded); entries may be ±inf.
+      b: (..., m) right-hand sides; +inf leaves a row out.
+      lo, hi: (..., d), scalars or None (unbounded); ±inf leaves a bound out.
       solver: the general case's active-set solver: ``"auto"`` runs the C++ kernel on CPU where
         it builds and the JAX one elsewhere; ``"jax"`` always the JAX one (the same method).
 
@@ -112,17 +115,22 @@ def project(
       a :class:`Projection` with ``u``, ``correction``, ``violation``, ``feasible``, ``active``.
 
     Raises:
-      ValueError: naming the argument, for NaN or inf in ``u_hat``, ``A`` or ``b``, NaN in
-        ``lo``/``hi``, ``lo > hi``, or shapes that do not fit. Value checks run on concrete
+      ValueError: naming the argument, for NaN or inf in ``u_hat`` or ``A``, NaN or −inf in
+        ``b``, NaN in ``lo``/``hi``, ``lo > hi``, or shapes that do not fit. Value checks run on concrete
         inputs; under ``jit`` only the shape checks run (a traced value cannot be inspected).
 
     Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``.
     A single problem given as numpy arrays (the path of a Gymnasium wrapper) is solved on the host
-    by DAQP, exact too, and its record holds numpy arrays.
+    in one call to the C++ kernel (DAQP where the kernel is not built), exact too, and its record
+    holds numpy arrays.
     """
     if solver not in ("auto", "jax"):
         raise ValueError(f"solver must be 'auto' or 'jax', got {solver!r}")
-    if not any(isinstance(x, jax.Array) for x in (u_hat, A, b, lo, hi)):
+    # (numpy arrays tested first: isinstance against jax.Array costs 0.4 µs a call)
+    nd = np.ndarray
+    on_host = type(u_hat) is nd and type(A) is nd and type(b) is nd
+    on_host = on_host and (lo is None or type(lo) in _HOST_BOUND) and (hi is None or type(hi) in _HOST_BOUND)
+    if on_host or not any(isinstance(x, jax.Array) for x in (u_hat, A, b, lo, hi)):
         out = _project_one_host(u_hat, A, b, lo, hi)
         if out is not None:
             return out
@@ -133,6 +141,9 @@ def project(
     u_hat, A, b = (x if isinstance(x, jax.Array) else y for x, y in zip(given, (u_hat, A, b), strict=True))
     boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
     return _project(u_hat, A, b, lo, hi, boxed=boxed, native=solver == "auto")
+
+
+_HOST_BOUND = (np.ndarray, float, int)
 
 
 @partial(jax.jit, static_argnames=("boxed", "native"))
@@ -162,52 +173,183 @@ def _project(u_hat, A, b, lo, hi, *, boxed: bool, native: bool = True) -> Projec
 
 # DAQP reads bounds beyond this magnitude as absent.
 _DAQP_INF = 1e30
+_DAQP_SETTINGS = {"primal_tol": 1e-12}
+_EYE: dict[int, np.ndarray] = {}
+_EPS64 = float(np.finfo(np.float64).eps)
 
 
-def _project_one_host(u_hat, A, b, lo, hi) -> Projection | None:
-    """One problem given as numpy, ``û: (d,)``, ``A: (m, d)``, ``b: (m,)``, solved on the host by
-    DAQP (an exact dual active-set method in C, about 5 µs a call) instead of a jitted call (tens
-    of µs of dispatch for one small problem). Returns numpy arrays, or None to take the general
-    path: other shapes, any input that fails a check (the general path names it), or a set DAQP
-    reports infeasible (the general path computes the least-violation point).
-    """
+def _project_one_host(u_hat, A, b, lo, hi, margin: float = 0.0) -> Projection | None:
+    """One problem given as numpy (or lists), ``û: (d,)``, ``A: (m, d)``, ``b: (m,)``, solved on
+    the host without a jitted call (whose dispatch, tens of µs, would be the whole cost of one
+    small problem): by the C++ kernel's single-problem entry where it is built (the same solve as
+    the batched kernel, with the checks and the record in C: one ctypes call), else by DAQP.
+    ``margin`` first tightens each row to ``b_j − margin·‖a_j‖₁`` (the safety filter's allowance
+    for rounding). Returns numpy arrays, or None to take the general path: other shapes, any input
+    that fails a check (the general path names it), or an empty set (the general path computes the
+    least-violation point)."""
+    one = _native.one()
+    if one is None:
+        if margin:
+            b = np.asarray(b, np.float64) - np.abs(np.asarray(A, np.float64)).sum(axis=-1) * margin
+        return _one_daqp(u_hat, A, b, lo, hi)
+    out = _kernel_one(one, u_hat, A, b, lo, hi, margin, False)
+    if out is None:
+        return None
+    d, m = len(u_hat), len(b)
+    dtype = _result_dtype(u_hat, A, b)
+    # scalars as numpy scalars (immutable, a tenth of a 0-d array's cost)
+    return Projection(
+        u=out[:d].astype(dtype),
+        correction=dtype.type(out[d]),
+        violation=dtype.type(out[d + 1]),
+        feasible=np.True_,
+        active=out[d + 2 : d + 2 + m].astype(bool),
+    )
+
+
+def _host_filter(u_hat, A, b, lo, hi, margin: float, f32: bool) -> tuple[np.ndarray, list[float]] | None:
+    """The safety filter's call at every step: ``(u, record)`` of :func:`_project_one_host` with
+    the rows tightened by ``margin`` and, where the kernel is built, the filter's record of the
+    executed action (u rounded to float32 when ``f32``) against the given rows: ``(max_j a_j·ũ −
+    b_j, ‖ũ − clip(û)‖, ‖clip(û) − û‖)``; None without the kernel or where the general path must
+    decide (the filter then computes both itself)."""
+    one = _native.one()
+    out = None if one is None else _kernel_one(one, u_hat, A, b, lo, hi, margin, f32)
+    if out is None:
+        return None
+    d, m = len(u_hat), len(b)
+    return out[:d].copy(), out[d + 2 + m : d + 5 + m].tolist()
+
+
+class _Buffers(threading.local):
+    """Per thread: the kernel's input and output buffers and their addresses, grown on demand."""
+
+    size = -1
+    rows = -1
+
+
+_buffers = _Buffers()
+_NO_LOWER, _NO_UPPER = np.asarray(-np.inf), np.asarray(np.inf)
+_RESULT_DTYPE: dict[tuple, np.dtype] = {}
+
+
+def _result_dtype(u_hat, A, b) -> np.dtype:
+    """The inputs' float precision (lists and ints give float64), as the jitted path keeps it."""
+    key = (getattr(u_hat, "dtype", None), getattr(A, "dtype", None), getattr(b, "dtype", None))
+    dtype = _RESULT_DTYPE.get(key)
+    if dtype is None:
+        dtype = _RESULT_DTYPE[key] = np.result_type(*(t or np.float64 for t in key), np.float32)
+    return dtype
+
+
+def _kernel_one(one, u_hat, A, b, lo, hi, margin: float, f32: bool) -> np.ndarray | None:
+    """Check the shapes, fill the buffer, call the kernel: its output buffer, or None."""
+    try:
+        u0, A0, b0 = np.asarray(u_hat), np.asarray(A), np.asarray(b)
+        lo0 = _NO_LOWER if lo is None else np.asarray(lo)
+        hi0 = _NO_UPPER if hi is None else np.asarray(hi)
+    except (TypeError, ValueError):
+        return None
+    if u0.ndim != 1 or b0.ndim != 1 or A0.ndim != 2:
+        return None
+    d, m = u0.shape[0], b0.shape[0]
+    if A0.shape != (m, d) or not 1 <= d <= _NATIVE_MAX_DIM:
+        return None
+    if lo0.shape not in ((), (d,)) or hi0.shape not in ((), (d,)):
+        return None
+    kinds = "fiub"  # numbers (the general path names anything else)
+    if not (u0.dtype.kind in kinds and A0.dtype.kind in kinds and b0.dtype.kind in kinds):
+        return None
+    if not (lo0.dtype.kind in kinds and hi0.dtype.kind in kinds):
+        return None
+    buf = _buffers
+    if buf.size < d or buf.rows < m:
+        buf.size, buf.rows = max(d, buf.size, 8), max(m, buf.rows, 32)
+        buf.inp = np.zeros(5 + buf.size * (buf.rows + 3) + buf.rows)
+        buf.out = np.zeros(buf.size + 5 + buf.rows)
+        buf.inp[:3] = TOLERANCES
+        buf.pin, buf.pout = buf.inp.ctypes.data, buf.out.ctypes.data
+    inp = buf.inp
+    inp[3] = margin
+    inp[4] = f32
+    inp[5 : 5 + d] = u0
+    inp[5 + d : 5 + 2 * d] = lo0
+    inp[5 + 2 * d : 5 + 3 * d] = hi0
+    inp[5 + 3 * d : 5 + 3 * d + m] = b0
+    inp[5 + 3 * d + m : 5 + 3 * d + m + m * d] = A0.reshape(-1)
+    return None if one(buf.pin, m, d, buf.pout) else buf.out
+
+
+def _one_daqp(u_hat, A, b, lo, hi) -> Projection | None:
+    """:func:`_project_one_host` by DAQP (an exact dual active-set method in C), where the kernel
+    is not built. Written for the overhead of a call, the whole cost at these sizes: the checks
+    and the record run on Python floats (a numpy operation on a small array costs about 1 µs, a
+    Python float operation 30 ns), and only the product ``A u`` is left to numpy."""
     import daqp
 
     try:
         # copies: DAQP needs writable, C-contiguous buffers (np.asarray of a JAX array is read-only)
         u0, A0, b0 = np.array(u_hat, np.float64), np.array(A, np.float64, order="C"), np.array(b, np.float64)
-        lo0 = np.full(u0.shape, -_DAQP_INF) if lo is None else np.asarray(lo, np.float64)
-        hi0 = np.full(u0.shape, _DAQP_INF) if hi is None else np.asarray(hi, np.float64)
     except (TypeError, ValueError):
         return None
-    if u0.ndim != 1 or A0.shape != (b0.shape[0] if b0.ndim == 1 else -1, u0.shape[0]) or u0.shape[0] == 0:
+    if u0.ndim != 1 or b0.ndim != 1:
         return None
-    if lo0.shape not in ((), u0.shape) or hi0.shape not in ((), u0.shape):
+    d, m = u0.shape[0], b0.shape[0]
+    if d == 0 or A0.shape != (m, d):
         return None
-    lo0, hi0 = np.broadcast_to(lo0, u0.shape), np.broadcast_to(hi0, u0.shape)
-    if not (np.isfinite(u0).all() and np.isfinite(A0).all() and np.isfinite(b0).all()):
+    ul, bl = u0.tolist(), b0.tolist()
+    # a finite sum proves every entry finite (an overflowing one takes the general path, which
+    # looks entry by entry); b = +inf is a row left out, as ±inf in the bounds is a bound left out
+    if not (math.isfinite(sum(ul)) and math.isfinite(float(A0.sum())) and all(-math.inf < v for v in bl)):
         return None
-    if not (lo0 <= hi0).all() or (lo0 == np.inf).any() or (hi0 == -np.inf).any():
-        return None  # includes NaN bounds
-    d, m = A0.shape[1], A0.shape[0]
-    lo0, hi0 = np.maximum(lo0, -_DAQP_INF), np.minimum(hi0, _DAQP_INF)
+    bounds = []
+    for x, default in ((lo, -math.inf), (hi, math.inf)):
+        if x is None:
+            bounds.append([default] * d)
+            continue
+        try:
+            x = np.asarray(x, np.float64)
+        except (TypeError, ValueError):
+            return None
+        if x.shape == ():
+            bounds.append([float(x)] * d)
+        elif x.shape == (d,):
+            bounds.append(x.tolist())
+        else:
+            return None
+    lol, hil = bounds
+    # (a NaN fails every comparison)
+    if not all(l <= h and l < math.inf and h > -math.inf for l, h in zip(lol, hil, strict=True)):
+        return None
+    H = _EYE.get(d)
+    if H is None:
+        H = _EYE[d] = np.eye(d)
     x, _, flag, _ = daqp.solve(
-        np.eye(d), -u0, A0, np.concatenate([hi0, b0]), np.concatenate([lo0, np.full(m, -_DAQP_INF)]), primal_tol=1e-12
+        H,
+        -u0,
+        A0,
+        np.array([min(h, _DAQP_INF) for h in hil] + [min(v, _DAQP_INF) for v in bl]),
+        np.array([max(l, -_DAQP_INF) for l in lol] + [-_DAQP_INF] * m),
+        **_DAQP_SETTINGS,
     )
     if flag != 1:
         return None
-    x = np.minimum(np.maximum(x, lo0), hi0)  # bounds hold exactly, as on the jitted path
-    residual = A0 @ x - b0
-    scale = 1 + max(np.abs(u0).max(), np.abs(b0).max(initial=0.0))
-    tol = 1e4 * np.finfo(np.float64).eps * scale * (1 + np.sqrt((A0 * A0).sum(axis=1)))
-    # the result keeps the inputs' float precision (lists and ints give float64)
-    dtype = np.result_type(*(getattr(x, "dtype", np.float64) for x in (u_hat, A, b)), np.float32)
+    # the bounds hold exactly, as on the jitted path
+    xl = [min(max(v, l), h) for v, l, h in zip(x.tolist(), lol, hil, strict=True)]
+    x = np.array(xl)
+    residual = (A0 @ x - b0).tolist()
+    finite_b = [abs(v) for v in bl if v < math.inf]
+    scale = 1.0 + max(max(map(abs, ul)), max(finite_b, default=0.0))
+    tol = 1e4 * _EPS64 * scale
+    dtype = _result_dtype(u_hat, A, b)
     return Projection(
         u=x.astype(dtype, copy=False),
-        correction=np.asarray(np.sqrt(((x - u0) ** 2).sum()), dtype),
-        violation=np.asarray(max(residual.max(initial=0.0), 0.0), dtype),
+        correction=np.asarray(math.sqrt(sum((p - q) ** 2 for p, q in zip(xl, ul, strict=True))), dtype),
+        violation=np.asarray(max([0.0, *residual]), dtype),
         feasible=np.asarray(True),
-        active=np.abs(residual) <= tol,
+        active=np.array(
+            [abs(r) <= tol * (1 + math.hypot(*row)) for r, row in zip(residual, A0.tolist(), strict=True)], bool
+        ),
     )
 
 
@@ -321,11 +463,13 @@ def _check_inputs(u_hat, A, b, lo, hi):
             f"u_hat {u_hat.shape}, A {A.shape}, b {b.shape}, lo {lo.shape}, hi {hi.shape}"
         ) from None
     if concrete:
-        for x, name in ((u_hat, "u_hat"), (A, "A"), (b, "b")):
+        for x, name in ((u_hat, "u_hat"), (A, "A")):
             # a finite sum proves every entry finite, at a third of isfinite's cost; only an
             # overflowing sum needs the entry-wise check
             if not (np.isfinite(x.sum()) or np.isfinite(x).all()):
                 raise ValueError(f"{name} contains NaN or inf")
+        if not (np.isfinite(b.sum()) or (b > -np.inf).all()):  # (NaN fails the comparison)
+            raise ValueError("b contains NaN or -inf (b = +inf is allowed: a row left out)")
         for x, name in ((lo, "lo"), (hi, "hi")):
             if np.isnan(x).any():
                 raise ValueError(f"{name} contains NaN")

@@ -11,13 +11,14 @@ are filtered the same way and keep that step.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from cbfrl.projection import project
+from cbfrl.projection import _host_filter, project
 
 RowsFn = Callable[[Any, np.ndarray], tuple[np.ndarray, np.ndarray]]
 ViolationFn = Callable[[Any], np.ndarray]
@@ -84,6 +85,16 @@ class SafetyFilter(gym.ActionWrapper):
         if state is None and hasattr(base, "safety_state"):
             state = lambda e: e.unwrapped.safety_state()  # noqa: E731
         self._rows, self._violation, self._state_fn, self._refine = rows, violation, state, refine
+        self._space, self._box = space, isinstance(space, gym.spaces.Box)
+        if self._box:
+            self._shape, self._dtype = space.shape, space.dtype
+            self._lo, self._hi = space.low.astype(np.float64), space.high.astype(np.float64)
+            # the rows' tightening per unit of ‖a‖₁ for the rounding of u to the space's dtype
+            scale = max(1.0, float(np.abs(space.low).max()), float(np.abs(space.high).max()))
+            self._margin = float(np.finfo(space.dtype).eps) * scale if space.dtype != np.float64 else 0.0
+            # the kernel's record rounds the executed action to float32 or keeps float64
+            self._f32 = space.dtype == np.float32
+            self._kernel_record = space.dtype in (np.float32, np.float64)
         self._obs: Any = None
         self._record: dict[str, Any] = {}
 
@@ -100,48 +111,64 @@ class SafetyFilter(gym.ActionWrapper):
         return obs, info
 
     def _rows_at(self, x: Any, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        A, b = (np.asarray(z, dtype=np.float64) for z in self._rows(x, u))
-        d = u.shape[0]
-        if A.ndim != 2 or A.shape[1] != d or b.shape != (A.shape[0],):
-            raise ValueError(f"rows must give A (k, {d}) and b (k,), got {A.shape} and {b.shape}")
-        if np.any(np.isnan(A)) or np.any(np.isnan(b)):
-            where = f"state {x!r} and proposal {u.tolist()}"
-            raise ValueError(f"the rows function returned NaN at {where}: A {A.tolist()}, b {b.tolist()}")
+        A, b = self._rows(x, u)
+        A, b = np.asarray(A, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        if A.ndim != 2 or A.shape[1] != u.shape[0] or b.shape != (A.shape[0],):
+            raise ValueError(f"rows must give A (k, {u.shape[0]}) and b (k,), got {A.shape} and {b.shape}")
         return A, b
+
+    def _project(self, x: Any, u_hat: np.ndarray, A: np.ndarray, b: np.ndarray):
+        """``(u, feasible, record)``: the projection of û onto the rows tightened by what rounding
+        u to the space's dtype can cost, ``b − ε·scale·‖a‖₁`` (so a policy riding the boundary,
+        h = 0, is not pushed past it), and the record of the executed action (see
+        ``cbfrl.projection._host_filter``). On the host in one call where it can be; else by
+        :func:`cbfrl.project` (an empty set's least-violation point, or an error that names the
+        input), with the record None."""
+        out = _host_filter(u_hat, A, b, self._lo, self._hi, self._margin, self._f32)
+        if out is not None:
+            return out[0], True, out[1] if self._kernel_record else None
+        try:
+            res = project(u_hat, A, b - np.abs(A).sum(axis=1) * self._margin, self._lo, self._hi)
+        except ValueError:  # a NaN or inf from the user's rows, named as theirs
+            if np.isnan(A).any() or np.isnan(b).any():
+                what = "NaN"
+            elif not np.isfinite(A).all() or np.isneginf(b).any():
+                what = "inf" if np.isfinite(b).all() else "-inf in b"
+            else:
+                raise
+            where = f"state {x!r} and proposal {u_hat.tolist()}"
+            raise ValueError(f"the rows function returned {what} at {where}: A {A.tolist()}, b {b.tolist()}") from None
+        return np.asarray(res.u, np.float64), bool(res.feasible), None
 
     def action(self, action):
         x = self._state()
-        space = self.action_space
-        if isinstance(space, gym.spaces.Box):
+        space = self._space  # (read once: a wrapper's action_space is a chain of properties)
+        if self._box:
             u_hat = np.asarray(action, dtype=np.float64)
-            if u_hat.shape != space.shape:
+            if u_hat.shape != self._shape:
                 raise ValueError(f"action must have shape {space.shape}, got {u_hat.shape}")
-            if not np.all(np.isfinite(u_hat)):
+            # (a finite sum proves every entry finite; an overflowing one is looked at entry-wise)
+            if not (math.isfinite(sum(u_hat.tolist())) or np.isfinite(u_hat).all()):
                 raise ValueError(f"action must be finite, got {action!r}")
-            lo, hi = space.low.astype(np.float64), space.high.astype(np.float64)
-            clipped = np.clip(u_hat, lo, hi)
-            # The action is handed over in the space's dtype: tighten each row by what rounding u to
-            # that dtype can cost, so a policy riding the boundary (h = 0) is not pushed past it
-            scale = max(1.0, float(np.abs(space.low).max()), float(np.abs(space.high).max()))
-            eps = np.finfo(space.dtype).eps if space.dtype != np.float64 else 0.0
-
-            def filtered(A, b):
-                return project(u_hat, A, b - np.abs(A).sum(axis=1) * eps * scale, lo, hi)
-
+            clipped = np.minimum(np.maximum(u_hat, self._lo), self._hi)
             A, b = self._rows_at(x, clipped)
-            res = filtered(A, b)
+            u, feasible, record = self._project(x, u_hat, A, b)
             for _ in range(self._refine):
-                A_k, b_k = self._rows_at(x, np.asarray(res.u, np.float64))
-                if np.array_equal(A_k, A) and np.array_equal(b_k, b):
+                A_k, b_k = self._rows_at(x, u)
+                if (A_k is A or np.array_equal(A_k, A)) and (b_k is b or np.array_equal(b_k, b)):
                     break  # the rows do not depend on where they are linearised
                 A, b = A_k, b_k
-                res = filtered(A, b)
-            u = np.asarray(res.u, dtype=space.dtype)
+                u, feasible, record = self._project(x, u_hat, A, b)
+            u = u.astype(self._dtype)
+            if record is None:
+                executed, c = u.astype(np.float64), clipped.tolist()
+                violation = float((A @ executed - b).max()) if len(b) else 0.0
+                record = [violation, math.dist(executed.tolist(), c), math.dist(c, u_hat.tolist())]
             self._record = {
-                "correction": float(np.linalg.norm(u.astype(np.float64) - clipped)),
-                "clipped": float(np.linalg.norm(clipped - u_hat)),
-                "violation": float(np.max(A @ u - b)) if len(b) else 0.0,
-                "feasible": bool(res.feasible),
+                "correction": record[1],
+                "clipped": record[2],
+                "violation": record[0],
+                "feasible": feasible,
                 "proposed_action": u_hat,
             }
             return u

@@ -202,6 +202,7 @@ def test_inside_jit_and_vmap(path):
         ({"u_hat": [np.nan, 0.0]}, "u_hat"),
         ({"A": [[np.inf, 0.0]]}, "A"),
         ({"b": [np.nan]}, "b"),
+        ({"b": [-np.inf]}, "b"),
         ({"lo": [0.0, 2.0], "hi": [1.0, 1.0]}, "lo > hi"),
         ({"lo": [np.nan, 0.0]}, "lo"),
         ({"A": [[1.0, 0.0, 0.0]]}, "A"),
@@ -230,6 +231,58 @@ def test_single_host_problem_from_mixed_inputs():
     for x in args:
         x.flags.writeable = False
     np.testing.assert_allclose(cbfrl.project(*args).u, [7 / 25, 26 / 25])
+
+
+HOST_PATHS = ["kernel", "daqp"] if _native.available() else ["daqp"]
+
+
+@pytest.mark.parametrize("host", HOST_PATHS)
+@pytest.mark.parametrize(("d", "m"), [(1, 1), (1, 5), (2, 0), (2, 1), (2, 4), (3, 6), (8, 20)])
+def test_single_host_problem_equals_the_batched_record(host, d, m, monkeypatch):
+    """One numpy problem (the wrapper's path: the kernel's single-problem entry, or DAQP where the
+    kernel is not built) returns the batched call's record, infeasible sets included (they take
+    the general path)."""
+    if host == "daqp":
+        monkeypatch.setattr(_native, "one", lambda: None)
+    kinds = ("random", "parallel", "duplicated", "slab", "zero_rows", "empty")
+    inst = generate(np.random.default_rng(d * 100 + m), 40, d, m, kinds=kinds)
+    batched = cbfrl.project(*(jnp.asarray(x) for x in inst[:5]))
+    for i in range(40):
+        one = cbfrl.project(*(x[i] for x in inst[:5]))
+        assert one.u.dtype == np.float64
+        np.testing.assert_allclose(one.u, batched.u[i], atol=1e-9)
+        np.testing.assert_allclose(one.correction, batched.correction[i], atol=1e-9)
+        np.testing.assert_allclose(one.violation, batched.violation[i], atol=1e-9)
+        assert bool(one.feasible) == bool(batched.feasible[i])
+        if bool(one.feasible):  # solved on the host (an empty set takes the general path)
+            assert isinstance(one.u, np.ndarray)
+            np.testing.assert_array_equal(one.active, batched.active[i])
+    assert bool(batched.feasible.any())
+    assert m < 2 or not bool(batched.feasible.all())  # ("empty" needs two rows)
+
+
+@pytest.mark.parametrize("host", HOST_PATHS)
+def test_infinite_b_is_a_row_left_out_on_every_path(host, monkeypatch):
+    """b = +inf leaves its row out, as ±inf in lo/hi leaves a bound out: on the host path, the
+    jitted one, and each closed form (one row, one action dimension, no rows left)."""
+    if host == "daqp":
+        monkeypatch.setattr(_native, "one", lambda: None)
+    rng = np.random.default_rng(11)
+    for d, m, boxed in [(1, 3, True), (2, 1, False), (2, 1, True), (3, 4, True), (3, 4, False), (6, 8, True)]:
+        u_hat = rng.normal(size=d) * 3
+        A = rng.normal(size=(m, d))
+        b = rng.uniform(0.1, 1, size=m)
+        gone = np.arange(m) % 2 == 0  # rows left out
+        lo, hi = (-1.0, 1.0) if boxed else (None, None)
+        b_inf = np.where(gone, np.inf, b)
+        ref = daqp_solve(u_hat, A[~gone], b[~gone], *(np.full(d, v) for v in ((-1, 1) if boxed else (-np.inf, np.inf))))
+        for args in [(u_hat, A, b_inf), tuple(map(jnp.asarray, (u_hat, A, b_inf)))]:
+            res = cbfrl.project(*args, lo, hi)
+            np.testing.assert_allclose(res.u, ref[0], atol=1e-9, err_msg=f"{d, m, boxed}")
+            assert bool(res.feasible) and float(res.violation) <= 1e-12
+            assert not np.asarray(res.active)[gone].any()
+    with pytest.raises(ValueError, match="-inf"):
+        cbfrl.project(np.zeros(2), np.eye(2), np.array([1.0, -np.inf]))
 
 
 @pytest.mark.parametrize("path", PATHS)

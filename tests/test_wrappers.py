@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cbfrl import barriers
+from cbfrl import _native, barriers
 from cbfrl.envs import control
 from cbfrl.wrappers import SafetyFilter
 
@@ -242,3 +242,39 @@ def test_clipping_is_not_a_correction_and_bad_rows_are_named():
         nan.step(np.zeros(2))
     with pytest.raises(ValueError, match="refine"):
         SafetyFilter(SingleIntegrator(), rows=lambda x, u: (np.ones((1, 2)), np.ones(1)), refine=-1)
+
+
+def filtered_steps(table, dtype):
+    """SafetyFilter on SingleIntegrator with a float ``dtype`` action box, the k-th step's rows
+    ``table[k]``: the executed actions and the records."""
+    env = SingleIntegrator()
+    env.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype)
+    step = [0]
+    filt = SafetyFilter(env, rows=lambda x, u: table[step[0]])
+    filt.reset(seed=0)
+    out = []
+    for k in range(len(table)):
+        step[0] = k
+        u = filt.action(np.random.default_rng(k).uniform(-2, 2, size=2))
+        out.append((u, dict(filt._record)))
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+def test_the_one_call_record_equals_the_general_paths(dtype, monkeypatch):
+    """The filter's step on the host in one kernel call gives the same action and record as the
+    general path (cbfrl.project, the record computed in Python), feasible and empty sets alike."""
+    rng = np.random.default_rng(0)
+    table = [(rng.normal(size=(3, 2)), rng.uniform(-0.3, 1.0, size=3)) for _ in range(60)]
+    table.append((np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-0.5, -0.5])))  # x ≤ −½ and x ≥ ½
+    fast = filtered_steps(table, dtype)
+    monkeypatch.setattr(_native, "one", lambda: None)
+    slow = filtered_steps(table, dtype)
+    assert not fast[-1][1]["feasible"]
+    tol = 1e-9 if dtype == np.float64 else 1e-6 if dtype == np.float32 else 2e-3
+    for (u_fast, fast_info), (u_slow, slow_info) in zip(fast, slow, strict=True):
+        assert u_fast.dtype == dtype
+        np.testing.assert_allclose(u_fast, u_slow, atol=tol)
+        assert fast_info["feasible"] == slow_info["feasible"]
+        for key in ("correction", "clipped", "violation"):
+            assert fast_info[key] == pytest.approx(slow_info[key], abs=tol), key

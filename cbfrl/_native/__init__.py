@@ -1,4 +1,5 @@
-"""The projection's C++ kernel (``gi.cc``), compiled on first use and called through XLA's FFI.
+"""The projection's C++ kernel (``gi.cc``), compiled on first use: batches through XLA's FFI,
+single problems from the host through ctypes (:func:`one`).
 
 ``available()`` builds the shared library once per machine into a cache directory
 (``$CBFRL_CACHE_DIR``, else ``$XDG_CACHE_HOME/cbfrl`` or ``~/.cache/cbfrl``), keyed by the source,
@@ -28,6 +29,7 @@ FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
 TARGETS = {"float64": ("cbfrl_project_f64", "CbfrlProjectF64"), "float32": ("cbfrl_project_f32", "CbfrlProjectF32")}
 
 _state: bool | None = None  # None: not tried yet
+_one = None  # the single-problem entry point, a ctypes function, once loaded
 _lock = threading.Lock()  # one build and registration per process, whatever the threads
 
 
@@ -38,6 +40,12 @@ def available() -> bool:
         if _state is None:
             _state = _load()
         return _state
+
+
+def one():
+    """The kernel's single-problem entry ``CbfrlProjectOne(in, m, d, out) → int`` as a ctypes
+    function, or None where the kernel is unavailable."""
+    return _one if available() else None
 
 
 def cache_dir() -> Path:
@@ -54,6 +62,10 @@ def _load() -> bool:
         lib = ctypes.cdll.LoadLibrary(str(build()))
         for target, symbol in TARGETS.values():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+        global _one
+        _one = lib.CbfrlProjectOne
+        _one.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_void_p)
+        _one.restype = ctypes.c_int
     except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
         warnings.warn(
             f"cbfrl: the C++ projection kernel is unavailable ({err}); using the pure-JAX solver "

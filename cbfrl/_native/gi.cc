@@ -331,3 +331,90 @@ ffi::Error Project(ffi::ThreadPool pool, ffi::Buffer<DT> A, ffi::Buffer<DT> b, f
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CbfrlProjectF64, Project<ffi::F64>, CBFRL_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CbfrlProjectF32, Project<ffi::F32>, CBFRL_BIND(ffi::F32));
+
+// One problem from the host, without XLA: the path of a Gymnasium wrapper, where the call's
+// overhead is the whole cost. The same solve as the handler above, with the checks and the result
+// records of cbfrl.projection and cbfrl.wrappers done here too, so Python makes one call.
+//   in:  ulps, blocking, noise, margin, f32 | u0 (d) | lo (d) | hi (d) | b (m) | A (m, d)
+//   out: u (d) | ‖u − u0‖ | max(0, max_j a_j·u − b'_j) | active (m, 1.0 or 0.0)
+//        | max_j a_j·ũ − b_j | ‖ũ − clip(u0)‖ | ‖clip(u0) − u0‖
+// The rows are solved as b'_j = b_j − margin·‖a_j‖₁ (the safety filter's allowance for rounding u
+// to the action space's dtype; 0 for cbfrl.project). ũ is u rounded to float32 when f32 is 1 (the
+// executed action), else u; the last three are the filter's record of ũ against the given rows.
+// Returns 0 when solved; 1 for an input the general path must judge (non-finite u0 or A, NaN or
+// −inf in b, NaN or crossed bounds, d out of range); 2 when the set is empty (the general path
+// computes the least-violation point).
+extern "C" int CbfrlProjectOne(const double* in, int m, int d, double* out) {
+  if (d < 1 || d > kMaxDim || m < 0) return 1;
+  const double inf = std::numeric_limits<double>::infinity();
+  const double eps = std::numeric_limits<double>::epsilon();
+  const Factors f{in[0], in[1], in[2]};
+  const double margin = in[3];
+  const bool f32 = in[4] != 0;
+  const double *u0 = in + 5, *lo = u0 + d, *hi = lo + d, *b = hi + d, *A = b + m;
+  double umax = 0;
+  bool boxed = false;
+  for (int i = 0; i < d; ++i) {
+    if (!std::isfinite(u0[i]) || !(lo[i] <= hi[i]) || lo[i] == inf || hi[i] == -inf) return 1;
+    umax = std::max(umax, std::abs(u0[i]));
+    boxed = boxed || lo[i] > -inf || hi[i] < inf;
+  }
+  std::vector<double> tight(b, b + m);
+  for (int j = 0; j < m; ++j) {
+    if (!(b[j] > -inf)) return 1;  // NaN or −inf; +inf is a row left out
+    double l1 = 0;
+    for (int i = 0; i < d; ++i) {
+      if (!std::isfinite(A[j * d + i])) return 1;
+      l1 += std::abs(A[j * d + i]);
+    }
+    tight[j] -= margin * l1;
+  }
+  double* u = out;
+  if (m == 0) {
+    for (int i = 0; i < d; ++i) u[i] = std::min(std::max(u0[i], lo[i]), hi[i]);
+  } else {
+    // the tolerance and iteration cap of cbfrl.projection._tolerance and _active_set.solve
+    const double tol = 1e3 * eps * (1 + umax);
+    const int64_t max_iter = 4 * ((boxed ? m + 2 * d : m) + d) + 8;
+    int32_t infeasible = 0;
+    SolveAny<double>(0, 1, m, d, boxed, f, max_iter, A, tight.data(), u0, lo, hi, &tol, u, &infeasible);
+    if (infeasible) return 2;
+  }
+  // the record of cbfrl.projection._record
+  double ss = 0, worst = 0, un = 0;
+  for (int i = 0; i < d; ++i) {
+    ss += (u[i] - u0[i]) * (u[i] - u0[i]);
+    if (std::isfinite(u[i])) un = std::max(un, std::abs(u[i]));
+  }
+  const double tol_u = 10 * 1e3 * eps * (1 + un);
+  for (int j = 0; j < m; ++j) {
+    double r = 0, nn = 0;
+    for (int i = 0; i < d; ++i) {
+      r += A[j * d + i] * u[i];
+      nn += A[j * d + i] * A[j * d + i];
+    }
+    r -= tight[j];
+    worst = std::max(worst, r);
+    out[d + 2 + j] = std::abs(r) <= tol_u * (1 + std::sqrt(nn)) ? 1.0 : 0.0;
+  }
+  out[d] = std::sqrt(ss);
+  out[d + 1] = worst;
+  // the filter's record of the executed action ũ
+  double executed[kMaxDim], moved = 0, clipped = 0, viol = m ? -inf : 0;
+  for (int i = 0; i < d; ++i) {
+    executed[i] = f32 ? static_cast<double>(static_cast<float>(u[i])) : u[i];
+    const double c = std::min(std::max(u0[i], lo[i]), hi[i]);
+    moved += (executed[i] - c) * (executed[i] - c);
+    clipped += (c - u0[i]) * (c - u0[i]);
+  }
+  for (int j = 0; j < m; ++j) {
+    double r = 0;
+    for (int i = 0; i < d; ++i) r += A[j * d + i] * executed[i];
+    viol = std::max(viol, r - b[j]);
+  }
+  double* tail = out + d + 2 + m;
+  tail[0] = viol;
+  tail[1] = std::sqrt(moved);
+  tail[2] = std::sqrt(clipped);
+  return 0;
+}
