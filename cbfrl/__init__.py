@@ -1,6 +1,7 @@
 """cbfrl: safe reinforcement learning by statewise projection with control barrier functions."""
 
 from cbfrl.barriers import ControlAffine, DiscreteAffine, Linear, Power, cbf_rows, lie_derivatives
+from cbfrl.policies import Policy, load_policy
 from cbfrl.projection import (
     DiscreteProjection,
     Projection,
@@ -29,10 +30,12 @@ __all__ = [
     "DiscreteAffine",
     "DiscreteProjection",
     "Linear",
+    "Policy",
     "Power",
     "Projection",
     "cbf_rows",
     "lie_derivatives",
+    "load_policy",
     "project",
     "project_box",
     "project_halfspace",

@@ -1,4 +1,4 @@
-"""Command line: ``cbfrl reproduce|train|sweep|report ...`` (also ``python -m cbfrl``)."""
+"""Command line: ``cbfrl reproduce|train|sweep|report|eval ...`` (also ``python -m cbfrl``)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ commands:
   train --resume D  continue the run in folder D after its last checkpoint
   sweep ALGO        runs over envs × safety modes × seeds, on a process pool or a Ray cluster
   report DIR...     a markdown report with tables and learning curves of the runs under DIR
+  eval RUN          run a trained policy (RUN/policy.npz) on its task: return, cost, SPI, the
+                    filter's corrections; --video out.gif|out.mp4 draws an episode
 
   cbfrl reproduce table1 --help, cbfrl train dqn --help, ...   for the options of one command
 """
@@ -47,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
         from cbfrl import report
 
         return report.main(rest)
+    if command == "eval":
+        from cbfrl import policies
+
+        return policies.main(rest)
     print(f"cbfrl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

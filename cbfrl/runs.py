@@ -10,6 +10,7 @@ counters, and the block keys (the RNG). Layout::
     runs/<name>/config.json          what was run (format, version, algorithm, env, seed, config)
     runs/<name>/metrics.jsonl        one JSON row per evaluation block
     runs/<name>/checkpoints/*.npz    the carry after block k (the last two are kept)
+    runs/<name>/policy.npz           the deterministic policy of the last checkpoint (cbfrl.policies)
     runs/<name>/summary.json         written when the last block is done
 
 Everything on disk is data (JSON, npz without pickle) written atomically. A run killed at any
@@ -23,6 +24,7 @@ Ctrl-C stops at once).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import io
@@ -34,7 +36,7 @@ import threading
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, make_dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple, get_type_hints
 
@@ -44,7 +46,7 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from cbfrl import records
+from cbfrl import policies, records
 from cbfrl.algos import base, dqn, ppo_host, qlearning
 
 RUN_FORMAT = "cbfrl.run"
@@ -133,6 +135,13 @@ class Run:
     dir: Path
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
+    extended: tuple[int, ...] = ()
+    """The budgets the run had before each extension (:func:`extend`), oldest first."""
+    tensorboard: bool = False
+    """Also write every row as TensorBoard scalars into ``<dir>/tensorboard`` (the
+    ``tensorboard`` extra)."""
+    wandb: str = ""
+    """Also log every row to this Weights & Biases project (the ``wandb`` extra; off when empty)."""
 
     def __post_init__(self):
         algorithm = _algorithm(self.algo)
@@ -161,6 +170,8 @@ class Run:
             "env": self.env,
             "seed": self.seed,
             "checkpoint_every": self.checkpoint_every,
+            "extended": list(self.extended),
+            "logging": {"tensorboard": self.tensorboard, "wandb": self.wandb},
             "config": asdict(self.config),
             "versions": records.versions(),
         }
@@ -183,10 +194,22 @@ class Run:
             raise ValueError(f"{dir}/config.json has config fields this cbfrl does not know: {sorted(unknown)}")
         # JSON has no tuples: the only sequence fields of the configs are tuples
         cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in data["config"].items()}
-        return Run(data["algo"], data["env"], data["seed"], cls(**cfg), Path(dir), data["checkpoint_every"])
+        extended, logging = tuple(data.get("extended", ())), data.get("logging", {})
+        return Run(
+            data["algo"],
+            data["env"],
+            data["seed"],
+            cls(**cfg),
+            Path(dir),
+            data["checkpoint_every"],
+            extended,
+            bool(logging.get("tensorboard", False)),
+            str(logging.get("wandb", "")),
+        )
 
 
 class _Program(NamedTuple):
+    task: Any
     init: Any
     """The carry before the first block, as numpy arrays: like a loaded checkpoint, and without
     JAX's weak types, so the first block and the later ones share one compiled program."""
@@ -233,8 +256,37 @@ def _host(carry):
 
 def _program(run: Run) -> _Program:
     key, algorithm = jax.random.key(run.seed), run.algorithm
-    init = algorithm.init(run.config, make_task(algorithm, run.env), key)
-    return _Program(_host(init), _jitted_block(run.algo, run.env, run.config), algorithm.block_keys(run.config, key))
+    task = make_task(algorithm, run.env)
+    init = algorithm.init(run.config, task, key)
+    block = _jitted_block(run.algo, run.env, run.config)
+    return _Program(task, _host(init), block, _block_keys(run, key))
+
+
+def _block_keys(run: Run, key) -> Any:
+    """The run's block keys: the algorithm's for its budget; for an extended run, the keys of its
+    first budget, then each extension's new blocks from the run key folded with the extension's
+    number (so the blocks already run keep their keys)."""
+    algorithm = run.algorithm
+    if not run.extended:
+        return algorithm.block_keys(run.config, key)
+    budgets = (*run.extended, getattr(run.config, algorithm.budget))
+    parts, done = [], 0
+    for k, budget in enumerate(budgets):
+        config = replace(run.config, **{algorithm.budget: budget})
+        keys = algorithm.block_keys(config, key if k == 0 else jax.random.fold_in(key, k))
+        parts.append(keys[done:])
+        done = len(keys)
+    return jax.numpy.concatenate(parts)
+
+
+def _save_policy(run: Run, task: Any, carry, row_: dict) -> None:
+    """The run's ``policy.npz``: the deterministic policy of the carry just checkpointed."""
+    make = run.algorithm.policy
+    if make is None:
+        return
+    p = make(run.config, task, jax.device_get(carry))
+    info = {"algo": run.algo, "env": run.env, "variant": run.variant, "seed": run.seed, "step": row_["step"]}
+    policies.save_policy(run.dir / "policy.npz", replace(p, info={**p.info, **info}))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -295,6 +347,51 @@ def _latest_checkpoint(d: Path, template, console: Console) -> tuple[Any, np.nda
         except _UNREADABLE as e:
             console.print(f"{path}: unreadable ({type(e).__name__}: {e}); trying the one before", soft_wrap=True)
     return None
+
+
+class _Loggers:
+    """TensorBoard and W&B beside ``metrics.jsonl``, each opened only when the run asks for it:
+    every numeric column of a row is a scalar at the row's env step."""
+
+    def __init__(self, run: Run):
+        self.tb = self.wandb = None
+        if run.tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                raise ValueError("--tensorboard needs tensorboardX: pip install 'cbfrl[tensorboard]'") from None
+            self.tb = SummaryWriter(str(run.dir / "tensorboard"))
+        if run.wandb:
+            try:
+                import wandb
+            except ImportError:
+                raise ValueError("--wandb needs the wandb package: pip install 'cbfrl[wandb]'") from None
+            # one W&B run per run directory, resumed with it
+            run_id = re.sub(r"[^\w-]", "-", run.dir.resolve().name)[:64]
+            config = {"algo": run.algo, "env": run.env, "seed": run.seed, **asdict(run.config)}
+            self.wandb = wandb.init(project=run.wandb, name=run.dir.name, id=run_id, resume="allow", config=config)
+
+    def log(self, row_: dict) -> None:
+        scalars = {k: v for k, v in row_.items() if isinstance(v, int | float) and k not in ("block", "step")}
+        if self.tb is not None:
+            for name, value in scalars.items():
+                self.tb.add_scalar(name, value, row_["step"])
+            self.tb.flush()
+        if self.wandb is not None:
+            self.wandb.log(scalars, step=row_["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def _status(row_: dict, steps_per_s: float) -> str:
+    """The progress bar's line after a block."""
+    spi = "n/a" if row_["spi"] is None else f"{row_['spi']:.1f}"
+    ret = f"{row_['eval_return']:.4g}"
+    return f"step {row_['step']}  {steps_per_s:,.0f} steps/s  return {ret}  cost {row_['cost']}  SPI {spi}"
 
 
 class Interrupted(Exception):
@@ -362,20 +459,24 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
         on_disk = Run.from_json(json.loads(config_path.read_text()), d)
         if replace(on_disk, dir=d) != replace(run, dir=d):
             raise ValueError(f"{d} holds a different run than the one asked for; choose another name")
-    else:
-        if config_path.exists():
-            raise FileExistsError(f"{d} already holds a run: resume it with `cbfrl train --resume {d}`")
-        records.write_atomic(config_path, (json.dumps(run.to_json(), indent=1) + "\n").encode())
+    elif config_path.exists():
+        raise FileExistsError(f"{d} already holds a run: resume it with `cbfrl train --resume {d}`")
     if (d / "summary.json").exists():
         console.print(f"{d}: already finished", soft_wrap=True)
         return d
 
+    # the task and the first carry before anything is written: a task the algorithm cannot train
+    # on leaves no half-made run directory behind
     prog = _program(run)
+    if not resume:
+        records.write_atomic(config_path, (json.dumps(run.to_json(), indent=1) + "\n").encode())
     carry, keys, done = prog.init, prog.keys, 0
     loaded = _latest_checkpoint(d, prog.init, console) if resume else None
     if loaded is not None:
         carry, key_data, header = loaded
-        if not np.array_equal(key_data, np.asarray(jax.random.key_data(prog.keys))):
+        # (an extended run has more keys than its checkpoints from before: they must lead them)
+        ours = np.asarray(jax.random.key_data(prog.keys))
+        if not np.array_equal(key_data, ours[: len(key_data)]):
             raise ValueError(f"{d}: the checkpoint's RNG keys are not this run's (seed {run.seed})")
         done = header["blocks_done"]
         console.print(f"{d}: resuming after block {done} of {len(keys)}", soft_wrap=True)
@@ -385,20 +486,32 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
     records.write_atomic(metrics_path, "".join(json.dumps(r, allow_nan=False) + "\n" for r in kept).encode())
 
     start = time.perf_counter()
+    first_step = kept[-1]["step"] if kept else 0
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} blocks"))
     columns += (TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
-    with _StopOnInterrupt() as stop, Progress(*columns, console=console, disable=not progress, transient=True) as bar:
-        task_bar = bar.add_task(f"{run.algo} {run.variant} {run.env} seed {run.seed}", total=len(keys), last="")
+    loggers = _Loggers(run)
+    with (
+        _StopOnInterrupt() as stop,
+        Progress(*columns, console=console, disable=not progress, transient=True) as bar,
+        contextlib.closing(loggers),
+    ):
+        # the first block of a process compiles its programs before it runs (seconds to a minute)
+        task_bar = bar.add_task(
+            f"{run.algo} {run.variant} {run.env} seed {run.seed}", total=len(keys), last="compiling…"
+        )
         bar.update(task_bar, completed=done)
         for i in range(done, len(keys)):
             carry, out = prog.block(carry, keys[i])
             metrics_row = row(i, jax.device_get(out))
             _append_row(metrics_path, metrics_row)
+            loggers.log(metrics_row)
             if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys) or stop.requested:
                 save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
+                _save_policy(run, prog.task, carry, metrics_row)
                 for old in _checkpoints(d)[:-2]:
                     old.unlink(missing_ok=True)
-            bar.update(task_bar, completed=i + 1, last=f"step {metrics_row['step']}  NER {metrics_row['ner']:.3f}")
+            rate = (metrics_row["step"] - first_step) / max(time.perf_counter() - start, 1e-9)
+            bar.update(task_bar, completed=i + 1, last=_status(metrics_row, rate))
             if stop.requested and i + 1 < len(keys):
                 raise Interrupted(
                     f"{d}: interrupted after block {i + 1} of {len(keys)} (checkpointed); "
@@ -419,21 +532,60 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
 # the command line: `cbfrl train dqn|ppo|qlearning ...` and `cbfrl train --resume DIR`
 
 
+def plain_text(doc: str | None) -> str:
+    """A docstring as a help text: Sphinx roles and literals as plain words (``:func:`~a.b.act```
+    → ``act``), whitespace collapsed."""
+    if not doc:
+        return ""
+    doc = re.sub(r":\w+:`~?([^`]*?)`", lambda m: m.group(1).rsplit(".", 1)[-1], doc)
+    return " ".join(doc.replace("``", "").split())
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstrings of a dataclass's fields (the string after each annotated field), plain."""
+    import ast
+    import inspect
+    import textwrap
+
+    docs = {}
+    for klass in reversed(cls.__mro__):
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for node, nxt in zip(body, [*body[1:], None], strict=True):
+            documented = isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+            documented = documented and isinstance(nxt.value.value, str)
+            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and documented:
+                docs[node.target.id] = plain_text(nxt.value.value)
+    return docs
+
+
 def config_flags(algorithm: base.Algorithm, *, with_safety: bool = True) -> type:
     """``algorithm.config`` as flags: its field ``variant`` is ``--safety`` (hidden for sweeps,
-    which list the treatments themselves). An instance is a plain config (:func:`plain_config`)."""
+    which list the treatments themselves), every help text plain (no Sphinx markup). An instance
+    is a plain config (:func:`plain_config`)."""
     hints = get_type_hints(algorithm.config)
-    default = {f.name: f.default for f in fields(algorithm.config)}["variant"]
-    arg = tyro.conf.arg(name="safety", help=algorithm.variant_help)
-    kind = Annotated[hints["variant"], arg if with_safety else tyro.conf.Suppress]
-    variant = ("variant", kind, field(default=default))
+    docs = field_docs(algorithm.config)
+    specs = []
+    for f in fields(algorithm.config):
+        if f.name == "variant":
+            arg = tyro.conf.arg(name="safety", help=plain_text(algorithm.variant_help))
+            variants = hints["variant"]
+            kind = Annotated[variants, arg if with_safety else tyro.conf.Suppress]
+        else:
+            kind = Annotated[hints[f.name], tyro.conf.arg(help=docs.get(f.name, ""))]
+        factory = f.default_factory
+        default = field(default=f.default) if factory is MISSING else field(default_factory=factory)
+        specs.append((f.name, kind, default))
     # the flags do not validate: the config built from them does (plain_config), so that a bad
     # value is reported by its rule, in one line, rather than wrapped by the parser
     namespace = {"__post_init__": lambda self: None}
     cls = make_dataclass(
-        f"{algorithm.config.__name__}Flags", [variant], bases=(algorithm.config,), frozen=True, namespace=namespace
+        f"{algorithm.config.__name__}Flags", specs, bases=(algorithm.config,), frozen=True, namespace=namespace
     )
-    cls.__doc__ = algorithm.config.__doc__
+    cls.__doc__ = plain_text(algorithm.config.__doc__)
     return cls
 
 
@@ -458,18 +610,28 @@ def run_name(algorithm: base.Algorithm, env: str, config, seed: int) -> str:
 class _RunOptions:
     seed: int = 0
     """Seed of the run: network initialisation, resets, exploration, minibatches."""
-    name: str | None = None
-    """Run directory name under --runs (default: <algo>-<env>-<safety>[-shield]-s<seed>)."""
+    name: Annotated[
+        str | None,
+        tyro.conf.arg(metavar="NAME", help_behavior_hint="(default: <algo>-<env>-<safety>[-shield]-s<seed>)"),
+    ] = None
+    """Run directory name under --runs."""
     runs: Path = Path("runs")
     """Folder that holds the run directories."""
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
+    tensorboard: bool = False
+    """Also write TensorBoard event files into the run directory's tensorboard/ (needs tensorboardX:
+    the tensorboard extra)."""
+    wandb: str = ""
+    """Also log to this Weights & Biases project (needs wandb: the wandb extra; off when empty)."""
 
     def run(self) -> Run:
         algorithm = ALGORITHMS[self.algo]
         config = plain_config(algorithm, self.config)
         name = _folder_name(self.name or run_name(algorithm, self.env, config, self.seed))
-        return Run(algorithm.name, self.env, self.seed, config, self.runs / name, self.checkpoint_every)
+        d = self.runs / name
+        every = self.checkpoint_every
+        return Run(algorithm.name, self.env, self.seed, config, d, every, (), self.tensorboard, self.wandb)
 
 
 def train_command(algorithm: base.Algorithm) -> type:
@@ -500,6 +662,11 @@ class Trained(NamedTuple):
     rows: list[dict]
     """Its ``metrics.jsonl`` rows, one per evaluation block."""
 
+    @property
+    def policy(self) -> policies.Policy:
+        """The trained deterministic policy (``obs → action``, before the filter), from ``policy.npz``."""
+        return policies.load_policy(self.dir)
+
 
 def train(
     algorithm: str,
@@ -512,6 +679,8 @@ def train(
     checkpoint_every: int = 1,
     resume: bool = False,
     progress: bool = True,
+    tensorboard: bool = False,
+    wandb: str = "",
 ) -> Trained:
     """Train a registered algorithm (``"dqn"``, ``"ppo"``, ``"qlearning"``, …) in a run directory,
     as ``cbfrl train`` does.
@@ -523,14 +692,36 @@ def train(
     Config (default: its defaults). The directory is ``runs/name`` (default
     ``<algo>-<env>-<safety>-s<seed>``, ``module.function`` for a user's task); with
     ``resume``, a run already there continues after its last checkpoint (a finished one is
-    returned as it is) instead of being refused."""
+    returned as it is) instead of being refused. ``tensorboard``, ``wandb``: also log every row
+    as TensorBoard scalars (``<dir>/tensorboard``) or to that W&B project."""
     algo = _algorithm(algorithm)
     env = env_id(env)
     config = algo.config() if config is None else config
     name = _folder_name(name or run_name(algo, env, config, seed))
-    run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every)
+    run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every, (), tensorboard, wandb)
     d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress)
     return Trained(d, read_rows(d / "metrics.jsonl"))
+
+
+def extend(path: Path, budget: int, console: Console | None = None, progress: bool = True) -> Path:
+    """Extend the run in ``path`` to ``budget`` (its algorithm's budget field: ``total_steps``,
+    ``iterations``, ``episodes``) and continue it (``cbfrl train --resume DIR --total-steps N``).
+    The blocks already run are kept; the new ones draw keys of their own (:func:`_block_keys`).
+    Schedules that read the budget (DQN's ε) follow the new one from here on."""
+    path = Path(path)
+    if not (path / "config.json").exists():
+        raise FileNotFoundError(f"{path} has no config.json: not a run directory")
+    run = Run.from_json(json.loads((path / "config.json").read_text()), path)
+    field_ = run.algorithm.budget
+    if not field_:
+        raise ValueError(f"{run.algo} runs cannot be extended (its algorithm names no budget field)")
+    old = getattr(run.config, field_)
+    if not (isinstance(budget, int) and budget > old):
+        raise ValueError(f"{field_} must be an int above the run's {old} to extend it, got {budget!r}")
+    longer = replace(run, config=replace(run.config, **{field_: budget}), extended=(*run.extended, old))
+    records.write_atomic(path / "config.json", (json.dumps(longer.to_json(), indent=1) + "\n").encode())
+    (path / "summary.json").unlink(missing_ok=True)
+    return execute(longer, resume=True, console=console, progress=progress)
 
 
 def resume(path: Path, console: Console | None = None, progress: bool = True) -> Path:
@@ -542,17 +733,44 @@ def resume(path: Path, console: Console | None = None, progress: bool = True) ->
     return execute(run, resume=True, console=console, progress=progress)
 
 
+_RESUME_USAGE = "usage: cbfrl train --resume runs/<name> [--total-steps N | --iterations N | --episodes N]"
+
+
+def _extension(argv: list[str]) -> int | None:
+    """``--resume DIR`` → None; ``--resume DIR --<budget> N`` → N (the flag of the run's
+    algorithm's budget field)."""
+    if len(argv) == 2:
+        return None
+    if len(argv) != 4 or not argv[2].startswith("--"):
+        raise ValueError(_RESUME_USAGE)
+    path = Path(argv[1])
+    if not (path / "config.json").exists():
+        raise FileNotFoundError(f"{path} has no config.json: not a run directory")
+    run = Run.from_json(json.loads((path / "config.json").read_text()), path)
+    flag = "--" + run.algorithm.budget.replace("_", "-")
+    if argv[2] != flag:
+        raise ValueError(f"a {run.algo} run is extended by {flag} N, not {argv[2]} ({_RESUME_USAGE})")
+    try:
+        return int(argv[3])
+    except ValueError:
+        raise ValueError(f"{flag} needs an integer, got {argv[3]!r}") from None
+
+
 def main(argv: list[str]) -> int:
     console = Console(stderr=True)
     try:
         if argv and argv[0] == "--resume":
-            if len(argv) != 2:
-                console.print("usage: cbfrl train --resume runs/<name>")
-                return 2
-            d = resume(Path(argv[1]), console)
+            budget = _extension(argv)
+            d = resume(Path(argv[1]), console) if budget is None else extend(Path(argv[1]), budget, console)
         else:
             commands = {name: train_command(a) for name, a in ALGORITHMS.items()}
-            spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train")
+            about = (
+                "One training run in runs/<name>/, checkpointed after every block. "
+                "`cbfrl train --resume runs/<name>` continues a run after its last checkpoint; "
+                "`--resume runs/<name> --total-steps N` (DQN; --iterations for PPO, --episodes for "
+                "Q-learning) extends it."
+            )
+            spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train", description=about)
             d = execute(spec.run(), console=console)
     except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders
         console.print(f"cbfrl train: {e}", soft_wrap=True)
@@ -561,7 +779,7 @@ def main(argv: list[str]) -> int:
         console.print(f"cbfrl train: {e}", soft_wrap=True)
         return 130
     except KeyboardInterrupt:  # before the blocks began (building the program), or a second Ctrl-C
-        console.print("cbfrl train: interrupted; `cbfrl train --resume <run dir>` continues from its last checkpoint")
+        console.print("cbfrl train: interrupted; a run that began continues with `cbfrl train --resume <run dir>`")
         return 130
     last = read_rows(d / "metrics.jsonl")[-1]
     spi = "n/a" if last["spi"] is None else f"{last['spi']:.1f}"

@@ -1,4 +1,4 @@
-"""Is QP (43) a valid safety filter at the intersection? The measurement behind the README.
+"""Is QP (43) a valid safety filter at the intersection? The measurement behind docs/reproduction.md.
 
     python examples/intersection_diagnostics.py [--scenes 1000] [--filter crossing|eq39]
 

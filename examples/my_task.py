@@ -7,12 +7,14 @@ then trains on it:
 
     python examples/my_task.py       # Guided-PO, a short run (about a minute), then its numbers
     PYTHONPATH=examples cbfrl train ppo --env my_task:make --safety guided --filter-refine 2
+    PYTHONPATH=examples cbfrl eval runs/ppo-my_task.make-guided-s0 --video cart.gif
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import cbfrl
 from cbfrl.algos import ppo
@@ -54,6 +56,18 @@ def rows(s: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array]:
     return cbfrl.cbf_rows(barrier, MODEL, s, gamma=0.3, u_nom=u_hat)
 
 
+def draw(s) -> np.ndarray:
+    """A frame for ``cbfrl eval --video``: the rail, the wall, the cart, and where it would stop."""
+    x, v = float(s[0]), float(s[1])
+    frame = np.full((60, 240, 3), 255, np.uint8)
+    col = lambda x: int(np.clip((x + 1.5) / 2.75 * 239, 0, 239))  # noqa: E731 (x ∈ [−1.5, 1.25])
+    frame[40, :] = 120  # the rail
+    frame[10:41, col(WALL)] = (200, 0, 0)  # the wall
+    frame[44:48, col(x + v * abs(v) / (2 * A_MAX))] = (0, 160, 0)  # the braking point
+    frame[28:40, max(col(x) - 6, 0) : col(x) + 6] = (30, 80, 200)  # the cart
+    return frame
+
+
 def make() -> SafeTask:
     """The task, as cbfrl's algorithms take it (``env`` of :func:`cbfrl.train`)."""
     return SafeTask(
@@ -67,6 +81,7 @@ def make() -> SafeTask:
         observe=lambda s: s,
         step=step,
         rows=rows,
+        render=draw,
     )
 
 
@@ -78,3 +93,8 @@ if __name__ == "__main__":
     for row in trained.rows:
         print(f"step {row['step']:6d}  return {row['eval_return']:.3f}  cost {row['cost']}  SPI {row['spi']}")
     print(f"run directory: {trained.dir}")
+    # the trained policy: a function of the observation, and its evaluation with and without the filter
+    policy = trained.policy
+    print(f"policy at x = −0.5, v = 0: u = {policy(np.array([-0.5, 0.0], np.float32))}")
+    for filtered in (True, False):
+        print(cbfrl.policies.evaluate(trained.dir, episodes=5, filter=filtered).line())

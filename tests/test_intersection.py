@@ -219,7 +219,7 @@ def test_the_stop_row_keeps_full_braking_feasible_and_h_s_from_falling():
 
 
 def test_filter_measurement_example_on_a_few_scenes():
-    """The README's filter measurement (item: zero input and a random input held for 1 s through
+    """The filter measurement of docs/reproduction.md (item: zero input and a random input held for 1 s through
     the crossing filter), on 60 scenes: no collision, no infeasible QP; the rule driver without
     the filter does collide somewhere in 300 scenes (the scene stays hard)."""
     path = Path(__file__).resolve().parents[1] / "examples" / "intersection_diagnostics.py"

@@ -189,3 +189,108 @@ def test_ctrl_c_checkpoints_the_block_and_a_corrupt_checkpoint_falls_back(tmp_pa
     assert resumed.returncode == 0, resumed.stderr
     assert "unreadable" in resumed.stderr and f"resuming after block {done - 1}" in resumed.stderr
     assert rows.read_text() == (tmp_path / "reference" / "metrics.jsonl").read_text()
+
+
+def test_a_finished_run_is_extended_keeping_its_blocks(tmp_path):
+    """``--resume DIR --episodes N`` (the algorithm's budget flag) continues a finished run to N:
+    the rows already written stay, bit for bit; the new blocks follow; a run extended twice
+    resumes like any other; bad extensions are one-line errors."""
+    import jax
+
+    run = _qrun(tmp_path)  # 60 episodes, 6 blocks
+    runs.execute(run, progress=False)
+    before = runs.read_rows(run.dir / "metrics.jsonl")
+    runs.extend(run.dir, 100, progress=False)
+    after = runs.read_rows(run.dir / "metrics.jsonl")
+    assert after[:6] == before and len(after) == 10 and (run.dir / "summary.json").exists()
+    assert [r["block"] for r in after] == list(range(10))
+    stored = runs.Run.from_json(json.loads((run.dir / "config.json").read_text()), run.dir)
+    assert stored.extended == (60,) and stored.config.episodes == 100
+    # the new blocks draw keys of their own, and the old ones keep theirs
+    keys = jax.random.key_data(runs._block_keys(stored, jax.random.key(0)))
+    original = jax.random.key_data(runs._block_keys(run, jax.random.key(0)))
+    np.testing.assert_array_equal(keys[:6], original)
+    assert not any(np.array_equal(keys[6], k) for k in original)
+    # from the command line, a second time (in float64, as this process trains); then the usual
+    # resume says it is finished
+    env = {**os.environ, "JAX_ENABLE_X64": "1"}
+    cmd = [sys.executable, "-m", "cbfrl", "train", "--resume", str(run.dir), "--episodes", "120"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert runs.read_rows(run.dir / "metrics.jsonl")[:10] == after
+    assert len(runs.read_rows(run.dir / "metrics.jsonl")) == 12
+    again = subprocess.run(cmd[:6], capture_output=True, text=True, env=env)
+    assert again.returncode == 0 and "already finished" in again.stderr
+    for flags, message in [
+        (["--total-steps", "200"], "extended by --episodes N"),
+        (["--episodes", "50"], "above the run's 120"),
+        (["--episodes", "many"], "needs an integer"),
+        (["--episodes"], "usage"),
+    ]:
+        bad = subprocess.run([*cmd[:6], *flags], capture_output=True, text=True, env=env)
+        assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def _tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """The scalars of the TensorBoard event files in ``folder``, read back from their records
+    (TFRecord: length, its CRC, the Event proto, its CRC)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    out: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (n,) = struct.unpack("<Q", data[at : at + 8])
+            event = Event.FromString(data[at + 12 : at + 12 + n])
+            at += 12 + n + 4
+            for v in event.summary.value:
+                out.setdefault(v.tag, []).append((event.step, v.simple_value))
+    return out
+
+
+def test_rows_are_logged_to_tensorboard_and_wandb(tmp_path, monkeypatch):
+    """``--tensorboard`` writes every row's scalars at its env step (read back from the event
+    files); ``--wandb PROJECT`` logs the same rows to one W&B run per run directory (a stand-in
+    module records the calls: the package itself is an optional extra)."""
+    pytest.importorskip("tensorboardX")
+    import types
+
+    calls = []
+
+    class FakeRun:
+        def log(self, scalars, step):
+            calls.append(("log", step, scalars))
+
+        def finish(self):
+            calls.append(("finish",))
+
+    def init(**kwargs):
+        calls.append(("init", kwargs))
+        return FakeRun()
+
+    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=init))
+    run = replace(_qrun(tmp_path), tensorboard=True, wandb="cbfrl-tests")
+    runs.execute(run, progress=False)
+    rows = runs.read_rows(run.dir / "metrics.jsonl")
+    scalars = _tensorboard_scalars(run.dir / "tensorboard")
+    assert [step for step, _ in scalars["ner"]] == [r["step"] for r in rows]
+    np.testing.assert_allclose([v for _, v in scalars["eval_return"]], [r["eval_return"] for r in rows], rtol=1e-6)
+    assert "block" not in scalars and "cost" in scalars
+    assert calls[0][0] == "init" and calls[0][1]["project"] == "cbfrl-tests" and calls[0][1]["resume"] == "allow"
+    assert calls[0][1]["config"]["episodes"] == 60
+    logged = [c for c in calls if c[0] == "log"]
+    assert [c[1] for c in logged] == [r["step"] for r in rows] and calls[-1] == ("finish",)
+    assert logged[-1][2]["ner"] == rows[-1]["ner"]
+    stored = json.loads((run.dir / "config.json").read_text())["logging"]
+    assert stored == {"tensorboard": True, "wandb": "cbfrl-tests"}
+    monkeypatch.setitem(sys.modules, "wandb", None)  # not installed
+    with pytest.raises(ValueError, match="pip install 'cbfrl\\[wandb\\]'"):
+        runs.execute(replace(_qrun(tmp_path / "other"), wandb="x"), progress=False)
+
+
+def test_the_progress_line_shows_speed_return_cost_and_spi():
+    line = runs._status({"step": 5000, "eval_return": 123.456, "cost": 7, "spi": 95.25}, 1234.5)
+    assert line == "step 5000  1,234 steps/s  return 123.5  cost 7  SPI 95.2"
+    assert "SPI n/a" in runs._status({"step": 1, "eval_return": 0.0, "cost": 0, "spi": None}, 1.0)

@@ -10,7 +10,7 @@ and :class:`Block`, so an algorithm is added by registering one :class:`Algorith
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, is_dataclass
+from dataclasses import dataclass, field, fields, is_dataclass
 from functools import partial
 from typing import Any, NamedTuple, get_args, get_type_hints
 
@@ -159,6 +159,13 @@ class Algorithm:
     """The env of ``cbfrl train <name>`` without ``--env`` (default: the first of ``tasks``)."""
     tag: Callable[[Any], str] = field(default=lambda config: "")
     """A suffix of the default run name that distinguishes configs of one variant (``-shield``)."""
+    budget: str = ""
+    """The config field that sets a run's length (``total_steps``, ``iterations``, ``episodes``):
+    ``cbfrl train --resume DIR --<budget> N`` extends a run to N; empty for an algorithm whose
+    runs cannot be extended."""
+    policy: Callable[[Any, Any, Any], Any] | None = None
+    """``(config, task, carry) → cbfrl.policies.Policy``: the deterministic policy of a carry (the
+    run's ``policy.npz``, :func:`cbfrl.load_policy`); None for an algorithm without one."""
 
     def __post_init__(self):
         if not self.name.isidentifier():
@@ -168,6 +175,8 @@ class Algorithm:
         hints = get_type_hints(self.config) if is_dataclass(self.config) else {}
         if not get_args(hints.get("variant")):
             raise ValueError(f"algorithm {self.name!r}: its config must be a dataclass with a Literal field `variant`")
+        if self.budget and self.budget not in {f.name for f in fields(self.config)}:
+            raise ValueError(f"algorithm {self.name!r}: budget {self.budget!r} is not a field of its config")
         if self.default_env and self.default_env not in self.tasks:
             raise ValueError(f"default_env {self.default_env!r} is not one of {self.name}'s tasks")
 

@@ -31,6 +31,7 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
 
@@ -38,6 +39,7 @@ from cbfrl import envs, metrics, nets
 from cbfrl.algos import base
 from cbfrl.envs import control
 from cbfrl.envs.base import Discrete, SafeTask, require
+from cbfrl.policies import Policy, host_net
 from cbfrl.projection import safe_argmax
 
 Array = jax.Array
@@ -79,7 +81,9 @@ class Config:
     target_update: int = 500
     """Environment steps between copies of the online networks into the targets."""
     eps_start: float = 1.0
+    """ε, the probability of an exploratory action, at the first step."""
     eps_end: float = 0.05
+    """ε after the exploration fraction of training, and to the end."""
     exploration_fraction: float = 0.5
     """ε falls linearly from eps_start to eps_end over this fraction of total_steps."""
     explore_repeat: int = 1
@@ -551,6 +555,18 @@ def classifier_report(
     )
 
 
+def policy(config: Config, task: SafeTask, carry: _Carry) -> Policy:
+    """The greedy policy of Q⁰ on the network's view of the observation (:func:`observe`); the
+    run deploys the projection a⊥ onto A_s when the variant is safe."""
+    if config.obs_box:
+        box = np.asarray(config.obs_box, np.float32).reshape(2, -1)
+        shift, scale = (box[0] + box[1]) / 2, (box[1] - box[0]) / 2
+    else:
+        shift, scale = np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32)
+    q0 = [{name: np.asarray(x)[0] for name, x in layer.items()} for layer in carry.params]
+    return Policy("argmax", host_net(q0), shift, scale, info={"filter": config.safe})
+
+
 ALGORITHM = base.Algorithm(
     name="dqn",
     summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task or your own (discrete actions).",
@@ -561,5 +577,7 @@ ALGORITHM = base.Algorithm(
     make_block=base.jit_block(block),
     block_keys=block_keys,
     default_env="CartPole-v1",
+    budget="total_steps",
+    policy=policy,
 )
 """DQN as ``cbfrl train``/``sweep`` and the run directories see it."""

@@ -21,6 +21,7 @@ env's state as arrays, and a block starts by restoring the envs from it.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -31,6 +32,7 @@ import numpy as np
 from cbfrl import envs, metrics
 from cbfrl.algos import base, ppo, ppo_jax
 from cbfrl.envs.base import HostEnvs, HostTask, SafeTask
+from cbfrl.policies import Policy, host_net
 
 Array = jax.Array
 STAT_FIELDS = ("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows")
@@ -260,6 +262,26 @@ def _make_block(config: ppo.Config, task: SafeTask | HostTask) -> Callable:
     return make_block(config, task)  # a host loop over the engine's envs around jitted act and update
 
 
+@functools.cache
+def _host_bounds(spec: HostTask) -> tuple[np.ndarray, np.ndarray]:
+    envs = spec.make(1)
+    return envs.lo, envs.hi
+
+
+def policy(config: ppo.Config, task: SafeTask | HostTask, carry) -> Policy:
+    """The deterministic policy of either driver's carry: the mean input μθ plus Guided-PO's φ
+    (eq 32) on the normalised observation, clipped to the input box; the run deploys the filter
+    when ``config.filtered``."""
+    learner, f32 = carry.learner, np.float32
+    lo, hi = _host_bounds(task) if isinstance(task, HostTask) else (np.asarray(task.lo), np.asarray(task.hi))
+    n = learner.normalizer
+    scale = np.sqrt(np.asarray(n.var, f32) + f32(1e-8))  # ppo.normalize
+    guide = host_net(learner.guide) if config.variant == "guided" else None
+    info = {"filter": config.filtered, "margin": config.shield_margin, "refine": config.filter_refine}
+    net = host_net(learner.params.policy)
+    return Policy("mean", net, np.asarray(n.mean, f32), scale, 10.0, guide, lo.astype(f32), hi.astype(f32), info)
+
+
 ALGORITHM = base.Algorithm(
     name="ppo",
     summary=(
@@ -278,6 +300,8 @@ ALGORITHM = base.Algorithm(
     block_keys=ppo.block_keys,
     default_env="CartPole-v1",
     tag=lambda config: "-shield" if config.shield else "",
+    budget="iterations",
+    policy=policy,
 )
 """Policy optimization with both drivers (this module's for MuJoCo, :mod:`cbfrl.algos.ppo_jax` for
 the JAX-native tasks) as ``cbfrl train``/``sweep`` and the run directories see it."""

@@ -20,11 +20,13 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from cbfrl import envs, metrics
 from cbfrl.algos import base
 from cbfrl.envs import toy
+from cbfrl.policies import Policy
 from cbfrl.projection import safe_argmax
 
 Array = jax.Array
@@ -250,6 +252,16 @@ def train_seeds(config: Config, mdp: toy.ToyMDP, keys: Array) -> Result:
     return jax.vmap(lambda k: train(config, mdp, k))(keys)
 
 
+def policy(config: Config, mdp: toy.ToyMDP, carry: _Carry) -> Policy:
+    """The greedy policy of the Q-table, a one-layer network of the one-hot state
+    (:func:`cbfrl.envs.toy.task`'s observation); Projected deploys a⊥ over A_s."""
+    q = np.asarray(carry.q, np.float32)
+    n_states, n_actions = q.shape
+    net = [{"w": q, "b": np.zeros(n_actions, np.float32)}]
+    ones = np.ones(n_states, np.float32)
+    return Policy("argmax", net, 0 * ones, ones, info={"filter": config.variant == "projected"})
+
+
 ALGORITHM = base.Algorithm(
     name="qlearning",
     summary="Train tabular Vanilla, Penalized or Projected Q-learning on a toy MDP of Table 1.",
@@ -259,5 +271,7 @@ ALGORITHM = base.Algorithm(
     init=lambda config, mdp, key: init(config, mdp),
     make_block=base.jit_block(block),
     block_keys=block_keys,
+    budget="episodes",
+    policy=policy,
 )
 """Tabular Q-learning as ``cbfrl train``/``sweep`` and the run directories see it."""

@@ -102,6 +102,8 @@ class SafeTask:
     violation: Callable[[State], Array] | None = None
     """:class:`Discrete` tasks: ``state → (n,)``, each action's violation of the one-step CBF
     condition (safe where ≤ 0)."""
+    render: Callable[[State], Any] | None = None
+    """A host function ``state → (H, W, 3) uint8`` frame, for ``cbfrl eval --video`` (optional)."""
 
     __hash__ = object.__hash__
     __eq__ = object.__eq__
@@ -118,6 +120,7 @@ class SafeTask:
             "step": callable(self.step),
             "rows": self.rows is None or (callable(self.rows) and isinstance(self.actions, Box)),
             "violation": self.violation is None or (callable(self.violation) and isinstance(self.actions, Discrete)),
+            "render": self.render is None or callable(self.render),
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

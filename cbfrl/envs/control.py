@@ -32,7 +32,9 @@ horizon, so that ending an episode early by a violation is never better than fai
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 from collections.abc import Callable
 from typing import Any, ClassVar, NamedTuple
 
@@ -506,6 +508,7 @@ def discrete(task: Task) -> SafeTask:
         observe=task.observe,
         step=lambda s, a, t: step(task, s, a, t),
         violation=lambda s: action_violation(task, s),
+        render=functools.partial(render, task.name),
     )
 
 
@@ -525,7 +528,25 @@ def continuous(task: Task) -> SafeTask:
         observe=task.observe,
         step=lambda s, u, t: step_continuous(task, s, u[0], t),
         rows=lambda s, u: cbf_rows(task, s, jnp.clip(u[0], lo, hi)),
+        render=functools.partial(render, task.name),
     )
+
+
+@functools.cache
+def _drawing(env_id: str) -> gym.Env:
+    # pygame draws off-screen: no window and no sound device are needed
+    os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    env = gym.make(env_id, render_mode="rgb_array").unwrapped
+    env.reset(seed=0)
+    return env
+
+
+def render(env_id: str, state) -> np.ndarray:
+    """A frame of the state by Gymnasium's own drawing of ``env_id`` (the state layouts agree)."""
+    env = _drawing(env_id)
+    env.state = np.asarray(state, np.float64)
+    return env.render()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -500,7 +500,33 @@ def task(sc: Scenario = Scenario()) -> SafeTask:
         observe=lambda s: observe(sc, s),
         step=lambda s, u, t: step(sc, s, u, t),
         rows=lambda s, u_nom: rows(sc, s, u_nom),
+        render=lambda s: draw(sc, s),
     )
+
+
+def draw(sc: Scenario, s: Traffic, size: int = 360) -> np.ndarray:
+    """A ``(size, size, 3)`` uint8 frame of the scene: the roads, the ego (blue) and the others
+    (red) as discs of half the safe distance, the ego's safe distance dashed."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    fig = Figure(figsize=(size / 100, size / 100), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    for y in (-3.5, 3.5):
+        ax.axhline(y, color="0.6", lw=0.8)
+        ax.axvline(y, color="0.6", lw=0.8)
+    p = np.asarray(s.p)
+    ax.add_patch(Circle(p[0], sc.safe_distance, fill=False, color="tab:blue", ls="--"))
+    for i, xy in enumerate(p):
+        ax.add_patch(Circle(xy, sc.safe_distance / 2, color="tab:blue" if i == 0 else "tab:red"))
+    ax.set_xlim(-30, 30)
+    ax.set_ylim(-30, 30)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 class Indices(NamedTuple):

@@ -292,6 +292,13 @@ class VelocityEnvs:
         A = self._normals @ J
         return A, r * math.cos(math.pi / self.spec.facets) - self._normals @ v0 + A @ u0
 
+    def render(self, i: int) -> np.ndarray:
+        """A frame of copy i by Gymnasium's own camera (``rgb_array``; MuJoCo needs an OpenGL
+        backend: ``MUJOCO_GL=egl`` on a machine without a display)."""
+        env = self.envs[i]
+        env.render_mode = "rgb_array"
+        return env.render()
+
     def step(self, i: int, u: np.ndarray) -> tuple[np.ndarray, float, bool, float]:
         """``(obs, reward, terminated, cost)`` of one env step with input u."""
         obs, reward, terminated, _, info = self.envs[i].step(np.asarray(u, np.float64))

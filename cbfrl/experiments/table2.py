@@ -42,7 +42,7 @@ PAPER = {
 # ten evaluations per run. The zoo's 256-256 networks would cost the ensemble's six about 25
 # minutes here: CartPole and Acrobot learn as well with 64-64, Acrobot with half the zoo's
 # gradient steps; MountainCar, which needs the width, gets one layer of 256 on inputs scaled to
-# [−1, 1], explores with held random actions and trains 144k steps instead of 120k (the README's
+# [−1, 1], explores with held random actions and trains 144k steps instead of 120k (docs/reproduction.md's
 # Table 2 section has the measurements).
 AGENTS = {
     "MountainCar-v0": dqn.Config(

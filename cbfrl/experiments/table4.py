@@ -57,7 +57,7 @@ AGENT = ppo.Config(
 )
 """1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps.
 δ = 0.2: 100 single natural-gradient steps of δ = 0.01 move the policy too little (measured in the
-README, with the paper's c = 0 form of eq (36) beside the default, PCPO's)."""
+docs/reproduction.md, with the paper's c = 0 form of eq (36) beside the default, PCPO's)."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""
 NOISE = {

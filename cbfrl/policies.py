@@ -1,0 +1,426 @@
+"""Trained policies as data: ``policy.npz`` in every run, :func:`load_policy`, and :func:`evaluate`.
+
+A run directory keeps, beside its checkpoints, the deterministic policy of its last checkpoint:
+
+    runs/<name>/policy.npz    the networks' arrays by name, and a JSON header (no pickle)
+
+A :class:`Policy` is a small MLP (or two) on a fixed map of the observation, nothing else, so it
+loads and runs without the algorithm, the task or JAX: ``load_policy(run)(obs) → action``.
+
+* ``argmax`` (DQN, tabular Q-learning): the action of largest Q⁰(o'), o' the observation as the
+  network saw it (DQN's ``obs_box`` map; a Q-table is the one-layer network of a one-hot state);
+* ``mean`` (the policy-optimization variants): the mean input μθ(o') plus, for Guided-PO, the
+  compensator φ(o') of eq (32), clipped to the input box; o' the running normalisation frozen at
+  the checkpoint.
+
+That is the policy *before* the safety filter. :func:`evaluate` runs it on the run's own task, with
+the filter the run deploys (``--filter``: the projection of a discrete action onto the safe set
+a⊥, or of the input onto the CBF rows, as in training) or without it, and reports return, cost,
+SPI, the filter's correction rate and its infeasible steps; with ``video`` it writes the first
+episode as a GIF (Pillow) or MP4 (the ``video`` extra: imageio with ffmpeg).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from cbfrl import records
+
+POLICY_FORMAT = "cbfrl.policy"
+VERSION = 1
+Net = list[dict[str, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class Policy:
+    """A deterministic policy ``obs → action`` as arrays (see the module docstring)."""
+
+    kind: Literal["argmax", "mean"]
+    net: Net
+    """The Q-network (``argmax``) or the mean network (``mean``): layers of ``w`` (in, out) and
+    ``b`` (out,), ReLU between them."""
+    shift: np.ndarray
+    scale: np.ndarray
+    """The network sees ``clip((obs − shift) / scale, −clip, clip)``."""
+    clip: float = np.inf
+    guide: Net | None = None
+    """Guided-PO's compensator φ, on the same observation map."""
+    low: np.ndarray | None = None
+    high: np.ndarray | None = None
+    """``mean``: the input box."""
+    info: dict[str, Any] = field(default_factory=dict)
+    """Where it came from (algo, env, variant, seed, step) and how the run filters
+    (``filter``: whether it deploys the filter; ``margin``, ``refine``)."""
+
+    def __post_init__(self):
+        if self.kind not in ("argmax", "mean"):
+            raise ValueError(f"kind must be 'argmax' or 'mean', got {self.kind!r}")
+        if not self.net or any(set(layer) != {"w", "b"} for layer in self.net):
+            raise ValueError("net must be a non-empty list of layers {'w', 'b'}")
+        if self.kind == "mean" and (self.low is None or self.high is None):
+            raise ValueError("a 'mean' policy needs its input box low, high")
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.net[0]["w"].shape[0])
+
+    def scores(self, obs: np.ndarray) -> np.ndarray:
+        """Q-values (``argmax``) or the unclipped proposal μθ + φ (``mean``), batched over leading axes."""
+        obs = np.asarray(obs, np.float32)
+        if obs.shape[-1:] != (self.obs_dim,):
+            raise ValueError(f"obs must have shape (..., {self.obs_dim}), got {obs.shape}")
+        x = np.clip((obs - self.shift) / self.scale, -self.clip, self.clip).astype(np.float32)
+        out = _mlp(self.net, x)
+        return out + _mlp(self.guide, x) if self.guide else out
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray | int:
+        """The action at ``obs`` ``(obs_dim,)`` (an int, or a float32 input) or at a batch ``(n, obs_dim)``."""
+        s = self.scores(obs)
+        if self.kind == "argmax":
+            a = np.argmax(s, axis=-1)
+            return int(a) if a.ndim == 0 else a
+        return np.clip(s, self.low, self.high).astype(np.float32)
+
+
+def _mlp(net: Net, x: np.ndarray) -> np.ndarray:
+    for layer in net[:-1]:
+        x = np.maximum(x @ layer["w"] + layer["b"], 0)
+    return x @ net[-1]["w"] + net[-1]["b"]
+
+
+def host_net(params) -> Net:
+    """A network's parameters (:mod:`cbfrl.nets`) as numpy float32 layers."""
+    return [{"w": np.asarray(p["w"], np.float32), "b": np.asarray(p["b"], np.float32)} for p in params]
+
+
+# ----------------------------------------------------------------------------------------------
+# policy.npz
+
+
+def save_policy(path: Path | str, policy: Policy) -> None:
+    """Write ``policy`` to ``path`` (npz of arrays plus a JSON header; atomic)."""
+    arrays = {"shift": policy.shift, "scale": policy.scale}
+    for name, net in (("net", policy.net), ("guide", policy.guide or [])):
+        for i, layer in enumerate(net):
+            arrays[f"{name}/{i}/w"], arrays[f"{name}/{i}/b"] = layer["w"], layer["b"]
+    if policy.low is not None:
+        arrays["low"], arrays["high"] = policy.low, policy.high
+    header = {
+        "format": POLICY_FORMAT,
+        "version": VERSION,
+        "kind": policy.kind,
+        "clip": None if np.isinf(policy.clip) else float(policy.clip),
+        "layers": len(policy.net),
+        "guide_layers": len(policy.guide or []),
+        "info": policy.info,
+    }
+    arrays["header"] = np.array(json.dumps(header))
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    records.write_atomic(Path(path), buf.getvalue())
+
+
+def load_policy(path: Path | str) -> Policy:
+    """The policy of a run directory (its ``policy.npz``) or of a ``policy.npz`` file."""
+    path = Path(path)
+    file = path / "policy.npz" if path.is_dir() else path
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such run directory or policy file")
+    if not file.exists():
+        raise FileNotFoundError(f"{path} has no policy.npz (a run writes it with its first checkpoint)")
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            header = json.loads(str(z["header"]))
+            if header.get("format") != POLICY_FORMAT:
+                raise ValueError(f"{file} is not a cbfrl policy")
+            if header.get("version") != VERSION:
+                raise ValueError(f"{file} has version {header.get('version')}, this cbfrl reads {VERSION}")
+
+            def net(name, n):
+                return [{"w": z[f"{name}/{i}/w"], "b": z[f"{name}/{i}/b"]} for i in range(n)]
+
+            return Policy(
+                kind=header["kind"],
+                net=net("net", header["layers"]),
+                shift=z["shift"],
+                scale=z["scale"],
+                clip=np.inf if header["clip"] is None else header["clip"],
+                guide=net("guide", header["guide_layers"]) or None,
+                low=z.get("low"),
+                high=z.get("high"),
+                info=header.get("info", {}),
+            )
+    except (KeyError, OSError, EOFError, json.JSONDecodeError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{file}: unreadable ({type(e).__name__}: {e})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What :func:`evaluate` measured, per episode and in total."""
+
+    returns: list[float]
+    costs: list[float]
+    """Steps with cost, per episode."""
+    steps: int
+    spi: float | None
+    corrections: int
+    """Steps on which the filter changed the (clipped) action."""
+    infeasible: int
+    """Steps on which the safe set was empty (the least-violation action was taken)."""
+    filtered: bool
+    video: Path | None = None
+
+    def line(self) -> str:
+        r, c = np.asarray(self.returns), np.asarray(self.costs)
+        spi = "n/a" if self.spi is None else f"{self.spi:.1f}"
+        return (
+            f"{len(r)} episodes {'with' if self.filtered else 'without'} the filter: return {r.mean():.3f} ± "
+            f"{r.std():.3f}, cost {c.mean():.2f} per episode, SPI {spi}, correction rate "
+            f"{self.corrections / max(self.steps, 1):.3f}, infeasible steps {self.infeasible}"
+        )
+
+
+def evaluate(
+    run: Path | str,
+    *,
+    episodes: int = 10,
+    filter: bool | None = None,
+    video: Path | str | None = None,
+    seed: int = 0,
+) -> Evaluation:
+    """Run the policy of run directory ``run`` on the run's own task for ``episodes`` episodes
+    (reset seeds from ``seed``): with the run's filter (``filter=None``: as the run deploys it),
+    and optionally a video of the first episode (``.gif`` or ``.mp4``)."""
+    from cbfrl import runs
+    from cbfrl.envs.base import HostTask, SafeTask
+    from cbfrl.envs.toy import ToyMDP
+    from cbfrl.envs.toy import task as toy_task
+
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes must be an int ≥ 1, got {episodes!r}")
+    if video is not None and Path(video).suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"video must end in .gif or .mp4, got {str(video)!r}")
+    run = Path(run)
+    policy = load_policy(run)
+    spec = runs.Run.from_json(json.loads((run / "config.json").read_text()), run)
+    task = runs.make_task(spec.algorithm, spec.env)
+    task = toy_task(task) if isinstance(task, ToyMDP) else task
+    filtered = bool(policy.info.get("filter", False)) if filter is None else bool(filter)
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, 2**31 - 1, size=episodes)
+    if isinstance(task, SafeTask):
+        episode = _safe_task_episodes(task, policy, filtered)
+    elif isinstance(task, HostTask):
+        episode = _host_task_episodes(task, policy, filtered)
+    else:
+        raise TypeError(f"cannot evaluate on a {type(task).__name__}")
+    results = [episode(int(s), video is not None and k == 0) for k, s in enumerate(seeds)]
+    frames = results[0].frames
+    if video is not None:
+        if not frames:
+            raise ValueError(f"task {spec.env!r} cannot be drawn (its task has no render function)")
+        write_video(Path(video), frames)
+    windows = [w for r in results for w in r.windows]
+    return Evaluation(
+        returns=[r.ret for r in results],
+        costs=[r.cost for r in results],
+        steps=sum(r.steps for r in results),
+        spi=float(np.mean(windows)) if windows else None,
+        corrections=sum(r.corrections for r in results),
+        infeasible=sum(r.infeasible for r in results),
+        filtered=filtered,
+        video=None if video is None else Path(video),
+    )
+
+
+@dataclass
+class _Episode:
+    ret: float = 0.0
+    cost: float = 0.0
+    steps: int = 0
+    corrections: int = 0
+    infeasible: int = 0
+    windows: list[int] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+    _first: int = 0
+
+    def record(self, reward: float, cost: float, done: bool, corrected: bool, infeasible: bool) -> None:
+        """One step's outcome, and SPI's window (:func:`cbfrl.algos.base.spi_window`)."""
+        from cbfrl.algos.base import spi_window
+
+        self.ret, self.cost, self.steps = self.ret + reward, self.cost + cost, self.steps + 1
+        self.corrections, self.infeasible = self.corrections + corrected, self.infeasible + infeasible
+        closes, score, self._first = spi_window(cost > 0, self.steps, done, self._first, xp=np)
+        if closes:
+            self.windows.append(int(score))
+
+
+def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, bool], _Episode]:
+    """Episodes of a JAX-native task, one jitted step at a time (the filter on the host: the
+    task's violation or rows, and :func:`cbfrl.project`)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cbfrl.envs.base import Box
+    from cbfrl.projection import project, safe_argmax
+
+    reset = jax.jit(lambda key: (s := task.reset(key), task.observe(s)))
+    step = jax.jit(lambda s, a, t: (out := task.step(s, a, t), task.observe(out.state)))
+    box = isinstance(task.actions, Box)
+    if box:
+        lo, hi = np.asarray(task.lo, np.float64), np.asarray(task.hi, np.float64)
+        rows = jax.jit(task.rows) if task.rows is not None else None
+    else:
+        violation = jax.jit(task.violation) if task.violation is not None else None
+    if filtered and (rows if box else violation) is None:
+        raise ValueError(f"task {task.name!r} has no safety spec to filter with")
+    margin, refine = float(policy.info.get("margin", 0.0)), int(policy.info.get("refine", 0))
+
+    def choose(state, obs):
+        """(executed action, corrected, infeasible)"""
+        if box:
+            u_pre = policy.scores(obs).astype(np.float64)
+            u = np.clip(u_pre, lo, hi)
+            if not filtered:
+                return u, False, False
+            res = None
+            for _ in range(1 + refine):
+                A, b = (np.asarray(x, np.float64) for x in rows(state, jnp.asarray(u if res is None else res.u)))
+                res = project(u, A, b - margin, lo, hi)  # (the clipped proposal, as ppo.filter_input)
+            executed = np.asarray(res.u, np.float64)
+            return executed, bool(np.abs(executed - u).max() > 1e-9), not bool(res.feasible)
+        q = policy.scores(obs)
+        greedy = int(np.argmax(q))
+        if not filtered:
+            return greedy, False, False
+        v = np.asarray(violation(state))
+        pick = safe_argmax(jnp.asarray(q), jnp.asarray(v <= 0), jnp.asarray(v))
+        a = int(pick.action)
+        return a, a != greedy, not bool(pick.feasible)
+
+    def episode(seed: int, draw: bool) -> _Episode:
+        ep = _Episode()
+        state, obs = reset(jax.random.key(seed))
+        if draw and task.render is not None:
+            ep.frames.append(task.render(state))
+        for t in range(task.horizon):
+            a, corrected, infeasible = choose(state, np.asarray(obs))
+            out, obs = step(state, jnp.asarray(a), t)
+            state = out.state
+            done = bool(out.terminated) or bool(out.violated) or t + 1 == task.horizon
+            ep.record(float(out.reward), float(out.cost), done, corrected, infeasible)
+            if draw and task.render is not None:
+                ep.frames.append(task.render(state))
+            if done:
+                break
+        return ep
+
+    return episode
+
+
+def _host_task_episodes(spec, policy: Policy, filtered: bool) -> Callable[[int, bool], _Episode]:
+    """Episodes of a MuJoCo task (:class:`~cbfrl.envs.base.HostTask`); the filter projects onto
+    the rows the engine's probes give at the proposal, as the host driver does."""
+    from cbfrl.projection import project
+
+    envs = spec.make(1)
+    lo, hi = envs.lo, envs.hi
+    margin = float(policy.info.get("margin", 0.0))
+
+    def episode(seed: int, draw: bool) -> _Episode:
+        ep = _Episode()
+        obs = envs.reset(0, seed)
+        feasible = [True]
+
+        def choose(A, b):
+            res = project(np.clip(u_pre, lo, hi), A[0], b[0] - margin, lo, hi)
+            feasible[0] = bool(res.feasible)
+            return np.asarray(res.u, np.float64)[None]
+
+        if draw:
+            ep.frames.append(envs.render(0))
+        for t in range(spec.horizon):
+            u_pre = policy.scores(obs).astype(np.float64)
+            if filtered:
+                u, ((obs, r, terminal, c),), _, _ = envs.step_all(u_pre[None], choose)
+                corrected = bool(np.abs(u[0] - np.clip(u_pre, lo, hi)).max() > 1e-9)
+            else:
+                obs, r, terminal, c = envs.step(0, np.clip(u_pre, lo, hi))
+                corrected, feasible[0] = False, True
+            ep.record(r, c, terminal or t + 1 == spec.horizon, corrected, not feasible[0])
+            if draw:
+                ep.frames.append(envs.render(0))
+            if terminal:
+                break
+        return ep
+
+    return episode
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
+    """``frames`` (H, W, 3) uint8 as a GIF (Pillow) or MP4 (imageio with ffmpeg), atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+        images[0].save(tmp, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    else:
+        try:
+            import imageio.v2 as imageio
+        except ImportError:
+            raise ValueError("an .mp4 needs imageio and ffmpeg (pip install 'cbfrl[video]'); a .gif does not") from None
+        try:
+            imageio.mimwrite(tmp, [np.asarray(f, np.uint8) for f in frames], fps=fps)
+        except (ValueError, RuntimeError, OSError) as e:
+            tmp.unlink(missing_ok=True)
+            raise ValueError(f"cannot write {path}: {e} (pip install 'cbfrl[video]' for ffmpeg)") from None
+    tmp.replace(path)
+
+
+def main(argv: list[str]) -> int:
+    """``cbfrl eval RUN [--episodes N] [--filter/--no-filter] [--video PATH] [--seed S]``."""
+    import argparse
+    import os
+
+    parser = argparse.ArgumentParser(
+        prog="cbfrl eval",
+        description="Run a trained policy (RUN/policy.npz) on its run's task and print return, cost, SPI, "
+        "the filter's correction rate and its infeasible steps.",
+    )
+    parser.add_argument("run", type=Path, help="a run directory (runs/<name>)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
+    parser.add_argument(
+        "--filter",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="put the run's CBF filter on every action (default: as the run deploys it)",
+    )
+    parser.add_argument("--video", type=Path, default=None, help="draw the first episode into this .gif or .mp4")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes' resets (default 0)")
+    args = parser.parse_args(argv)
+    if args.video is not None and "DISPLAY" not in os.environ:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo draws off-screen without a display
+    try:
+        result = evaluate(args.run, episodes=args.episodes, filter=args.filter, video=args.video, seed=args.seed)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        print(f"cbfrl eval: {e}", file=sys.stderr)
+        return 2
+    print(f"{args.run}: {result.line()}")
+    if result.video is not None:
+        print(f"video: {result.video}")
+    return 0
