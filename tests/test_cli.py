@@ -113,3 +113,24 @@ def test_config_errors_name_the_field_and_its_rule(capsys, tmp_path):
     err = " ".join(capsys.readouterr().err.split())
     assert "minibatches must be a divisor of n_envs × n_steps = 1024 (got 3)" in err
     assert not (tmp_path / "s").exists()  # nothing started
+
+
+def test_help_texts_are_plain_and_complete(capsys):
+    """No Sphinx markup in `cbfrl train`/`sweep` help, one default for --name, a help for every
+    flag, and `cbfrl train --help` names --resume and how a run is extended."""
+    for argv in (["train", "dqn", "--help"], ["train", "ppo", "--help"], ["sweep", "dqn", "--help"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        text = capsys.readouterr().out
+        assert "``" not in text and ":func:" not in text and ":class:" not in text, argv
+    with pytest.raises(SystemExit):
+        main(["train", "dqn", "--help"])
+    raw = capsys.readouterr().out
+    text = " ".join(raw.split())
+    assert text.count("(default: <algo>-<env>-<safety>[-shield]-s<seed>)") == 1 and "(default: None)" not in text
+    for flag in ("--eps-start", "--eps-end"):
+        assert "ε" in next(line for line in raw.splitlines() if flag in line), flag
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "cbfrl train --resume runs/<name>" in text and "--total-steps N" in text
