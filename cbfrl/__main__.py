@@ -30,11 +30,17 @@ def main(argv: list[str] | None = None) -> int:
     command, rest = argv[0], argv[1:]
     if command == "reproduce":
         from cbfrl.experiments import table1, table2, table3, table4
+        from cbfrl.runs import flags_class, from_flags
 
-        tables = {"table1": table1.Table1, "table2": table2.Table2, "table3": table3.Table3, "table4": table4.Table4}
-        cfg = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
         mains = {table1.Table1: table1.main, table2.Table2: table2.main, table3.Table3: table3.main}
         mains[table4.Table4] = table4.main
+        tables = {f"table{i}": flags_class(cls) for i, cls in enumerate(mains, 1)}
+        flags = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
+        try:
+            cfg = from_flags(flags)
+        except ValueError as e:  # a config rule, in one line
+            print(f"cbfrl reproduce: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
         mains[type(cfg)](cfg)
         return 0
     if command == "train":

@@ -213,8 +213,8 @@ class Report:
     paths: tyro.conf.Positional[tuple[Path, ...]]
     """Run directories or folders that hold them (searched recursively)."""
     out: Path | None = None
-    """Where report.md and the PNGs go (default: the one path given, or the folder that holds
-    all of them)."""
+    """Where report.md and the PNGs go; when not given, the one path given, or the folder that
+    holds all of them."""
     last: int = 3
     """NER and return average each run's last this-many evaluations."""
 

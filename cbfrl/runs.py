@@ -36,9 +36,9 @@ import threading
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import MISSING, asdict, dataclass, field, fields, make_dataclass, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, NamedTuple, get_type_hints
+from typing import Annotated, Any, NamedTuple, get_args, get_type_hints
 
 import jax
 import numpy as np
@@ -562,31 +562,59 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def config_flags(algorithm: base.Algorithm, *, with_safety: bool = True) -> type:
-    """``algorithm.config`` as flags: its field ``variant`` is ``--safety`` (hidden for sweeps,
-    which list the treatments themselves), every help text plain (no Sphinx markup). An instance
-    is a plain config (:func:`plain_config`)."""
-    hints = get_type_hints(algorithm.config)
-    docs = field_docs(algorithm.config)
-    specs = []
-    for f in fields(algorithm.config):
-        if f.name == "variant":
-            arg = tyro.conf.arg(name="safety", help=plain_text(algorithm.variant_help))
-            variants = hints["variant"]
-            kind = Annotated[variants, arg if with_safety else tyro.conf.Suppress]
-        else:
-            kind = Annotated[hints[f.name], tyro.conf.arg(help=docs.get(f.name, ""))]
+def flags_class(cls: type, special: dict[str, Any] | None = None) -> type:
+    """A dataclass ``cls`` as a class of command-line flags: a subclass whose every field has its
+    docstring as a plain help text (no Sphinx markup), nested dataclass fields converted the same
+    way, and no validation (:func:`from_flags` builds the real one, whose rules then report a bad
+    value in one line rather than wrapped by the parser). ``special``: field → its own Annotated
+    type."""
+    hints, docs, specs = get_type_hints(cls), field_docs(cls), []
+    for f in fields(cls):
+        kind = hints[f.name]
         factory = f.default_factory
+        if special and f.name in special:
+            kind = special[f.name]
+        elif is_dataclass(kind):
+            sub = flags_class(kind)
+            make = factory if factory is not MISSING else (lambda d=f.default: d)
+            kind = Annotated[sub, tyro.conf.arg(help=docs.get(f.name, ""))]
+            factory = lambda s=sub, m=make: _as(m(), s)  # noqa: E731
+        else:
+            kind = Annotated[kind, tyro.conf.arg(help=docs.get(f.name, ""))]
         default = field(default=f.default) if factory is MISSING else field(default_factory=factory)
         specs.append((f.name, kind, default))
-    # the flags do not validate: the config built from them does (plain_config), so that a bad
-    # value is reported by its rule, in one line, rather than wrapped by the parser
     namespace = {"__post_init__": lambda self: None}
-    cls = make_dataclass(
-        f"{algorithm.config.__name__}Flags", specs, bases=(algorithm.config,), frozen=True, namespace=namespace
-    )
-    cls.__doc__ = plain_text(algorithm.config.__doc__)
-    return cls
+    flags = make_dataclass(f"{cls.__name__}Flags", specs, bases=(cls,), frozen=True, namespace=namespace)
+    flags.__doc__ = plain_text(cls.__doc__)
+    return flags
+
+
+def _as(obj: Any, cls: type) -> Any:
+    """``obj``'s field values in an instance of ``cls`` (the real class or its flags class),
+    nested dataclasses converted too."""
+    hints = get_type_hints(cls)
+    values = {}
+    for f in fields(cls):
+        v = getattr(obj, f.name)
+        target = hints[f.name]
+        target = get_args(target)[0] if get_args(target) and is_dataclass(get_args(target)[0]) else target
+        values[f.name] = _as(v, target) if is_dataclass(target) and is_dataclass(v) else v
+    return cls(**values)
+
+
+def from_flags(flags: Any) -> Any:
+    """The real (validated) dataclass of a :func:`flags_class` instance."""
+    return _as(flags, type(flags).__mro__[1])
+
+
+def config_flags(algorithm: base.Algorithm, *, with_safety: bool = True) -> type:
+    """``algorithm.config`` as flags (:func:`flags_class`): its field ``variant`` is ``--safety``
+    (hidden for sweeps, which list the treatments themselves). An instance is a plain config
+    (:func:`plain_config`)."""
+    arg = tyro.conf.arg(name="safety", help=plain_text(algorithm.variant_help))
+    variants = get_type_hints(algorithm.config)["variant"]
+    special = {"variant": Annotated[variants, arg if with_safety else tyro.conf.Suppress]}
+    return flags_class(algorithm.config, special)
 
 
 def plain_config(algorithm: base.Algorithm, flags, **changes):

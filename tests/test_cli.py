@@ -116,9 +116,10 @@ def test_config_errors_name_the_field_and_its_rule(capsys, tmp_path):
 
 
 def test_help_texts_are_plain_and_complete(capsys):
-    """No Sphinx markup in `cbfrl train`/`sweep` help, one default for --name, a help for every
+    """No Sphinx markup in `cbfrl train`/`sweep`/`reproduce` help, one default for --name, a help for every
     flag, and `cbfrl train --help` names --resume and how a run is extended."""
-    for argv in (["train", "dqn", "--help"], ["train", "ppo", "--help"], ["sweep", "dqn", "--help"]):
+    tables = [["reproduce", f"table{i}", "--help"] for i in (1, 2, 3, 4)]
+    for argv in (["train", "dqn", "--help"], ["train", "ppo", "--help"], ["sweep", "dqn", "--help"], *tables):
         with pytest.raises(SystemExit):
             main(argv)
         text = capsys.readouterr().out

@@ -57,15 +57,15 @@ class Table3(Cells):
     """Reproduce Table 3 and Figure 3: PO variants on Hopper, HalfCheetah and Ant."""
 
     backend: Literal["thread", "process", "ray"] = "process"
-    """Process pool (default: the MuJoCo host loops hold the GIL), threads, or a Ray cluster."""
+    """A process pool (the MuJoCo host loops hold the GIL, so threads take turns), threads, or a Ray cluster."""
     budget: Literal["embedded", "paper"] = "embedded"
     """``embedded``: 3 seeds at the per-task budget ``STEPS`` (about 30 minutes on 2 cores);
     ``paper``: 5 seeds (the paper's) at 10⁶ steps per run, meant for a cluster (``--backend ray``;
     give it its own ``--out``: a run directory resumes only its own settings)."""
     seeds: int | None = None
-    """Independent training runs per (task, variant) (default: the budget's)."""
+    """Independent training runs per (task, variant); when not given, the budget's."""
     steps: int | None = None
-    """Environment steps per run, for every task (default: the budget's)."""
+    """Environment steps per run, for every task; when not given, the budget's."""
     out: Path = Path("runs/table3")
     """Folder for the run record (record.json, curves.csv), figure3.png and the runs."""
     seed: int = 0
