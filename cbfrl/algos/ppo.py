@@ -58,10 +58,10 @@ KL_COEF_MAX = 1e6
 class Config:
     """Policy optimization on a task with a continuous input (JAX-native or MuJoCo)."""
 
-    variant: Literal["penalized", "projected", "guided"] = "penalized"
+    variant: Literal["penalized", "projected", "guided", "lagrangian"] = "penalized"
     """Safety treatment: the reward penalty (Penalized-PO), the policy-parameter projection of
-    eq (7)-(8), (36) (Projected-PO), or that projection with the guided deployment of eq (32)
-    (Guided-PO)."""
+    eq (7)-(8), (36) (Projected-PO), that projection with the guided deployment of eq (32)
+    (Guided-PO), or PPO-Lagrangian, the standard baseline (a learned multiplier on the cost)."""
     shield: bool = False
     """Put the CBF filter on every executed input: its projection onto the CBF rows of the nominal
     model (Guided-PO always filters: the filter's correction is its u_CBF)."""
@@ -73,7 +73,15 @@ class Config:
     """The filter's rows are tightened by this much (in units of h): float32 rounding in the
     dynamics would otherwise let an input on the boundary land just outside."""
     penalty: float = 1.0
-    """λ in the learning reward r − λ·cost."""
+    """λ in the learning reward r − λ·cost (Penalized-PO)."""
+    cost_limit: float = 0.025
+    """PPO-Lagrangian: the limit d on the cost per step (Safety-Gymnasium's 25 per 1000-step
+    episode); the multiplier rises while the rollout's mean cost per step is above it."""
+    lagrange_lr: float = 0.035
+    """PPO-Lagrangian: Adam's step size on the multiplier, which ascends ``λ (J_c − d)`` and is
+    kept ≥ 0 (OmniSafe's PPOLag: Adam at 0.035, a step of about this size per iteration)."""
+    lagrange_init: float = 0.001
+    """PPO-Lagrangian: the multiplier before the first update (OmniSafe's)."""
     iterations: int = 50
     """Policy iterations (each n_steps × n_envs environment steps)."""
     n_envs: int = 8
@@ -135,6 +143,9 @@ class Config:
             self,
             {
                 "penalty": (self.penalty >= 0, "≥ 0"),
+                "cost_limit": (self.cost_limit > 0, "> 0"),
+                "lagrange_lr": (self.lagrange_lr > 0, "> 0"),
+                "lagrange_init": (self.lagrange_init >= 0, "≥ 0"),
                 "shield_margin": (self.shield_margin >= 0, "≥ 0"),
                 "filter_refine": (self.filter_refine >= 0, "≥ 0"),
                 "eval_every": (self.eval_every >= 1, "≥ 1"),
@@ -166,8 +177,8 @@ class Config:
                 "guide_decay": (0 <= self.guide_decay <= 1, "in [0, 1]"),
             },
         )
-        if self.variant not in ("penalized", "projected", "guided"):
-            raise ValueError(f"variant must be penalized, projected or guided, got {self.variant!r}")
+        if self.variant not in ("penalized", "projected", "guided", "lagrangian"):
+            raise ValueError(f"variant must be penalized, projected, guided or lagrangian, got {self.variant!r}")
         if self.condition not in ("margin", "violation"):
             raise ValueError(f"condition must be margin or violation, got {self.condition!r}")
         if self.metric not in ("kl", "l2"):
@@ -187,9 +198,15 @@ class Config:
         return self.shield or self.variant == "guided"
 
     @property
+    def ppo_step(self) -> bool:
+        """Whether the policy moves by PPO's Adam epochs (Penalized-PO, PPO-Lagrangian) rather than
+        by the projected step of eq (7)-(8)."""
+        return self.variant in ("penalized", "lagrangian")
+
+    @property
     def needs_rows(self) -> bool:
         """Whether a rollout must record the CBF rows of its states (for the filter or for μ2)."""
-        return self.filtered or self.variant != "penalized"
+        return self.filtered or not self.ppo_step
 
 
 class Normalizer(NamedTuple):
@@ -261,6 +278,12 @@ class Learner(NamedTuple):
     guide: nets.Params | tuple
     """Guided-PO's compensator φ (an MLP of the normalised observation); ``()`` otherwise."""
     guide_opt: optax.OptState | tuple
+    cost_value: nets.Params | tuple = ()
+    """PPO-Lagrangian's cost critic V_c (an MLP of the normalised observation); ``()`` otherwise."""
+    cost_opt: optax.OptState | tuple = ()
+    lagrange: Array | tuple = ()
+    """PPO-Lagrangian's multiplier λ ≥ 0 on the cost; ``()`` otherwise."""
+    lagrange_opt: optax.OptState | tuple = ()
 
 
 class Rollout(NamedTuple):
@@ -323,7 +346,19 @@ def init_learner(config: Config, obs_dim: int, act_dim: int, key: Array) -> Lear
         guide[-1] = jax.tree.map(jnp.zeros_like, guide[-1])
         guide_opt = _guide_optimizer(config).init(guide)
     normalizer = Normalizer(jnp.asarray(1e-4), jnp.zeros((obs_dim,)), jnp.ones((obs_dim,)))
-    return Learner(params, _optimizer(config).init(params), normalizer, jnp.asarray(config.kl_coef), guide, guide_opt)
+    learner = Learner(
+        params, _optimizer(config).init(params), normalizer, jnp.asarray(config.kl_coef), guide, guide_opt
+    )
+    if config.variant == "lagrangian":  # (its own key: the other variants' draws stay as they were)
+        cost_value = nets.mlp_init(jax.random.fold_in(key, 3), (obs_dim, *config.hidden, 1))
+        lagrange = jnp.asarray(config.lagrange_init, jnp.float32)
+        learner = learner._replace(
+            cost_value=cost_value,
+            cost_opt=_optimizer(config).init(cost_value),
+            lagrange=lagrange,
+            lagrange_opt=optax.adam(config.lagrange_lr).init(lagrange),
+        )
+    return learner
 
 
 def _policy(params: Params, normalizer: Normalizer, obs: Array) -> Array:
@@ -377,7 +412,7 @@ class StepStats(NamedTuple):
     kl: Array
     """The measured mean KL(π_old ‖ π_new) over the rollout's states."""
     lam: Array
-    """λ of eq (36) (0 for Penalized-PO)."""
+    """λ of eq (36); PPO-Lagrangian's multiplier after the update; 0 for Penalized-PO."""
     case: Array
     """0: eq (36)'s step; 1: on the trust region's boundary; 2: a recovery step (see
     :func:`cbfrl.safety.projected_step`)."""
@@ -500,25 +535,53 @@ def projected_policy_step(
     return policy_, log_std, StepStats(ls.kl, res.lam, res.case, ls.alpha, c0, ls.condition, jnp.zeros(()))
 
 
-def _fit_guide(config: Config, learner: Learner, obs: Array, target: Array, key: Array):
-    """φ_{k+1}(s) ≈ the rollout's ``guide_target``: ``guide_epochs`` Adam passes of least squares."""
-    opt = _guide_optimizer(config)
+def _fit(net, state, opt, normalizer: Normalizer, obs: Array, target: Array, passes: int, minibatches: int, key):
+    """``net ≈ target`` on the normalised observations by least squares: ``passes`` Adam passes of
+    ``minibatches`` minibatches each: ``(net, optimizer state)``."""
     n = obs.shape[0]
 
-    def loss(guide, o, t):
-        return jnp.mean(jnp.sum((nets.mlp(guide, normalize(learner.normalizer, o)) - t) ** 2, axis=-1))
+    def loss(net, o, t):
+        return jnp.mean(jnp.sum((nets.mlp(net, normalize(normalizer, o)) - t) ** 2, axis=-1))
 
     def epoch(carry, k):
-        perm = jax.random.permutation(k, n).reshape(config.minibatches, -1)
+        perm = jax.random.permutation(k, n).reshape(minibatches, -1)
 
         def minibatch(carry, idx):
-            guide, state = carry
-            updates, state = opt.update(jax.grad(loss)(guide, obs[idx], target[idx]), state, guide)
-            return (optax.apply_updates(guide, updates), state), None
+            net, state = carry
+            updates, state = opt.update(jax.grad(loss)(net, obs[idx], target[idx]), state, net)
+            return (optax.apply_updates(net, updates), state), None
 
         return lax.scan(minibatch, carry, perm)[0], None
 
-    return lax.scan(epoch, (learner.guide, learner.guide_opt), jax.random.split(key, config.guide_epochs))[0]
+    return lax.scan(epoch, (net, state), jax.random.split(key, passes))[0]
+
+
+def _fit_guide(config: Config, learner: Learner, obs: Array, target: Array, key: Array):
+    """φ_{k+1}(s) ≈ the rollout's ``guide_target``: ``guide_epochs`` Adam passes of least squares."""
+    opt, n = _guide_optimizer(config), learner.normalizer
+    return _fit(learner.guide, learner.guide_opt, opt, n, obs, target, config.guide_epochs, config.minibatches, key)
+
+
+def _lagrange_step(config: Config, learner: Learner, cost_rate: Array) -> tuple[Array, optax.OptState]:
+    """PPO-Lagrangian's multiplier: one Adam step ascending ``λ (J_c − d)`` (J_c the rollout's cost
+    per step, d the limit), then λ kept ≥ 0."""
+    opt = optax.adam(config.lagrange_lr)
+    grad = (config.cost_limit - cost_rate).astype(learner.lagrange.dtype)  # (float32, as λ, in x64 runs too)
+    updates, state = opt.update(grad, learner.lagrange_opt, learner.lagrange)
+    return jnp.maximum(optax.apply_updates(learner.lagrange, updates), 0.0), state
+
+
+def _cost_value(learner: Learner, obs: Array) -> Array:
+    return nets.mlp(learner.cost_value, normalize(learner.normalizer, obs))[..., 0]
+
+
+def _fit_cost_value(config: Config, learner: Learner, obs: Array, target: Array, key: Array):
+    """PPO-Lagrangian's cost critic V_c(s) ≈ the cost returns, fitted like the reward critic
+    (``epochs`` passes, its step size and clipping)."""
+    net, state = learner.cost_value, learner.cost_opt
+    return _fit(
+        net, state, _optimizer(config), learner.normalizer, obs, target[:, None], config.epochs, config.minibatches, key
+    )
 
 
 def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) -> tuple[Learner, StepStats]:
@@ -533,6 +596,23 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     adv = gae(learn_reward, values, next_values, ro.terminal * 1.0, ro.done * 1.0, config.gamma, config.gae_lambda)
     returns = adv + values
     n = config.batch
+    lagrange, lagrange_opt = c.lagrange, c.lagrange_opt
+    if config.variant == "lagrangian":
+        # the multiplier first, on this rollout's cost per step (OmniSafe's order), then the
+        # policy's advantage (Â_r − λ Â_c) / (1 + λ) with the cost critic's GAE
+        lagrange, lagrange_opt = _lagrange_step(config, c, jnp.mean(ro.cost))
+        cost_values = _cost_value(c, ro.obs)
+        cost_adv = gae(
+            ro.cost,
+            cost_values,
+            _cost_value(c, ro.next_obs),
+            ro.terminal * 1.0,
+            ro.done * 1.0,
+            config.gamma,
+            config.gae_lambda,
+        )
+        cost_returns = (cost_adv + cost_values).reshape(n)
+        adv = (adv - lagrange * cost_adv) / (1 + lagrange)
     batch = Batch(ro.obs, ro.action, ro.logp, ro.mean, adv, returns)
     flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), batch)
 
@@ -543,7 +623,7 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
         kl = jnp.mean(gaussian_kl(mb.mean, c.params.log_std, mean, params.log_std))
         entropy = jnp.sum(params.log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
         v_loss = jnp.mean((_value(params, c.normalizer, mb.obs) - mb.returns) ** 2)
-        if config.variant != "penalized":  # the policy moves by the projected step below; Adam fits V
+        if not config.ppo_step:  # the policy moves by the projected step below; Adam fits V
             return config.value_coef * v_loss
         return -jnp.mean(ratio * ad) + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
 
@@ -560,7 +640,10 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
 
     (params, opt_state), _ = lax.scan(epoch, (c.params, c.opt_state), jax.random.split(k_upd, config.epochs))
     guide, guide_opt = c.guide, c.guide_opt
-    if config.variant != "penalized":
+    cost_value, cost_opt = c.cost_value, c.cost_opt
+    if config.variant == "lagrangian":
+        cost_value, cost_opt = _fit_cost_value(config, c, flat.obs, cost_returns, jax.random.fold_in(k_guide, 1))
+    if not config.ppo_step:
         A = ro.A.reshape(n, *ro.A.shape[2:])
         b = ro.b.reshape(n, *ro.b.shape[2:])
         offset = compensation(config, c, flat.obs)
@@ -572,9 +655,10 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
         target = ro.guide_target.reshape(n, -1)
         guide, guide_opt = _fit_guide(config, c, flat.obs, target, k_guide)
     kl = jnp.mean(gaussian_kl(flat.mean, c.params.log_std, _policy(params, c.normalizer, flat.obs), params.log_std))
-    if config.variant == "penalized":
+    if config.ppo_step:
         zero = jnp.zeros(())
-        step = StepStats(kl, zero, jnp.zeros((), jnp.int32), jnp.ones(()), zero, zero, zero)
+        lam = lagrange if config.variant == "lagrangian" else zero
+        step = StepStats(kl, lam, jnp.zeros((), jnp.int32), jnp.ones(()), zero, zero, zero)
     if config.variant == "guided":
         phi = nets.mlp(guide, normalize(c.normalizer, flat.obs))
         step = step._replace(guide_norm=jnp.mean(jnp.linalg.norm(phi, axis=-1)))
@@ -583,11 +667,14 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     )
     # only Penalized-PO uses β; the projected variants' steps of KL ≈ δ > 1.5 × kl_target would
     # double it every iteration, to infinity
-    beta = jnp.clip(beta, config.kl_coef_min, KL_COEF_MAX) if config.variant == "penalized" else c.kl_coef
+    beta = jnp.clip(beta, config.kl_coef_min, KL_COEF_MAX) if config.ppo_step else c.kl_coef
     # the normaliser moves after the update, so the update saw the statistics the rollout used
     normalizer = update_normalizer(c.normalizer, flat.obs)
     rows = {"row_a_max": jnp.max(jnp.abs(ro.A), initial=0.0), "row_b_max": jnp.max(jnp.abs(ro.b), initial=0.0)}
-    return Learner(params, opt_state, normalizer, beta, guide, guide_opt), step._replace(kl=kl, **rows)
+    learner = Learner(
+        params, opt_state, normalizer, beta, guide, guide_opt, cost_value, cost_opt, lagrange, lagrange_opt
+    )
+    return learner, step._replace(kl=kl, **rows)
 
 
 def block_keys(config: Config, key: Array) -> Array:
