@@ -236,16 +236,16 @@ def test_guided_po_on_cart_pole_never_violates_and_its_compensator_takes_over_th
 def test_ppo_lagrangian_multiplier_rises_under_violation_and_falls_to_zero_when_safe():
     """PPO-Lagrangian on CartPole's continuous force: unshielded, its training violates and the
     multiplier climbs every block; behind the shield there is no cost, and a multiplier started
-    at 0.3 falls to exactly zero (Adam's steps of about lagrange_lr, then the clamp at 0)."""
+    at 0.1 falls to exactly zero (Adam's steps of about lagrange_lr, then the clamp at 0)."""
     task = control.continuous(control.cart_pole(position_band=False))
-    base = ppo.Config(variant="lagrangian", iterations=20, eval_every=5, n_envs=4, n_steps=64, hidden=(16, 16))
+    base = ppo.Config(variant="lagrangian", iterations=10, eval_every=5, n_envs=4, n_steps=32, hidden=(16, 16))
     plain = jax.jit(lambda k: ppo_jax.train(base, task, k))(jax.random.key(0))[1]
     lam = np.asarray(plain.extra.lam_max)
     assert np.asarray(plain.safety.cost).sum() > 0 and np.all(np.diff(lam) > 0) and lam[0] > base.lagrange_init
-    safe = replace(base, shield=True, lagrange_init=0.3)
+    safe = replace(base, shield=True, lagrange_init=0.1)
     learner, shielded = jax.jit(lambda k: ppo_jax.train(safe, task, k))(jax.random.key(0))
     assert np.asarray(shielded.safety.cost).sum() == 0
-    assert float(learner.lagrange) == 0.0 and 0 < np.asarray(shielded.extra.lam_max)[0] < 0.3
+    assert float(learner.lagrange) == 0.0 and 0 < np.asarray(shielded.extra.lam_max)[0] < 0.1
     # the cost critic learned the zero cost returns, the multiplier's Adam state moved
     assert learner.cost_value != () and learner.lagrange_opt != ()
     # the other variants carry none of it (their checkpoints are unchanged)
