@@ -468,8 +468,6 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
     # the task and the first carry before anything is written: a task the algorithm cannot train
     # on leaves no half-made run directory behind
     prog = _program(run)
-    if not resume:
-        records.write_atomic(config_path, (json.dumps(run.to_json(), indent=1) + "\n").encode())
     carry, keys, done = prog.init, prog.keys, 0
     loaded = _latest_checkpoint(d, prog.init, console) if resume else None
     if loaded is not None:
@@ -480,6 +478,9 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
             raise ValueError(f"{d}: the checkpoint's RNG keys are not this run's (seed {run.seed})")
         done = header["blocks_done"]
         console.print(f"{d}: resuming after block {done} of {len(keys)}", soft_wrap=True)
+    loggers = _Loggers(run)  # (a logger that is not installed is an error before anything is written)
+    if not resume:
+        records.write_atomic(config_path, (json.dumps(run.to_json(), indent=1) + "\n").encode())
     metrics_path = d / "metrics.jsonl"
     # the rows after the checkpoint are recomputed: drop them (and any torn line)
     kept = read_rows(metrics_path)[:done]
@@ -489,7 +490,6 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
     first_step = kept[-1]["step"] if kept else 0
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} blocks"))
     columns += (TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
-    loggers = _Loggers(run)
     with (
         _StopOnInterrupt() as stop,
         Progress(*columns, console=console, disable=not progress, transient=True) as bar,

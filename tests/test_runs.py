@@ -288,6 +288,7 @@ def test_rows_are_logged_to_tensorboard_and_wandb(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "wandb", None)  # not installed
     with pytest.raises(ValueError, match="pip install 'cbfrl\\[wandb\\]'"):
         runs.execute(replace(_qrun(tmp_path / "other"), wandb="x"), progress=False)
+    assert not (tmp_path / "other").exists()  # nothing written
 
 
 def test_the_progress_line_shows_speed_return_cost_and_spi():
