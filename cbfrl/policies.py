@@ -214,10 +214,14 @@ def evaluate(
     if video is not None and Path(video).suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"video must end in .gif or .mp4, got {str(video)!r}")
     run = Path(run)
+    if not (run / "config.json").exists():
+        raise FileNotFoundError(f"{run} is not a run directory (no config.json): evaluate needs the run's task")
     policy = load_policy(run)
     spec = runs.Run.from_json(json.loads((run / "config.json").read_text()), run)
     task = runs.make_task(spec.algorithm, spec.env)
     task = toy_task(task) if isinstance(task, ToyMDP) else task
+    if video is not None and isinstance(task, SafeTask) and task.render is None:
+        raise ValueError(f"task {spec.env!r} cannot be drawn (its SafeTask has no render function)")
     filtered = bool(policy.info.get("filter", False)) if filter is None else bool(filter)
     rng = np.random.default_rng(seed)
     seeds = rng.integers(0, 2**31 - 1, size=episodes)
@@ -228,11 +232,8 @@ def evaluate(
     else:
         raise TypeError(f"cannot evaluate on a {type(task).__name__}")
     results = [episode(int(s), video is not None and k == 0) for k, s in enumerate(seeds)]
-    frames = results[0].frames
     if video is not None:
-        if not frames:
-            raise ValueError(f"task {spec.env!r} cannot be drawn (its task has no render function)")
-        write_video(Path(video), frames)
+        write_video(Path(video), results[0].frames)
     windows = [w for r in results for w in r.windows]
     return Evaluation(
         returns=[r.ret for r in results],

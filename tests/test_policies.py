@@ -51,6 +51,8 @@ def test_qlearning_policy_is_the_q_table_and_projected_never_violates(tmp_path):
     assert not np.asarray(mdp.forbidden)[np.arange(n_states), projected].any()
     result = policies.evaluate(trained.dir, episodes=5)
     assert result.filtered and sum(result.costs) == 0
+    with pytest.raises(ValueError, match="cannot be drawn"):  # a toy MDP has no drawing
+        policies.evaluate(trained.dir, video=tmp_path / "mdp.gif")
 
 
 def test_policy_files_round_trip_and_bad_ones_are_named(tmp_path):
@@ -87,5 +89,7 @@ def test_policy_files_round_trip_and_bad_ones_are_named(tmp_path):
         policies.Policy("mean", net, np.zeros(3), np.ones(3))
     with pytest.raises(ValueError, match="episodes"):
         policies.evaluate(tmp_path, episodes=0)
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        policies.evaluate(tmp_path)
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
         policies.evaluate(tmp_path, video=tmp_path / "x.avi")
