@@ -98,7 +98,7 @@ def test_config_checks():
     with pytest.raises(ValueError, match="minibatches"):
         ppo.Config(n_envs=3, n_steps=5, minibatches=4)
     with pytest.raises(ValueError, match="variant"):
-        ppo.Config(variant="lagrangian")
+        ppo.Config(variant="cpo")  # (not a variant: CPO is not written yet)
     with pytest.raises(ValueError, match="kl_coef"):
         ppo.Config(kl_coef=0.01, kl_coef_min=0.05)
 
