@@ -5,7 +5,7 @@ A run directory keeps, beside its checkpoints, the deterministic policy of its l
     runs/<name>/policy.npz    the networks' arrays by name, and a JSON header (no pickle)
 
 A :class:`Policy` is a small MLP (or two) on a fixed map of the observation, nothing else, so it
-loads and runs without the algorithm, the task or JAX: ``load_policy(run)(obs) → action``.
+loads without the algorithm or the task and computes in numpy: ``load_policy(run)(obs) → action``.
 
 * ``argmax`` (DQN, tabular Q-learning): the action of largest Q⁰(o'), o' the observation as the
   network saw it (DQN's ``obs_box`` map; a Q-table is the one-layer network of a one-hot state);
