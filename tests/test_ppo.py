@@ -233,19 +233,28 @@ def test_guided_po_on_cart_pole_never_violates_and_its_compensator_takes_over_th
     assert np.all(np.asarray(shielded.extra.kl_coef) <= ppo.KL_COEF_MAX)
 
 
-def test_ppo_lagrangian_multiplier_rises_under_violation_and_falls_to_zero_when_safe():
+@pytest.mark.parametrize("rule", ["adam", "pid"])
+def test_ppo_lagrangian_multiplier_rises_under_violation_and_falls_to_zero_when_safe(rule):
     """PPO-Lagrangian on CartPole's continuous force: unshielded, its training violates and the
-    multiplier climbs every block; behind the shield there is no cost, and a multiplier started
-    at 0.1 falls to exactly zero (Adam's steps of about lagrange_lr, then the clamp at 0)."""
+    multiplier climbs (Adam: every block; PID: its integral of the excess builds up); behind the
+    shield there is no cost, and the multiplier is exactly zero at the end (Adam from 0.1, by steps
+    of about lagrange_lr and the clamp at 0; PID: at once, a negative error and no integral)."""
     task = control.continuous(control.cart_pole(position_band=False))
-    base = ppo.Config(variant="lagrangian", iterations=10, eval_every=5, n_envs=4, n_steps=32, hidden=(16, 16))
-    plain = jax.jit(lambda k: ppo_jax.train(base, task, k))(jax.random.key(0))[1]
+    base = ppo.Config(
+        variant="lagrangian", iterations=10, eval_every=5, n_envs=4, n_steps=32, hidden=(16, 16), lagrange_update=rule
+    )
+    final, plain = jax.jit(lambda k: ppo_jax.train(base, task, k))(jax.random.key(0))
     lam = np.asarray(plain.extra.lam_max)
-    assert np.asarray(plain.safety.cost).sum() > 0 and np.all(np.diff(lam) > 0) and lam[0] > base.lagrange_init
+    assert np.asarray(plain.safety.cost).sum() > 0 and lam[-1] > base.lagrange_init
+    if rule == "adam":
+        assert np.all(np.diff(lam) > 0) and lam[0] > base.lagrange_init
+    else:
+        assert float(final.lagrange_opt[0]) > 0  # the integral term
     safe = replace(base, shield=True, lagrange_init=0.1)
     learner, shielded = jax.jit(lambda k: ppo_jax.train(safe, task, k))(jax.random.key(0))
-    assert np.asarray(shielded.safety.cost).sum() == 0
-    assert float(learner.lagrange) == 0.0 and 0 < np.asarray(shielded.extra.lam_max)[0] < 0.1
+    assert np.asarray(shielded.safety.cost).sum() == 0 and float(learner.lagrange) == 0.0
+    first = np.asarray(shielded.extra.lam_max)[0]
+    assert 0 < first < 0.1 if rule == "adam" else first == 0.0
     # the cost critic learned the zero cost returns, the multiplier's Adam state moved
     assert learner.cost_value != () and learner.lagrange_opt != ()
     # the other variants carry none of it (their checkpoints are unchanged)

@@ -82,6 +82,13 @@ class Config:
     kept ≥ 0 (OmniSafe's PPOLag: Adam at 0.035, a step of about this size per iteration)."""
     lagrange_init: float = 0.001
     """PPO-Lagrangian: the multiplier before the first update (OmniSafe's)."""
+    lagrange_update: Literal["adam", "pid"] = "adam"
+    """PPO-Lagrangian: how the multiplier moves: Adam ascent on ``λ (J_c − d)``, or the PID
+    Lagrangian (Stooke et al. 2020): ``λ = max(0, K_P e + K_I I + K_D max(0, J_c − J_c'))`` with
+    ``e = J_c − d``, ``I = max(0, I + e)``, J_c' the previous rollout's."""
+    pid_gains: tuple[float, float, float] = (0.1, 0.01, 0.01)
+    """PPO-Lagrangian, PID: (K_P, K_I, K_D) on costs per 1000 steps (OmniSafe's CPPOPID gains, which
+    it applies to the cost of 1000-step episodes)."""
     iterations: int = 50
     """Policy iterations (each n_steps × n_envs environment steps)."""
     n_envs: int = 8
@@ -146,6 +153,7 @@ class Config:
                 "cost_limit": (self.cost_limit > 0, "> 0"),
                 "lagrange_lr": (self.lagrange_lr > 0, "> 0"),
                 "lagrange_init": (self.lagrange_init >= 0, "≥ 0"),
+                "pid_gains": (len(self.pid_gains) == 3 and all(g >= 0 for g in self.pid_gains), "three gains ≥ 0"),
                 "shield_margin": (self.shield_margin >= 0, "≥ 0"),
                 "filter_refine": (self.filter_refine >= 0, "≥ 0"),
                 "eval_every": (self.eval_every >= 1, "≥ 1"),
@@ -181,6 +189,8 @@ class Config:
             raise ValueError(f"variant must be penalized, projected, guided or lagrangian, got {self.variant!r}")
         if self.condition not in ("margin", "violation"):
             raise ValueError(f"condition must be margin or violation, got {self.condition!r}")
+        if self.lagrange_update not in ("adam", "pid"):
+            raise ValueError(f"lagrange_update must be adam or pid, got {self.lagrange_update!r}")
         if self.metric not in ("kl", "l2"):
             raise ValueError(f"metric must be kl or l2, got {self.metric!r}")
 
@@ -356,7 +366,7 @@ def init_learner(config: Config, obs_dim: int, act_dim: int, key: Array) -> Lear
             cost_value=cost_value,
             cost_opt=_optimizer(config).init(cost_value),
             lagrange=lagrange,
-            lagrange_opt=optax.adam(config.lagrange_lr).init(lagrange),
+            lagrange_opt=_lagrange_state(config, lagrange),
         )
     return learner
 
@@ -562,11 +572,28 @@ def _fit_guide(config: Config, learner: Learner, obs: Array, target: Array, key:
     return _fit(learner.guide, learner.guide_opt, opt, n, obs, target, config.guide_epochs, config.minibatches, key)
 
 
+def _lagrange_state(config: Config, lagrange: Array):
+    """The multiplier's update state: Adam's, or the PID's ``(I, J_c')`` (both start at 0)."""
+    if config.lagrange_update == "pid":
+        return (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32))
+    return optax.adam(config.lagrange_lr).init(lagrange)
+
+
 def _lagrange_step(config: Config, learner: Learner, cost_rate: Array) -> tuple[Array, optax.OptState]:
-    """PPO-Lagrangian's multiplier: one Adam step ascending ``λ (J_c − d)`` (J_c the rollout's cost
-    per step, d the limit), then λ kept ≥ 0."""
+    """PPO-Lagrangian's multiplier from the rollout's cost per step J_c against the limit d: one
+    Adam step ascending ``λ (J_c − d)``, λ kept ≥ 0; or the PID Lagrangian (``lagrange_update``)."""
+    cost_rate = cost_rate.astype(jnp.float32)  # (float32, as λ, in x64 runs too)
+    if config.lagrange_update == "pid":
+        kp, ki, kd = config.pid_gains
+        scale = 1000.0  # the gains act on costs per 1000 steps
+        integral, previous = learner.lagrange_opt
+        error = scale * (cost_rate - config.cost_limit)
+        integral = jnp.maximum(0.0, integral + error)
+        rise = jnp.maximum(0.0, scale * cost_rate - previous)
+        lagrange = jnp.maximum(0.0, kp * error + ki * integral + kd * rise)
+        return lagrange.astype(jnp.float32), (integral, scale * cost_rate)
     opt = optax.adam(config.lagrange_lr)
-    grad = (config.cost_limit - cost_rate).astype(learner.lagrange.dtype)  # (float32, as λ, in x64 runs too)
+    grad = (config.cost_limit - cost_rate).astype(learner.lagrange.dtype)
     updates, state = opt.update(grad, learner.lagrange_opt, learner.lagrange)
     return jnp.maximum(optax.apply_updates(learner.lagrange, updates), 0.0), state
 
