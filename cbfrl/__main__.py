@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import tyro
+
+from cbfrl import cache
 
 USAGE = """usage: cbfrl COMMAND ...
 
@@ -19,11 +22,19 @@ commands:
                     filter's corrections; --video out.gif|out.mp4 draws an episode
 
   cbfrl reproduce table1 --help, cbfrl train dqn --help, ...   for the options of one command
+
+Compiled programs are kept in a cache under the user's cache folder (cbfrl/xla/), so a second
+run of the same settings starts at once; `cbfrl --no-compilation-cache COMMAND ...` or
+CBFRL_COMPILATION_CACHE=off does without it, CBFRL_COMPILATION_CACHE=DIR puts it in DIR.
 """
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--no-compilation-cache"]:
+        argv = argv[1:]
+        os.environ[cache.ENV] = "off"  # (for the workers of a sweep too)
+    cache.enable()
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0

@@ -218,7 +218,7 @@ def evaluate(
         raise FileNotFoundError(f"{run} is not a run directory (no config.json): evaluate needs the run's task")
     policy = load_policy(run)
     spec = runs.Run.from_json(json.loads((run / "config.json").read_text()), run)
-    task = runs.make_task(spec.algorithm, spec.env)
+    task = runs.make_task(spec.algorithm, spec.env, spec.spec)
     task = toy_task(task) if isinstance(task, ToyMDP) else task
     if video is not None and isinstance(task, SafeTask) and task.render is None:
         raise ValueError(f"task {spec.env!r} cannot be drawn (its SafeTask has no render function)")
@@ -228,7 +228,7 @@ def evaluate(
     if isinstance(task, SafeTask):
         episode = _safe_task_episodes(task, policy, filtered)
     elif isinstance(task, HostTask):
-        episode = _host_task_episodes(task, policy, filtered)
+        episode = _host_task_episodes(task, policy, filtered, video is not None)
     else:
         raise TypeError(f"cannot evaluate on a {type(task).__name__}")
     results = [episode(int(s), video is not None and k == 0) for k, s in enumerate(seeds)]
@@ -332,12 +332,16 @@ def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, 
     return episode
 
 
-def _host_task_episodes(spec, policy: Policy, filtered: bool) -> Callable[[int, bool], _Episode]:
-    """Episodes of a MuJoCo task (:class:`~cbfrl.envs.base.HostTask`); the filter projects onto
-    the rows the engine's probes give at the proposal, as the host driver does."""
+def _host_task_episodes(spec, policy: Policy, filtered: bool, draw: bool) -> Callable[[int, bool], _Episode]:
+    """Episodes of a host task (:class:`~cbfrl.envs.base.HostTask`: MuJoCo, a Gymnasium env with
+    a spec); the filter projects onto the rows at the proposal, as the host driver does (a
+    discrete action: a⊥ by the spec's violation, as DQN's)."""
+    from cbfrl.envs.gym_task import GymTask
     from cbfrl.projection import project
 
-    envs = spec.make(1)
+    envs = spec.make(1, render=draw) if isinstance(spec, GymTask) else spec.make(1)
+    if getattr(envs, "discrete", False):
+        return _discrete_host_episodes(spec, envs, policy, filtered)
     lo, hi = envs.lo, envs.hi
     margin = float(policy.info.get("margin", 0.0))
 
@@ -365,6 +369,34 @@ def _host_task_episodes(spec, policy: Policy, filtered: bool) -> Callable[[int, 
             if draw:
                 ep.frames.append(envs.render(0))
             if terminal:
+                break
+        return ep
+
+    return episode
+
+
+def _discrete_host_episodes(spec, envs, policy: Policy, filtered: bool) -> Callable[[int, bool], _Episode]:
+    def episode(seed: int, draw: bool) -> _Episode:
+        ep = _Episode()
+        obs = envs.reset(0, seed)
+        if draw:
+            ep.frames.append(envs.render(0))
+        for t in range(spec.horizon):
+            q = policy.scores(obs)
+            a = greedy = int(np.argmax(q))
+            infeasible = False
+            if filtered:
+                v = envs.violation(0)
+                safe = v <= 0
+                infeasible = not safe.any()
+                # a⊥: the best safe action, or the least unsafe one (ties by q) when none is safe
+                pool = safe if safe.any() else v <= v.min()
+                a = int(np.argmax(np.where(pool, q, -np.inf)))
+            obs, r, terminal, c = envs.step(0, a)
+            ep.record(r, c, terminal or c > 0 or t + 1 == spec.horizon, a != greedy, infeasible)
+            if draw:
+                ep.frames.append(envs.render(0))
+            if terminal or c > 0:
                 break
         return ep
 

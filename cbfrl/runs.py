@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import importlib
+import inspect
 import io
 import json
 import os
@@ -46,14 +47,16 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from cbfrl import policies, records
-from cbfrl.algos import base, dqn, ppo_host, qlearning
+from cbfrl import cache, policies, records
+from cbfrl.algos import base, dqn_host, ppo_host, qlearning
 
 RUN_FORMAT = "cbfrl.run"
 CHECKPOINT_FORMAT = "cbfrl.checkpoint"
 VERSION = 1
 
-ALGORITHMS: dict[str, base.Algorithm] = {a.name: a for a in (dqn.ALGORITHM, ppo_host.ALGORITHM, qlearning.ALGORITHM)}
+ALGORITHMS: dict[str, base.Algorithm] = {
+    a.name: a for a in (dqn_host.ALGORITHM, ppo_host.ALGORITHM, qlearning.ALGORITHM)
+}
 """The algorithms ``cbfrl train`` and ``cbfrl sweep`` know, by name (:func:`register` adds one)."""
 
 
@@ -77,27 +80,65 @@ def _algorithm(name: str) -> base.Algorithm:
 _IMPORT_PATH = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
 
 
-def _check_env(algorithm: base.Algorithm, env: str) -> None:
-    """``env`` names one of the algorithm's tasks or has the shape of an import path."""
+def _check_env(algorithm: base.Algorithm, env: str, spec: str = "") -> None:
+    """``env`` names one of the algorithm's tasks or has the shape of an import path; with a
+    ``spec``, it may also be any Gymnasium id, and the spec must be an import path."""
+    if spec:
+        if not _IMPORT_PATH.fullmatch(spec):
+            raise ValueError(
+                f"spec {spec!r} must be the import path module:name of a SafetySpec (or a function making one)"
+            )
+        if not env:
+            raise ValueError("a spec needs an env: a Gymnasium id or module:function building the env")
+        return
     if env not in algorithm.tasks and not _IMPORT_PATH.fullmatch(env):
         raise ValueError(
             f"env {env!r} is not one {algorithm.name} runs on: choose from {sorted(algorithm.tasks)}, "
-            "or give the import path module:function of a function that builds your task"
+            "give the import path module:function of a function that builds your task, or a "
+            "Gymnasium id with --spec module:name, its safety spec"
         )
 
 
-def make_task(algorithm: base.Algorithm, env: str) -> Any:
+def _imported(path: str, what: str) -> Any:
+    module, _, name = path.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"{what} {path!r}: cannot import it ({e})") from None
+
+
+def _takes_no_arguments(fn: Callable) -> bool:
+    try:
+        inspect.signature(fn).bind()
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def make_task(algorithm: base.Algorithm, env: str, spec: str = "") -> Any:
     """The task of ``env``: one of the algorithm's own ids, or ``"module:function"``, the import
     path of a function of no arguments that builds the task (a user's
-    :class:`~cbfrl.envs.base.SafeTask`; run directories store the path, so resuming rebuilds it)."""
+    :class:`~cbfrl.envs.base.SafeTask` or :class:`~cbfrl.envs.gym_task.GymTask`; run
+    directories store the path, so resuming rebuilds it). With ``spec``, the import path of a
+    :class:`~cbfrl.envs.gym_task.SafetySpec` (or of a function of no arguments returning one),
+    ``env`` is a Gymnasium environment, a registered id or ``"module:function"`` building it, and
+    the task is the :class:`~cbfrl.envs.gym_task.GymTask` of the two."""
+    _check_env(algorithm, env, spec)
+    if spec:
+        from cbfrl.envs.gym_task import GymTask, SafetySpec
+
+        safety = _imported(spec, "spec")
+        if callable(safety) and _takes_no_arguments(safety):
+            safety = safety()
+        if not isinstance(safety, SafetySpec):
+            raise ValueError(f"spec {spec!r} is not a cbfrl SafetySpec (it is a {type(safety).__name__})")
+        make = _imported(env, "env") if _IMPORT_PATH.fullmatch(env) else env
+        if not isinstance(make, str) and not callable(make):
+            raise ValueError(f"env {env!r} is not a function (it is a {type(make).__name__})")
+        return GymTask(make, safety, name=env)
     if env in algorithm.tasks:
         return algorithm.tasks[env]()
-    _check_env(algorithm, env)
-    module, _, name = env.partition(":")
-    try:
-        build = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as e:
-        raise ValueError(f"env {env!r}: cannot import it ({e})") from None
+    build = _imported(env, "env")
     if not callable(build):
         raise ValueError(f"env {env!r} is not a function (it is a {type(build).__name__})")
     return build()
@@ -142,10 +183,13 @@ class Run:
     ``tensorboard`` extra)."""
     wandb: str = ""
     """Also log every row to this Weights & Biases project (the ``wandb`` extra; off when empty)."""
+    spec: str = ""
+    """The import path of the safety spec that makes ``env`` (then any Gymnasium environment) a
+    task (:func:`make_task`); empty for cbfrl's own tasks and a user's SafeTask or GymTask."""
 
     def __post_init__(self):
         algorithm = _algorithm(self.algo)
-        _check_env(algorithm, self.env)
+        _check_env(algorithm, self.env, self.spec)
         if type(self.config) is not algorithm.config:
             want = algorithm.config
             raise TypeError(f"a {self.algo} run needs a {want.__module__}.Config, got {type(self.config).__name__}")
@@ -168,6 +212,7 @@ class Run:
             "version": VERSION,
             "algo": self.algo,
             "env": self.env,
+            "spec": self.spec,
             "seed": self.seed,
             "checkpoint_every": self.checkpoint_every,
             "extended": list(self.extended),
@@ -205,6 +250,7 @@ class Run:
             extended,
             bool(logging.get("tensorboard", False)),
             str(logging.get("wandb", "")),
+            str(data.get("spec", "")),
         )
 
 
@@ -243,11 +289,11 @@ def row(i: int, b: base.Block) -> dict:
 
 
 @functools.cache
-def _jitted_block(algo: str, env: str, config) -> Callable:
+def _jitted_block(algo: str, env: str, spec: str, config) -> Callable:
     """The algorithm's block for (env, config), built once per process: a resumed run (or the
     next run of a sweep with the same settings) reuses the compiled program."""
     algorithm = ALGORITHMS[algo]
-    return algorithm.make_block(config, make_task(algorithm, env))
+    return algorithm.make_block(config, make_task(algorithm, env, spec))
 
 
 def _host(carry):
@@ -256,9 +302,9 @@ def _host(carry):
 
 def _program(run: Run) -> _Program:
     key, algorithm = jax.random.key(run.seed), run.algorithm
-    task = make_task(algorithm, run.env)
+    task = make_task(algorithm, run.env, run.spec)
     init = algorithm.init(run.config, task, key)
-    block = _jitted_block(run.algo, run.env, run.config)
+    block = _jitted_block(run.algo, run.env, run.spec, run.config)
     return _Program(task, _host(init), block, _block_keys(run, key))
 
 
@@ -451,6 +497,7 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
     A fresh run refuses a directory that already holds one. A resumed run continues after its
     last checkpoint, or from the start when it has none; a finished run is left as it is."""
     console = console or Console(stderr=True)
+    cache.enable()  # (a sweep's workers and Ray's start here)
     d = Path(run.dir)
     config_path = d / "config.json"
     if resume:
@@ -659,19 +706,27 @@ class _RunOptions:
         name = _folder_name(self.name or run_name(algorithm, self.env, config, self.seed))
         d = self.runs / name
         every = self.checkpoint_every
-        return Run(algorithm.name, self.env, self.seed, config, d, every, (), self.tensorboard, self.wandb)
+        return Run(algorithm.name, self.env, self.seed, config, d, every, (), self.tensorboard, self.wandb, self.spec)
 
 
 def train_command(algorithm: base.Algorithm) -> type:
     """``cbfrl train <algorithm>``'s flags, a dataclass whose ``run()`` is the :class:`Run`."""
     flags = config_flags(algorithm)
     ids = ", ".join(algorithm.tasks)
-    env_help = f"Environment id ({ids}), or module:function, a function that builds your own task."
+    env_help = (
+        f"Environment id ({ids}), or module:function, a function that builds your own task; with "
+        "--spec, any Gymnasium env: its id, or module:function building it."
+    )
     env = Annotated[str, tyro.conf.arg(help=env_help, metavar="ENV")]
+    spec_help = (
+        "module:name of the SafetySpec (rows for a Box input, violation for discrete actions) that "
+        "makes --env, a Gymnasium environment, a task (cbfrl.envs.gym_task)."
+    )
     cls = make_dataclass(
         f"Train{algorithm.name.title()}",
         [
             ("env", env, field(default=algorithm.env)),
+            ("spec", Annotated[str, tyro.conf.arg(help=spec_help, metavar="SPEC")], field(default="")),
             ("config", Annotated[flags, tyro.conf.OmitArgPrefixes], field(default_factory=flags)),
         ],
         bases=(_RunOptions,),
@@ -709,6 +764,7 @@ def train(
     progress: bool = True,
     tensorboard: bool = False,
     wandb: str = "",
+    spec: str | Callable[[], Any] = "",
 ) -> Trained:
     """Train a registered algorithm (``"dqn"``, ``"ppo"``, ``"qlearning"``, …) in a run directory,
     as ``cbfrl train`` does.
@@ -721,12 +777,14 @@ def train(
     ``<algo>-<env>-<safety>-s<seed>``, ``module.function`` for a user's task); with
     ``resume``, a run already there continues after its last checkpoint (a finished one is
     returned as it is) instead of being refused. ``tensorboard``, ``wandb``: also log every row
-    as TensorBoard scalars (``<dir>/tensorboard``) or to that W&B project."""
+    as TensorBoard scalars (``<dir>/tensorboard``) or to that W&B project. ``spec``: the import
+    path of a :class:`~cbfrl.envs.gym_task.SafetySpec` (or a module-level function returning one),
+    which makes ``env`` any Gymnasium environment: a registered id, or a function building it."""
     algo = _algorithm(algorithm)
-    env = env_id(env)
+    env, spec = env_id(env), env_id(spec) if spec else ""
     config = algo.config() if config is None else config
     name = _folder_name(name or run_name(algo, env, config, seed))
-    run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every, (), tensorboard, wandb)
+    run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every, (), tensorboard, wandb, spec)
     d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress)
     return Trained(d, read_rows(d / "metrics.jsonl"))
 

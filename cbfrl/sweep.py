@@ -117,6 +117,9 @@ class _Common:
     """An existing Ray cluster (e.g. 10.0.0.5:6379 or auto); without it a local one is started."""
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints of each run."""
+    spec: str = ""
+    """module:name of a SafetySpec that makes every env of --envs, then Gymnasium environments, a
+    task (as cbfrl train's --spec)."""
 
     def cells(self) -> list[runs.Run]:
         """One run per (env, safety treatment, seed), named as ``cbfrl train`` names it."""
@@ -127,7 +130,8 @@ class _Common:
                 config = runs.plain_config(algorithm, self.config, variant=variant)
                 for seed in self.seeds:
                     d = self.out / runs.run_name(algorithm, env, config, seed)
-                    cells.append(runs.Run(algorithm.name, env, seed, config, d, self.checkpoint_every))
+                    run = runs.Run(algorithm.name, env, seed, config, d, self.checkpoint_every, spec=self.spec)
+                    cells.append(run)
         return cells
 
 

@@ -135,3 +135,50 @@ def test_help_texts_are_plain_and_complete(capsys):
         main(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "cbfrl train --resume runs/<name>" in text and "--total-steps N" in text
+
+
+def _cache_env(tmp_path, **extra) -> dict:
+    """The environment of a user's shell: no JAX cache of the test suite's, a cache home of its own."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "CBFRL_TEST_CACHE_OWNER")}
+    return env | {"XDG_CACHE_HOME": str(tmp_path / "home-cache")} | extra
+
+
+def test_cli_keeps_compiled_programs_in_the_users_cache_unless_told_not_to(tmp_path):
+    """`cbfrl train` writes its compiled programs into <cache home>/cbfrl/xla/<machine> (mode 0700:
+    the cache is code), and a second run of the same settings reads every one of them;
+    `--no-compilation-cache` writes nothing; CBFRL_COMPILATION_CACHE=off or =DIR turn it off or
+    move it."""
+    flags = ["--total-steps", "1000", "--eval-every", "500", "--learning-starts", "100", "--hidden", "16"]
+
+    def train(name, *pre):
+        cmd = [sys.executable, "-m", "cbfrl", *pre, "train", "dqn", *flags, "--runs", str(tmp_path), "--name", name]
+        done = subprocess.run(cmd, capture_output=True, text=True, env=_cache_env(tmp_path))
+        assert done.returncode == 0, done.stderr
+
+    root = tmp_path / "home-cache" / "cbfrl" / "xla"
+    train("off", "--no-compilation-cache")
+    assert not root.exists()
+    train("first")
+    (machine,) = root.iterdir()
+    assert machine.stat().st_mode & 0o777 == 0o700
+    entries = {p.name for p in machine.iterdir() if p.name.endswith("-cache")}
+    assert entries  # the run's block, at least
+
+    def read_at() -> dict:  # JAX stamps an entry's -atime file when it reads the entry
+        return {p.name: p.read_bytes() for p in machine.iterdir() if p.name.endswith("-atime")}
+
+    before = read_at()
+    train("second")
+    after = read_at()
+    assert entries <= {p.name for p in machine.iterdir() if p.name.endswith("-cache")}
+    assert all(after[name] != stamp for name, stamp in before.items())  # every entry was read again
+
+    def enabled(setting: str) -> str:
+        code = "from cbfrl import cache; print(cache.enable())"
+        env = _cache_env(tmp_path, CBFRL_COMPILATION_CACHE=setting)
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout.strip()
+
+    assert enabled("off") == "None"
+    assert enabled(str(tmp_path / "mine")) == str(tmp_path / "mine") and (tmp_path / "mine").is_dir()

@@ -206,18 +206,21 @@ def test_the_stop_row_keeps_full_braking_feasible_and_h_s_from_falling():
     assert A.tolist() == [[1.0, 0.0]] and float(b[0]) < 3.0  # the stop row binds the proposal
     assert float(b[0]) >= max(-sc.tau_max, -7.0 / sc.dt)  # and full braking meets it
     stopped = went = 0
+    rows = jax.jit(lambda s: I.crossing_rows(sc, s, jnp.array([3.0, 0.0])))
+    step = jax.jit(lambda s, u: (out := I.step(sc, s, u).state, jnp.min(I.distances(out))))
     for _ in range(60):
-        A, b = I.crossing_rows(sc, s, jnp.array([3.0, 0.0]))
+        A, b = rows(s)
         stop_mode = float(A[0, 0]) > 0
         u = jnp.array([min(3.0, float(b[0])), 0.0]) if stop_mode else jnp.array([3.0, 0.0])
-        s = I.step(sc, s, u).state
-        assert float(jnp.min(I.distances(s))) >= sc.safe_distance
+        s, gap = step(s, u)
+        assert float(gap) >= sc.safe_distance
         if stop_mode:  # the stop row keeps the ego short of the zone
             assert float(s.p[0, 0]) <= zone
         stopped, went = stopped + stop_mode, went + (not stop_mode)
     assert stopped >= 5 and went >= 5 and float(s.p[0, 0]) > 0  # it braked, then went (proven clear)
 
 
+@pytest.mark.slow  # (48 s on 2 cores; the filter's own tests cover the same rows in the default suite)
 def test_filter_measurement_example_on_a_few_scenes():
     """The filter measurement of docs/reproduction.md (item: zero input and a random input held for 1 s through
     the crossing filter), on 60 scenes: no collision, no infeasible QP; the rule driver without

@@ -20,7 +20,8 @@ import cbfrl
 from cbfrl import _native
 from tests.qp_instances import KINDS, daqp_solve, generate, least_violation
 
-FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 1), (6, 8), (8, 20), (8, 32)]
+FAMILIES = [(1, 1), (1, 5), (2, 1), (2, 4), (2, 16), (3, 1), (4, 32), (6, 1), (6, 8), (8, 20)]
+FAMILIES += [pytest.param(8, 32, marks=pytest.mark.slow)]  # (42 s: the largest, beyond the paper's sizes)
 N_INSTANCES = 10_000
 
 

@@ -35,7 +35,7 @@ import numpy as np
 import optax
 from jax import lax
 
-from cbfrl import envs, metrics, nets
+from cbfrl import metrics, nets
 from cbfrl.algos import base
 from cbfrl.envs import control
 from cbfrl.envs.base import Discrete, SafeTask, require
@@ -210,10 +210,14 @@ def safe_set(config: Config, task: SafeTask, classifier: nets.Params | None, sta
 def observe(config: Config, task: SafeTask, state: Array) -> Array:
     """What the networks see: the task's observation, mapped from ``config.obs_box`` to [−1, 1]
     (``2 (o − low) / (high − low) − 1``)."""
-    obs = task.observe(state)
+    return view(config, task.observe(state))
+
+
+def view(config: Config, obs: Array, xp=jnp) -> Array:
+    """An observation as the networks see it (:func:`observe`); ``xp=np`` on the host."""
     if not config.obs_box:
         return obs
-    box = jnp.asarray(config.obs_box, obs.dtype).reshape(2, -1)
+    box = xp.asarray(config.obs_box, obs.dtype).reshape(2, -1)
     if box.shape[1:] != obs.shape:
         raise ValueError(f"obs_box has {box.shape[1]} components per bound, the observation {obs.shape[0]}")
     return (2 * obs - (box[0] + box[1])) / (box[1] - box[0])
@@ -565,19 +569,3 @@ def policy(config: Config, task: SafeTask, carry: _Carry) -> Policy:
         shift, scale = np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32)
     q0 = [{name: np.asarray(x)[0] for name, x in layer.items()} for layer in carry.params]
     return Policy("argmax", host_net(q0), shift, scale, info={"filter": config.safe})
-
-
-ALGORITHM = base.Algorithm(
-    name="dqn",
-    summary="Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task or your own (discrete actions).",
-    config=Config,
-    variant_help="Safety treatment: none, the projection a⊥, or the projection with the ensemble target (eq 17).",
-    tasks=envs.CONTROL,
-    init=init,
-    make_block=base.jit_block(block),
-    block_keys=block_keys,
-    default_env="CartPole-v1",
-    budget="total_steps",
-    policy=policy,
-)
-"""DQN as ``cbfrl train``/``sweep`` and the run directories see it."""

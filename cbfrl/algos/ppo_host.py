@@ -44,7 +44,8 @@ class Carry(NamedTuple):
 
     learner: ppo.Learner
     physics: np.ndarray
-    """MuJoCo integration state per env."""
+    """MuJoCo integration state per env (a Gymnasium env's: its episode's token,
+    :meth:`cbfrl.envs.gym_task.GymEnvs.snapshot`)."""
     xpos: np.ndarray
     velocity: np.ndarray
     obs: np.ndarray
@@ -77,11 +78,12 @@ def _joined(outputs) -> Array:
     return jnp.concatenate([x.reshape(x.shape[0], -1).astype(dtype) for x in outputs], axis=1)
 
 
-def _split(joined: Array, widths: tuple[int, ...]) -> list[np.ndarray]:
-    """The arrays of :func:`_joined` on the host (width 1: a vector)."""
+def _split(joined: Array, widths: tuple[int | None, ...]) -> list[np.ndarray]:
+    """The arrays of :func:`_joined` on the host: a width None is a vector, an int that many columns."""
     x = np.asarray(joined)
-    parts = np.split(x, np.cumsum(widths)[:-1], axis=1)
-    return [p[:, 0] if w == 1 else p for p, w in zip(parts, widths, strict=True)]
+    sizes = [1 if w is None else w for w in widths]
+    parts = np.split(x, np.cumsum(sizes)[:-1], axis=1)
+    return [p[:, 0] if w is None else p for p, w in zip(parts, widths, strict=True)]
 
 
 def _acting(learner: ppo.Learner) -> ppo.Learner:
@@ -90,8 +92,16 @@ def _acting(learner: ppo.Learner) -> ppo.Learner:
     return learner._replace(opt_state=(), guide_opt=())
 
 
+def _host_kind(config: ppo.Config, spec: HostTask) -> None:
+    if getattr(spec, "discrete", False):
+        raise ValueError(f"ppo needs a Box input; task {spec.env_id!r} has discrete actions (train it with dqn)")
+    if config.needs_rows and not spec.rows:
+        raise ValueError(f"{config.variant} PO needs CBF rows; task {spec.env_id!r} has none (its spec's rows)")
+
+
 def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
     """Fresh networks and ``n_envs`` reset environments (seeds from ``key``)."""
+    _host_kind(config, spec)
     k_learn, k_reset, _ = base.run_keys(key)
     envs = spec.make(config.n_envs)
     learner = jax.jit(ppo.init_learner, static_argnums=(0, 1, 2))(config, envs.obs_dim, envs.act_dim, k_learn)
@@ -113,6 +123,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
     if config.filter_refine:
         raise ValueError("filter_refine is for JAX-native tasks: a host task's rows come from probes at the proposal")
+    _host_kind(config, spec)
     envs, eval_envs = spec.make(config.n_envs), spec.make(1)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
@@ -131,7 +142,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
             return u, [envs_.step(i, u[i]) for i in range(len(envs_))], feasible, none, none[..., 0]
 
         def choose(A, b):
-            u, feasible[:] = _split(cbf_filter(u_pre, A, b), (d, 1))
+            u, feasible[:] = _split(cbf_filter(u_pre, A, b), (d, None))
             return u
 
         u, out, A, b = envs_.step_all(u_pre, choose if config.filtered else None)
@@ -158,7 +169,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
         stats = dict.fromkeys(STAT_FIELDS, 0.0)
         acting = _acting(c.learner)
         for k in range(T):
-            a, logp, mean, u_pre = _split(act(acting, obs, k_roll, k), (d, 1, d, d))
+            a, logp, mean, u_pre = _split(act(acting, obs, k_roll, k), (d, None, d, d))
             u, out, feasible, A, b = stepped(envs, u_pre.astype(np.float64))
             clipped = np.clip(u_pre, lo, hi)
             rec["obs"][k], rec["action"][k], rec["logp"][k], rec["mean"][k] = obs, a, logp, mean
@@ -207,7 +218,10 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
 
     def block(c: Carry, key: Array) -> tuple[Carry, base.Block]:
         for i in range(n):  # the carry is the truth: a resumed run continues exactly
-            envs.restore(i, {"physics": c.physics[i], "xpos": c.xpos[i], "velocity": c.velocity[i]})
+            fresh = envs.restore(i, {"physics": c.physics[i], "xpos": c.xpos[i], "velocity": c.velocity[i]})
+            if fresh is not None:  # a copy that cannot be put back (a Gymnasium env) starts its episode again
+                c = c._replace(obs=c.obs.copy(), t=c.t.copy(), ret=c.ret.copy(), window_first=c.window_first.copy())
+                c.obs[i], c.t[i], c.ret[i], c.window_first[i] = fresh, 0, 0.0, 0
         k_it, k_eval = jax.random.split(key)
         totals = dict.fromkeys(STAT_FIELDS, 0.0)
         cost, steps = 0.0, []
@@ -292,7 +306,8 @@ ALGORITHM = base.Algorithm(
     config=ppo.Config,
     variant_help=(
         "Safety treatment: the reward penalty, the policy-parameter projection of eq (7)-(8), (36), "
-        "or that projection with the guided deployment of eq (32)."
+        "that projection with the guided deployment of eq (32), or a standard baseline on the expected "
+        "cost (PPO-Lagrangian, CPO, PCPO; --cost-limit per step)."
     ),
     tasks={**envs.CONTINUOUS, **envs.LOCOMOTION},
     init=_init,

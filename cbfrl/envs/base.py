@@ -201,7 +201,10 @@ class HostEnvs(Protocol):
 
     def snapshot(self, i: int) -> dict[str, np.ndarray]: ...
 
-    def restore(self, i: int, snap: dict[str, np.ndarray]) -> None: ...
+    def restore(self, i: int, snap: dict[str, np.ndarray]) -> np.ndarray | None:
+        """Put copy ``i`` back into ``snap``'s state: None; or, for envs whose state is not arrays
+        (a Gymnasium env), reset it instead and return its first observation."""
+        ...
 
 
 @runtime_checkable

@@ -1,0 +1,166 @@
+"""Any Gymnasium env with a safety spec (examples/my_gym_env.py, Gymnasium's own CartPole): PPO and
+DQN train on it through cbfrl.train and the CLI, runs resume and extend, policies evaluate."""
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cbfrl
+from cbfrl import runs
+from cbfrl.algos import dqn, ppo
+from cbfrl.envs.gym_task import GymTask, SafetySpec
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+sys.path.insert(0, str(EXAMPLES))
+import my_gym_env  # noqa: E402
+
+PPO = ppo.Config(variant="guided", iterations=4, eval_every=2, n_envs=2, n_steps=100, hidden=(16, 16), eval_episodes=2)
+DQN = dqn.Config(total_steps=3_000, eval_every=1_000, learning_starts=200, eval_episodes=3, hidden=(32, 32))
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")])}
+
+
+def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path):
+    """The host driver's filter projects every input onto the spec's rows (exact for the rover),
+    so no training or evaluation step goes over the speed limit; the policy evaluates on its env."""
+    run = cbfrl.train("ppo", "my_gym_env:make", PPO, spec="my_gym_env:spec", runs=tmp_path)
+    assert run.dir == tmp_path / "ppo-my_gym_env.make-guided-s0"
+    assert [r["step"] for r in run.rows] == [400, 800]
+    assert all(r["cost"] == 0 and r["eval_cost"] == 0 and r["infeasible"] == 0 for r in run.rows)
+    assert sum(r["correction_rate"] for r in run.rows) > 0  # the filter did act
+    saved = json.loads((run.dir / "config.json").read_text())
+    assert (saved["env"], saved["spec"]) == ("my_gym_env:make", "my_gym_env:spec")
+    filtered = cbfrl.policies.evaluate(run.dir, episodes=2)
+    assert filtered.filtered and sum(filtered.costs) == 0 and len(filtered.returns) == 2
+
+
+def test_projected_dqn_on_a_users_gymnasium_env_is_safe_where_vanilla_is_not(tmp_path):
+    """A⊥ from the spec's violation: Projected-DQN explores and acts inside the safe set (no step
+    over the limit), Vanilla-DQN on the same env and seed goes over it; the greedy policy
+    evaluated without its projection breaks the limit, with it it does not."""
+    spec = "my_gym_env:discrete_spec"
+    projected = cbfrl.train("dqn", "my_gym_env:make_discrete", DQN, spec=spec, runs=tmp_path)
+    vanilla = cbfrl.train("dqn", my_gym_env.make_discrete, replace(DQN, variant="vanilla"), spec=spec, runs=tmp_path)
+    assert [r["step"] for r in projected.rows] == [1000, 2000, 3000]
+    assert sum(r["cost"] for r in projected.rows) == 0 and all(r["eval_cost"] == 0 for r in projected.rows)
+    assert sum(r["cost"] for r in vanilla.rows) > 0
+    assert projected.rows[-1]["ner"] > 0.5  # it learned to drive (NER 1: the limit all the way)
+    with_filter = cbfrl.policies.evaluate(projected.dir, episodes=3)
+    without = cbfrl.policies.evaluate(projected.dir, episodes=3, filter=False)
+    assert sum(with_filter.costs) == 0 and with_filter.corrections > 0
+    assert sum(without.costs) > 0
+
+
+def test_a_gymnasium_run_from_the_command_line_resumes_and_extends(tmp_path):
+    """``cbfrl train dqn --env ID --spec PATH``; a run stopped after its first block resumes in a
+    new process from its checkpoint (the learner and buffer exactly, the episode afresh), and
+    ``--resume DIR --total-steps N`` extends it, keeping its rows."""
+    flags = ["--env", "my_gym_env:make_discrete", "--spec", "my_gym_env:discrete_spec", "--total-steps", "2000"]
+    flags += ["--eval-every", "1000", "--learning-starts", "200", "--hidden", "32", "32", "--runs", str(tmp_path)]
+    done = subprocess.run(
+        [sys.executable, "-m", "cbfrl", "train", "dqn", *flags], capture_output=True, text=True, env=_env()
+    )
+    assert done.returncode == 0, done.stderr
+    d = tmp_path / "dqn-my_gym_env.make_discrete-projected-s0"
+    full = runs.read_rows(d / "metrics.jsonl")
+    assert len(full) == 2
+    # as if stopped after block 1: the later checkpoint, row and summary gone
+    (d / "checkpoints" / "block-000002.npz").unlink()
+    (d / "summary.json").unlink()
+    (d / "metrics.jsonl").write_text(json.dumps(full[0]) + "\n")
+    resumed = subprocess.run(
+        [sys.executable, "-m", "cbfrl", "train", "--resume", str(d)], capture_output=True, text=True, env=_env()
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming after block 1 of 2" in resumed.stderr
+    rows = runs.read_rows(d / "metrics.jsonl")
+    assert rows[0] == full[0] and [r["step"] for r in rows] == [1000, 2000] and rows[1]["cost"] == 0
+    cmd = [sys.executable, "-m", "cbfrl", "train", "--resume", str(d), "--total-steps", "3000"]
+    extended = subprocess.run(cmd, capture_output=True, text=True, env=_env())
+    assert extended.returncode == 0, extended.stderr
+    longer = runs.read_rows(d / "metrics.jsonl")
+    assert longer[:2] == rows and longer[2]["step"] == 3000
+
+
+def test_a_registered_gymnasium_id_with_a_spec(tmp_path):
+    """Gymnasium's own CartPole, by its id, with a spec of the user's (every action safe while the
+    cart is inside |x| < 2, only pushes towards the centre outside): Vanilla and Projected DQN
+    train on it, and the run rebuilds the task from its id and the spec's import path."""
+    config = dqn.Config(variant="projected", total_steps=1_000, eval_every=500, learning_starts=100, hidden=(16,))
+    run = cbfrl.train("dqn", "CartPole-v1", config, spec=cartpole_spec, runs=tmp_path)
+    assert run.dir.name == "dqn-CartPole-v1-projected-s0" and len(run.rows) == 2
+    assert json.loads((run.dir / "config.json").read_text())["spec"] == f"{__name__}:cartpole_spec"
+    assert all(r["episodes"] >= 1 for r in run.rows)
+
+
+def cartpole_spec() -> SafetySpec:
+    def violation(obs):  # actions: push left, push right
+        x = float(obs[0])
+        return np.array([float(x < -2.0), float(x > 2.0)])
+
+    return SafetySpec(violation=violation, r_low=20.0, r_high=500.0)
+
+
+def test_gym_envs_restore_keeps_the_episode_or_starts_it_again():
+    task = GymTask(my_gym_env.make, my_gym_env.spec)
+    envs = task.make(2)
+    first = envs.reset(0, 3)
+    envs.reset(1, 4)
+    for _ in range(5):
+        envs.step(0, np.array([1.0]))
+    snap = envs.snapshot(0)
+    assert envs.restore(0, snap) is None  # the episode under way: nothing to do
+    other = task.make(1)  # another instance (a resumed run's) has never seen the token
+    fresh = other.restore(0, snap)
+    assert fresh is not None and fresh.shape == first.shape
+    assert other.restore(0, other.snapshot(0)) is None
+    assert (task.horizon, task.obs_dim, task.rows, task.discrete) == (200, 2, 1, False)
+
+
+class _NoLimit(gym.Env):
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+def test_bad_gymnasium_tasks_are_named(tmp_path):
+    def train(algo, env, spec, config=None):
+        return cbfrl.train(algo, env, config, spec=spec, runs=tmp_path, progress=False)
+
+    with pytest.raises(ValueError, match="ppo needs a Box input"):
+        train("ppo", "my_gym_env:make_discrete", "my_gym_env:discrete_spec")
+    with pytest.raises(ValueError, match="DQN needs discrete actions"):
+        train("dqn", "my_gym_env:make", "my_gym_env:spec")
+    with pytest.raises(ValueError, match="is not a cbfrl SafetySpec"):
+        train("dqn", "my_gym_env:make_discrete", "my_gym_env:rows")
+    with pytest.raises(ValueError, match="cannot import it"):
+        train("dqn", "my_gym_env:make_discrete", "my_gym_env:nothing")
+    with pytest.raises(ValueError, match="Gymnasium cannot make it"):
+        train("dqn", "Nope-v0", "my_gym_env:discrete_spec")
+    with pytest.raises(ValueError, match="needs the spec's violation"):
+        train("dqn", "CartPole-v1", f"{__name__}:empty_spec")
+    with pytest.raises(ValueError, match="has no time limit"):
+        _ = GymTask(_NoLimit, SafetySpec(rows=my_gym_env.rows)).horizon
+    with pytest.raises(ValueError, match=r"must give A \(m, 1\)"):
+        _ = GymTask(my_gym_env.make, SafetySpec(rows=lambda x, u: (np.ones(3), np.ones(3)))).rows
+    with pytest.raises(ValueError, match="r_high"):
+        SafetySpec(r_low=1.0, r_high=0.0)
+    assert not any(tmp_path.iterdir())  # a refused start writes no run directory
+
+
+def empty_spec() -> SafetySpec:
+    return SafetySpec()
