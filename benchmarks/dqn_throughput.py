@@ -1,7 +1,7 @@
 """Our Vanilla-DQN against Stable-Baselines3's DQN on CartPole-v1, same hyperparameters, one run each.
 
     pip install -e '.[sb3]'   # torch (use the CPU build: pip install torch==2.13.0 on this machine)
-    python benchmarks/dqn_throughput.py [--steps 50000] [--seed 0]
+    python benchmarks/dqn_throughput.py [--steps 50000] [--seed 0] [--rounds 2]
 
 Both train one agent for ``--steps`` environment steps with the same settings (network 64-64 ReLU,
 Adam, Huber loss, gradient clipping 10, replay buffer, batch, γ, ε schedule, train frequency, one
@@ -9,13 +9,20 @@ gradient step per update, hard target copies at the same interval). The task is 
 for both: no barrier, episodes end as Gymnasium's do. Reported: environment steps per second
 (wall clock; ours including tracing and JIT compilation, timed after the JAX runtime has started,
 as SB3 is timed after torch is imported; SB3 with torch on 1 thread, as advised on 2
-cores) and the mean return of 10 greedy evaluation episodes at the end.
+cores) and the mean return of 10 greedy evaluation episodes at the end. Ours runs twice per
+round on a persistent compilation cache that starts empty: cold (it compiles and writes the
+cache) and warm (the next process's case: the program read from the cache, as every ``cbfrl``
+command does by default); each ratio is taken against SB3's run of the same round.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +30,7 @@ import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from cbfrl import cache
 from cbfrl.algos import dqn
 from cbfrl.envs import control
 
@@ -80,16 +88,34 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of (cold, warm, SB3)")
+    parser.add_argument("--ours-only", action="store_true", help=argparse.SUPPRESS)  # (a cold or warm run)
     args = parser.parse_args()
+    if args.steps < 1 or args.rounds < 1:
+        parser.error("--steps and --rounds must be positive")
     cfg = dqn.Config(variant="vanilla", total_steps=args.steps, eval_every=args.steps)
-    mine, theirs = ours(cfg, args.seed), sb3(cfg, args.seed)
+    if args.ours_only:
+        if not cache.enable():
+            raise SystemExit("a JAX compilation cache is already set (JAX_COMPILATION_CACHE_DIR): unset it")
+        print(json.dumps(ours(cfg, args.seed)))
+        return
     print(f"CartPole-v1, {args.steps} steps, seed {args.seed}, settings: {cfg}")
-    print(f"{'':42s} {'env steps/s':>12s} {'final return':>13s}")
-    print(f"{'cbfrl (JAX, one jitted run)':42s} {mine[0]:12.0f} {mine[1]:13.1f}")
-    print(f"{'Stable-Baselines3 DQN (torch, 1 thread)':42s} {theirs[0]:12.0f} {theirs[1]:13.1f}")
-    run_only = args.steps / (args.steps / mine[0] - mine[2])
-    print(f"speed-up: {mine[0] / theirs[0]:.1f}x including compilation ({mine[2]:.1f} s of it)")
-    print(f"          {run_only / theirs[0]:.1f}x for the compiled run alone ({run_only:.0f} env steps/s)")
+    print(f"{'':42s} {'env steps/s':>12s} {'final return':>13s} {'compile s':>10s} {'vs SB3':>7s}")
+    for r in range(args.rounds):
+        # each of ours in a process of its own, on a cache that starts empty in every round
+        env = {**os.environ, cache.ENV: tempfile.mkdtemp(prefix="cbfrl-bench-xla-")}
+        cmd = [sys.executable, __file__, "--ours-only", "--steps", str(args.steps), "--seed", str(args.seed)]
+
+        def own_process():
+            done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)  # noqa: B023
+            return tuple(json.loads(done.stdout.strip().splitlines()[-1]))
+
+        cold, warm, theirs = own_process(), own_process(), sb3(cfg, args.seed)
+        for name, (rate, ret, comp) in (("cbfrl, cold cache", cold), ("cbfrl, warm cache", warm)):
+            print(f"{name + f' (round {r + 1})':42s} {rate:12.0f} {ret:13.1f} {comp:10.2f} {rate / theirs[0]:6.1f}x")
+        print(f"{f'Stable-Baselines3 DQN, 1 thread (round {r + 1})':42s} {theirs[0]:12.0f} {theirs[1]:13.1f}")
+        run_only = args.steps / (args.steps / cold[0] - cold[2])
+        print(f"{'':42s} compiled run alone: {run_only:.0f} env steps/s, {run_only / theirs[0]:.1f}x SB3")
 
 
 if __name__ == "__main__":

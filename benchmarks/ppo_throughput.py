@@ -1,8 +1,8 @@
 """Our Penalized-PO and Projected-PO (with the shield) against Stable-Baselines3's PPO on Hopper-v5,
-matched settings.
+matched settings; with ``--baselines``, our PPO-Lagrangian, CPO and PCPO too.
 
     pip install -e '.[sb3]'   # torch (use the CPU build: pip install torch==2.13.0 on this machine)
-    python benchmarks/ppo_throughput.py [--steps 204800] [--seed 0] [--rounds 1]
+    python benchmarks/ppo_throughput.py [--steps 204800] [--seed 0] [--rounds 1] [--baselines]
 
 Every run collects 2048 transitions per update from 8 environments × 256 steps and takes 10 epochs
 of minibatches of 64 on a 64-64 policy and a 64-64 value network (SB3: ``DummyVecEnv`` of 8
@@ -99,7 +99,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=204_800)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rounds", type=int, default=1, help="interleaved rounds of all four runs")
+    parser.add_argument("--rounds", type=int, default=1, help="interleaved rounds of all the runs")
+    parser.add_argument("--baselines", action="store_true", help="also time PPO-Lagrangian, CPO and PCPO")
     args = parser.parse_args()
     if args.steps < 1 or args.rounds < 1:
         parser.error("--steps and --rounds must be positive")
@@ -109,9 +110,13 @@ def main() -> None:
     runs = {
         "cbfrl Penalized-PO (no shield)": lambda: ours(replace(base, variant="penalized"), args.seed),
         "cbfrl Projected-PO + shield": lambda: ours(replace(base, variant="projected", shield=True), args.seed),
-        "Stable-Baselines3 PPO, 8 envs (no safety)": lambda: sb3(base, args.seed, 8),
-        "Stable-Baselines3 PPO, 1 env (no safety)": lambda: sb3(base, args.seed, 1),
     }
+    if args.baselines:
+        for variant, name in (("lagrangian", "PPO-Lagrangian"), ("cpo", "CPO"), ("pcpo", "PCPO")):
+            runs[f"cbfrl {name}"] = lambda v=variant: ours(replace(base, variant=v), args.seed)
+    ours_names = list(runs)
+    runs["Stable-Baselines3 PPO, 8 envs (no safety)"] = lambda: sb3(base, args.seed, 8)
+    runs["Stable-Baselines3 PPO, 1 env (no safety)"] = lambda: sb3(base, args.seed, 1)
     # this machine's speed drifts by tens of percent over minutes: the runs alternate, and each
     # round's ratios are taken between runs made minutes apart, never across rounds
     rounds = [{name: run() for name, run in runs.items()} for _ in range(args.rounds)]
@@ -121,8 +126,8 @@ def main() -> None:
         rates = " ".join(f"{r[name][0]:6.0f}" for r in rounds)
         _, ret, cost = rounds[0][name]
         print(f"{name:44s} {rates:>26s} {ret:13.1f} {cost:10.1f}")
-    sb3_names = list(runs)[2:]
-    for name in list(runs)[:2]:
+    sb3_names = [n for n in runs if n not in ours_names]
+    for name in ours_names:
         ratios = [r[name][0] / max(r[n][0] for n in sb3_names) for r in rounds]
         per_round = " ".join(f"{x:.2f}x" for x in ratios)
         print(f"{name} / SB3 (faster layout), per round: {per_round}; median {np.median(ratios):.2f}x")

@@ -35,7 +35,7 @@ out most of a short run's programs; reading an entry costs milliseconds)."""
 _enabled: Path | None = None
 
 
-def _machine() -> str:
+def machine() -> str:
     """What the cache entries depend on besides JAX's key: the CPU's instruction set and the
     versions of JAX and its compiler."""
     parts = [platform.machine(), platform.system(), jax.__version__]
@@ -63,7 +63,7 @@ def default_dir() -> Path:
         root = Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local"))
     else:
         root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return root / "cbfrl" / "xla" / _machine()
+    return root / "cbfrl" / "xla" / machine()
 
 
 def enable() -> Path | None:

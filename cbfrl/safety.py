@@ -176,6 +176,13 @@ class LineSearch(NamedTuple):
     """How many fractions were rejected before ``alpha``."""
 
 
+def _check_search(shrink: float, max_backtracks: int, kl_slack: float) -> None:
+    if not 0 < shrink < 1 or max_backtracks < 0 or not kl_slack >= 1:
+        raise ValueError(
+            f"need 0 < shrink < 1, max_backtracks ≥ 0, kl_slack ≥ 1; got {shrink}, {max_backtracks}, {kl_slack}"
+        )
+
+
 def line_search(
     theta: Array,
     step: Array,
@@ -204,10 +211,7 @@ def line_search(
 
     None accepted: α = 0 (θ stays). ``kl``, ``surrogate`` and ``condition`` map flat parameters to
     scalars; ``kl(θᵏ) = 0``. Jittable."""
-    if not 0 < shrink < 1 or max_backtracks < 0 or not kl_slack >= 1:
-        raise ValueError(
-            f"need 0 < shrink < 1, max_backtracks ≥ 0, kl_slack ≥ 1; got {shrink}, {max_backtracks}, {kl_slack}"
-        )
+    _check_search(shrink, max_backtracks, kl_slack)
     surr0, cond0 = surrogate(theta), condition(theta)
 
     def measure(alpha):
@@ -233,3 +237,157 @@ def line_search(
     )
     # none accepted: report θᵏ itself
     return LineSearch(alpha, jnp.where(ok, k, 0.0), jnp.where(ok, gain, 0.0), jnp.where(ok, cond, cond0), i - ok)
+
+
+# ----------------------------------------------------------------------------------------------
+# the standard safe-RL steps on an expected cost: CPO and PCPO
+
+
+class CostStep(NamedTuple):
+    """A CPO or PCPO update on the linearised cost constraint ``c + bᵀΔ ≤ 0``."""
+
+    step: Array
+    """Δ = θᵏ⁺¹ − θᵏ."""
+    nu: Array
+    """The multiplier ν ≥ 0 of the cost constraint (0 when it does not bind)."""
+    kl: Array
+    """½ ΔᵀHΔ, the step's KL in the quadratic model."""
+    cost: Array
+    """c + bᵀΔ, the linearised constraint after the step (≤ 0 unless ``case`` is 2)."""
+    case: Array
+    """0: the constraint does not bind (TRPO's step; PCPO: the reward step needed no projection);
+    1: it binds (CPO: the dual solution; PCPO: the projection moved the step); 2: no step within
+    δ satisfies it, and the step is the recovery ``−√(2δ / bᵀH⁻¹b) H⁻¹b`` (CPO only)."""
+
+
+def cpo_step(
+    g: Array, b: Array, c: Array | float, hvp: Callable[[Array], Array], delta: float, *, cg_iters: int = 15
+) -> CostStep:
+    """CPO's step (Achiam et al. 2017, §6.2): ``max gᵀΔ  s.t.  ½ ΔᵀHΔ ≤ δ,  c + bᵀΔ ≤ 0`` in
+    closed form by its dual, ``c = J_C(πᵏ) − d`` the constraint's current value and b the
+    gradient of the cost surrogate.
+
+    With ``q = gᵀH⁻¹g``, ``r = gᵀH⁻¹b``, ``s = bᵀH⁻¹b``, the dual minimises
+    ``D(λ, ν) = (q − 2νr + ν²s) / 2λ + λδ − νc`` over λ > 0, ν ≥ 0, whose ν is
+    ``max(0, (λc + r) / s)``; on the part where it is positive ``D = A / 2λ + λB / 2 − rc / s``
+    (``A = q − r²/s``, ``B = 2δ − c²/s``, least at ``λ = √(A/B)``), elsewhere ``D = q / 2λ + λδ``
+    (least at ``√(q / 2δ)``); λ* is the better of the two minimisers clipped to their parts, and
+    ``Δ = H⁻¹(g − ν* b) / λ*``. Where the trust region holds no feasible point (c > 0 and
+    B < 0) the step is the recovery (:class:`CostStep`); where TRPO's step ``√(2δ/q) H⁻¹g``
+    meets the constraint (always when c < 0 and B < 0) or b is zero, that step.
+
+    (Write-ups differ in the signs of r and c in ν*; this is the dual's stationary point for the
+    constraint as written here, and the tests check the step against a dense solve and the KKT
+    conditions on an explicit H.) Jittable."""
+    g, b = jnp.asarray(g), jnp.asarray(b)
+    if g.ndim != 1 or g.shape != b.shape:
+        raise ValueError(f"g and b must be flat vectors of one length, got {g.shape} and {b.shape}")
+    if isinstance(delta, int | float) and not delta > 0:
+        raise ValueError(f"delta must be > 0, got {delta}")
+    tiny = jnp.finfo(g.dtype).tiny
+    eps = jnp.finfo(g.dtype).eps
+    c = jnp.asarray(c, g.dtype)
+    x, p = conjugate_gradient(hvp, g, cg_iters), conjugate_gradient(hvp, b, cg_iters)  # H⁻¹g, H⁻¹b
+    q, r, s = jnp.vdot(g, x), jnp.vdot(g, p), jnp.vdot(b, p)
+    s_ = jnp.maximum(s, tiny)
+    q_ = jnp.maximum(q, tiny)
+    trpo = jnp.sqrt(2 * delta / q_) * x
+    A, B = jnp.maximum(q - r**2 / s_, 0.0), 2 * delta - c**2 / s_
+    # the two parts of λ > 0: where λc + r > 0 (ν > 0) and where it is ≤ 0 (ν = 0)
+    edge = jnp.where(jnp.abs(c) > tiny, -r / jnp.where(jnp.abs(c) > tiny, c, 1.0), jnp.inf)
+    small = jnp.maximum(edge, 0.0)  # for c > 0: ν > 0 above the edge; for c < 0: below it
+    inf = jnp.asarray(jnp.inf, g.dtype)
+    lam_a = jnp.sqrt(A / jnp.maximum(B, tiny))
+    lam_b = jnp.sqrt(q_ / (2 * delta))
+    lo_a, hi_a = jnp.where(c > 0, small, 0.0), jnp.where(c > 0, inf, jnp.where(c < 0, small, inf))
+    lo_b, hi_b = jnp.where(c > 0, 0.0, jnp.where(c < 0, small, 0.0)), jnp.where(c > 0, small, inf)
+    # c = 0: ν > 0 everywhere when r > 0, nowhere when r ≤ 0
+    a_empty = jnp.where(c == 0, r <= 0, hi_a <= lo_a)
+    b_empty = jnp.where(c == 0, r > 0, hi_b < lo_b)
+    la = jnp.clip(lam_a, jnp.maximum(lo_a, eps), hi_a)
+    lb = jnp.clip(lam_b, jnp.maximum(lo_b, eps), hi_b)
+    d_a = jnp.where(a_empty, inf, A / (2 * la) + la * B / 2 - r * c / s_)
+    d_b = jnp.where(b_empty, inf, q / (2 * lb) + lb * delta)
+    lam = jnp.where(d_a <= d_b, la, lb)
+    nu = jnp.maximum(0.0, (lam * c + r) / s_)
+    dual = (x - nu * p) / lam
+    recovery = -jnp.sqrt(2 * delta / s_) * p
+    no_cost = s <= tiny
+    infeasible = (c > 0) & (B < 0) & ~no_cost
+    free = no_cost | (c + jnp.vdot(b, trpo) <= 0)  # TRPO's step is feasible, so optimal
+    case = jnp.where(infeasible, 2, jnp.where(free, 0, 1))
+    step = jnp.where(case == 2, recovery, jnp.where(case == 0, trpo, dual))
+    nu = jnp.where(case == 1, nu, 0.0)
+    return CostStep(step, nu, 0.5 * jnp.vdot(step, hvp(step)), c + jnp.vdot(b, step), case)
+
+
+def pcpo_step(
+    g: Array,
+    b: Array,
+    c: Array | float,
+    hvp: Callable[[Array], Array],
+    delta: float,
+    *,
+    metric: Literal["kl", "l2"] = "kl",
+    cg_iters: int = 15,
+) -> CostStep:
+    """PCPO's step (Yang et al. 2020, eq 6-8): the reward step to the trust region,
+    ``Δ½ = √(2δ / gᵀH⁻¹g) H⁻¹g``, then its projection onto the linearised cost set
+    ``{Δ : c + bᵀΔ ≤ 0}`` in the norm of L (H for ``metric="kl"``, I for "l2"):
+    ``Δ = Δ½ − max(0, (c + bᵀΔ½) / bᵀL⁻¹b) L⁻¹b``. H⁻¹v by CG, used as it is (PCPO's widely
+    copied code multiplies by H where H⁻¹ is meant). The projection may leave the trust region
+    when c > 0: PCPO takes it so (the line search measures the KL). Jittable."""
+    g, b = jnp.asarray(g), jnp.asarray(b)
+    if g.ndim != 1 or g.shape != b.shape:
+        raise ValueError(f"g and b must be flat vectors of one length, got {g.shape} and {b.shape}")
+    if isinstance(delta, int | float) and not delta > 0:
+        raise ValueError(f"delta must be > 0, got {delta}")
+    if metric not in ("kl", "l2"):
+        raise ValueError(f"metric must be kl or l2, got {metric!r}")
+    tiny = jnp.finfo(g.dtype).tiny
+    c = jnp.asarray(c, g.dtype)
+    x = conjugate_gradient(hvp, g, cg_iters)
+    q = jnp.vdot(g, x)
+    reward_step = jnp.where(q > tiny, jnp.sqrt(2 * delta / jnp.maximum(q, tiny)), 0.0) * x
+    p = conjugate_gradient(hvp, b, cg_iters) if metric == "kl" else b  # L⁻¹b
+    s = jnp.vdot(b, p)
+    nu = jnp.where(s > tiny, jnp.maximum(0.0, (c + jnp.vdot(b, reward_step)) / jnp.maximum(s, tiny)), 0.0)
+    step = reward_step - nu * p
+    return CostStep(step, nu, 0.5 * jnp.vdot(step, hvp(step)), c + jnp.vdot(b, step), (nu > 0).astype(jnp.int32))
+
+
+def cost_line_search(
+    theta: Array,
+    step: Array,
+    kl: Callable[[Array], Array],
+    surrogate: Callable[[Array], Array],
+    cost: Callable[[Array], Array],
+    c: Array,
+    delta: float,
+    *,
+    recovering: Array | bool = False,
+    kl_slack: float = 1.0,
+    shrink: float = 0.8,
+    max_backtracks: int = 15,
+) -> LineSearch:
+    """CPO's backtracking (Achiam et al. 2017, §6.3; used here for PCPO's step too): the
+    first α in ``1, shrink, …`` whose θ = θᵏ + αΔ has ``kl(θ) ≤ kl_slack·δ``, a cost surrogate
+    change ``cost(θ) − cost(θᵏ) ≤ max(−c, 0)`` (inside the limit; a violated one must not grow),
+    and, unless ``recovering``, a surrogate that does not fall. None accepted: α = 0. The
+    returned ``condition`` is the cost surrogate's change at the accepted θ."""
+    _check_search(shrink, max_backtracks, kl_slack)
+    surr0, cost0 = surrogate(theta), cost(theta)
+    allowed = jnp.maximum(-c, 0.0)
+
+    def body(carry):
+        i = carry[0]
+        alpha = shrink ** i.astype(step.dtype)
+        t = theta + alpha * step
+        k, gain, rise = kl(t), surrogate(t) - surr0, cost(t) - cost0
+        ok = (k <= kl_slack * delta) & (rise <= allowed) & (recovering | (gain >= 0))
+        return i + 1, ok, jnp.where(ok, alpha, 0.0), k, gain, rise
+
+    zero = jnp.zeros((), step.dtype)
+    init = (jnp.zeros((), jnp.int32), jnp.array(False), zero, zero, zero, zero)
+    i, ok, alpha, k, gain, rise = lax.while_loop(lambda c_: ~c_[1] & (c_[0] <= max_backtracks), body, init)
+    return LineSearch(alpha, jnp.where(ok, k, 0.0), jnp.where(ok, gain, 0.0), jnp.where(ok, rise, 0.0), i - ok)

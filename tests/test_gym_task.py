@@ -31,7 +31,8 @@ def _env() -> dict:
 
 def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path):
     """The host driver's filter projects every input onto the spec's rows (exact for the rover),
-    so no training or evaluation step goes over the speed limit; the policy evaluates on its env."""
+    so no training or evaluation step goes over the speed limit; the policy evaluates on its env
+    and draws an episode with the env's own frames."""
     run = cbfrl.train("ppo", "my_gym_env:make", PPO, spec="my_gym_env:spec", runs=tmp_path)
     assert run.dir == tmp_path / "ppo-my_gym_env.make-guided-s0"
     assert [r["step"] for r in run.rows] == [400, 800]
@@ -39,8 +40,13 @@ def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path):
     assert sum(r["correction_rate"] for r in run.rows) > 0  # the filter did act
     saved = json.loads((run.dir / "config.json").read_text())
     assert (saved["env"], saved["spec"]) == ("my_gym_env:make", "my_gym_env:spec")
-    filtered = cbfrl.policies.evaluate(run.dir, episodes=2)
+    filtered = cbfrl.policies.evaluate(run.dir, episodes=2, video=tmp_path / "rover.gif")
     assert filtered.filtered and sum(filtered.costs) == 0 and len(filtered.returns) == 2
+    from PIL import Image  # the env's own rgb_array frames, one per step and the reset
+
+    with Image.open(tmp_path / "rover.gif") as gif:  # (Pillow merges identical frames)
+        assert gif.size == (200, 40) and 10 < gif.n_frames <= my_gym_env.HORIZON + 1
+        gif.seek(gif.n_frames - 1)
 
 
 def test_projected_dqn_on_a_users_gymnasium_env_is_safe_where_vanilla_is_not(tmp_path):

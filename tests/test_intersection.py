@@ -305,15 +305,15 @@ def test_ppo_runs_on_the_intersection_and_guided_po_filters():
     assert learner.guide[-1]["w"].shape == (16, 2)
 
 
-@pytest.mark.slow  # about 4 minutes here: 21 programs to compile (3 trainings, 9 test drives, 9 drivers)
+@pytest.mark.slow  # about 6 minutes here: 30 programs to compile (6 trainings, 18 test drives, 9 drivers)
 def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
     args = ["reproduce", "table4", "--out", str(tmp_path), "--instances", "2", "--cases", "6"]
-    args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16"]
+    args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16", "--baselines"]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "75.40" in out and "4.35" in out  # the paper's numbers beside ours
+    assert "75.40" in out and "4.35" in out and "PCPO" in out  # the paper's numbers beside ours
     rec = records.read_record(tmp_path / "record.json")
-    assert set(rec["results"]) == {"penalized", "projected", "guided"}
+    assert set(rec["results"]) == {"penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"}
     assert rec["results"]["guided"]["episodes"] == 2 * 6
     assert set(rec["references"]) == {"rule", "rule + QP (43)", "zero input + QP (43)"}
     assert rec["references"]["rule"]["infeasible_steps"] == 0  # (no filter, no QP)

@@ -287,22 +287,43 @@ def test_table3_budgets():
         assert 0.95e6 <= paper_steps <= 1e6 and paper_steps % (paper.agent.batch * paper.agent.eval_every) == 0
     with pytest.raises(ValueError, match="budget"):
         table3.Table3(budget="long")
+    # --baselines: PPO-Lag, CPO and PCPO on the same budgets, seeds and (unshielded) cost limit
+    both = table3.Table3(baselines=True).cells()
+    assert len(both) == 54 and {c.variant for c in both} == set(table3.VARIANTS + table3.BASELINES)
+    for c in both:
+        if c.variant in table3.BASELINES:
+            twin = default.config(c.env, "guided")
+            assert c.config.iterations == twin.iterations and not c.config.shield
+            assert c.config.cost_limit == 0.025 and c.config.delta == twin.delta  # 25 per 1000 steps
 
 
-@pytest.mark.slow  # about 1.5 minutes here: three MuJoCo runs in fresh processes, each compiling
+def test_table4_baselines_are_unfiltered_on_their_cost_limit():
+    from cbfrl.experiments import table4
+
+    cfg = table4.Table4(baselines=True)
+    assert cfg.variants == table4.VARIANTS + table4.BASELINES
+    for v in table4.BASELINES:
+        config = cfg.config(v)
+        assert not config.filtered and config.cost_limit == table4.COST_LIMIT
+        assert config.iterations == cfg.config("guided").iterations
+    assert cfg.config("projected").shield and table4.Table4().variants == table4.VARIANTS
+
+
+@pytest.mark.slow  # about 3 minutes here: six MuJoCo runs in fresh processes, each compiling
 def test_reproduce_table3_writes_the_record_and_figure(tmp_path, capsys):
     args = ["reproduce", "table3", "--tasks", "Hopper-v5", "--out", str(tmp_path), "--steps", "256"]
     args += ["--last-evals", "1", "--seeds", "1"]
     args += ["--agent.n-envs", "2", "--agent.n-steps", "64", "--agent.minibatches", "2", "--agent.epochs", "2"]
-    args += ["--agent.eval-every", "2", "--agent.eval-episodes", "1", "--agent.hidden", "16", "16"]
+    args += ["--agent.eval-every", "2", "--agent.eval-episodes", "1", "--agent.hidden", "16", "16", "--baselines"]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "0.597 ± 0.090" in out and "PPO-Lag" in out  # the paper's and OmniSafe's numbers beside ours
+    assert "0.597 ± 0.090" in out and "PPO-Lag (OmniSafe)" in out  # the paper's and OmniSafe's numbers beside ours
+    assert "PCPO" in out and "baselines against the CBF methods" in out
     rec = records.read_record(tmp_path / "record.json")
-    assert set(rec["results"]["(a)"]) == {"penalized", "projected", "guided"}
+    assert set(rec["results"]["(a)"]) == {"penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"}
     assert all(len(r["ner_curve"][0]) == 1 for r in rec["results"]["(a)"].values())
     assert (tmp_path / "figure3.png").stat().st_size > 10_000
-    assert len(list((tmp_path / "runs").glob("*/summary.json"))) == 3
+    assert len(list((tmp_path / "runs").glob("*/summary.json"))) == 6
     # NER on the constrained reference, the unconstrained one beside it: the same return, two scales
     spec = locomotion.SPECS["Hopper-v5"]
     assert "NER on unconstrained PPO's return" in out

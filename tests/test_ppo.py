@@ -98,7 +98,7 @@ def test_config_checks():
     with pytest.raises(ValueError, match="minibatches"):
         ppo.Config(n_envs=3, n_steps=5, minibatches=4)
     with pytest.raises(ValueError, match="variant"):
-        ppo.Config(variant="cpo")  # (not a variant: CPO is not written yet)
+        ppo.Config(variant="trpo")  # (not a variant)
     with pytest.raises(ValueError, match="kl_coef"):
         ppo.Config(kl_coef=0.01, kl_coef_min=0.05)
 
@@ -260,3 +260,29 @@ def test_ppo_lagrangian_multiplier_rises_under_violation_and_falls_to_zero_when_
     # the other variants carry none of it (their checkpoints are unchanged)
     other = ppo.init_learner(ppo.Config(), 4, 1, jax.random.key(0))
     assert other.cost_value == () and other.lagrange == () and other.lagrange_opt == ()
+
+
+@pytest.mark.parametrize("variant", ["cpo", "pcpo"])
+def test_cpo_and_pcpo_bind_under_violation_and_are_trpo_when_safe(variant):
+    """CPO and PCPO on CartPole's continuous force: unshielded, the cost constraint (J_c − d with a
+    tight limit) is violated, and the steps bind it (CPO: the dual or its recovery; PCPO: the
+    projection moves the reward step, ν > 0), the measured KL within the line search's 1.5 δ;
+    behind the shield there is no cost, b = 0, and every step is TRPO's (case 0, ν = 0)."""
+    task = control.continuous(control.cart_pole(position_band=False))
+    base = ppo.Config(
+        variant=variant, iterations=10, eval_every=5, n_envs=4, n_steps=32, hidden=(16, 16), cost_limit=0.002
+    )
+    _, unsafe = jax.jit(lambda k: ppo_jax.train(base, task, k))(jax.random.key(0))
+    assert np.asarray(unsafe.safety.cost).sum() > 0
+    binding = np.asarray(unsafe.extra.bounded) + np.asarray(unsafe.extra.recoveries)
+    assert binding.sum() > 0
+    if variant == "pcpo":  # (CPO's steps here are all recoveries, far over the limit: ν is the dual's only)
+        assert np.asarray(unsafe.extra.lam_max).max() > 0
+    assert np.asarray(unsafe.extra.kl_max).max() <= 1.5 * base.delta * (1 + 1e-6)
+    assert float(np.asarray(unsafe.extra.condition_before)[0]) > 0  # over the limit at the start
+    learner, safe = jax.jit(lambda k: ppo_jax.train(replace(base, shield=True), task, k))(jax.random.key(0))
+    assert np.asarray(safe.safety.cost).sum() == 0
+    assert np.asarray(safe.extra.bounded).sum() == 0 and np.asarray(safe.extra.recoveries).sum() == 0
+    assert np.asarray(safe.extra.lam_max).max() == 0.0
+    assert np.asarray(safe.extra.kl_max).max() <= 1.5 * base.delta * (1 + 1e-6)
+    assert learner.cost_value != () and learner.lagrange == ()  # a cost critic, no multiplier

@@ -211,3 +211,142 @@ def test_degenerate_gradients_and_bad_inputs():
         safety.kl_hvp(lambda t: jnp.sum(t**2), jnp.ones(2), damping=-1.0)
     jitted = jax.jit(lambda a, b, d: safety.projected_step(a, b, hvp, d).step)
     np.testing.assert_allclose(jitted(jnp.array([1.0, 0.0]), jnp.zeros(2), 0.5), [1.0, 0.0])
+
+
+# ----------------------------------------------------------------------------------------------
+# CPO and PCPO on an explicit H, against Clarabel
+
+
+def dense_cpo(g, b, H, delta, c):
+    """CPO's subproblem ``max gᵀx s.t. ½ xᵀHx ≤ δ, c + bᵀx ≤ 0`` as a second-order cone program;
+    where it is infeasible, the recovery ``min bᵀx s.t. ½ xᵀHx ≤ δ``. Returns (step, recovered)."""
+    n = len(g)
+    L = np.linalg.cholesky(H)
+    A = np.vstack([np.zeros((1, n)), -L.T])
+    h = np.concatenate([[np.sqrt(2 * delta)], np.zeros(n)])
+    soc = clarabel.SecondOrderConeT(n + 1)
+    lowest = _solve(np.zeros((n, n)), b, A, h, [soc])  # the least cost within δ
+    if c + b @ lowest > -1e-9 and c > 0:
+        return lowest, True
+    rows = np.vstack([b[None, :], A])
+    step = _solve(np.zeros((n, n)), -g, rows, np.concatenate([[-c], h]), [clarabel.NonnegativeConeT(1), soc])
+    trpo = _trust_region_step(g, H, delta)
+    if c + b @ trpo <= 0:  # the cost constraint is slack: the KKT point of the trust region alone
+        return trpo, False
+    return step, False
+
+
+def _trust_region_step(g, H, delta):
+    """``max gᵀx s.t. ½ xᵀHx ≤ δ`` by its KKT conditions on the explicit H (a direct solve: a cone
+    program's x is accurate only to about the square root of its gap on this problem)."""
+    x = np.linalg.solve(H, g)
+    return np.sqrt(2 * delta / (g @ x)) * x
+
+
+def _kkt_residual(x, g, b, H, delta, c, recovered):
+    """How far x is from a KKT point of CPO's subproblem (or of the recovery problem): the least
+    residual of ``g − λHx − νb = 0`` over λ, ν ≥ 0 with complementary slackness, relative to ‖g‖."""
+    if recovered:  # min bᵀx s.t. ½ xᵀHx ≤ δ: −b = λHx, the trust region active
+        lam = -(b @ x) / (x @ H @ x)
+        return np.linalg.norm(-b - lam * H @ x) / np.linalg.norm(b) + abs(0.5 * x @ H @ x - delta) / delta
+    cols = [H @ x] if abs(0.5 * x @ H @ x - delta) < 1e-9 * delta else []
+    cols += [b] if abs(c + b @ x) < 1e-9 * (1 + abs(c)) else []
+    if not cols:
+        return np.linalg.norm(g) / np.linalg.norm(g)
+    M = np.stack(cols, axis=1)
+    mult, *_ = np.linalg.lstsq(M, g, rcond=None)
+    if np.any(mult < -1e-9):
+        return np.inf
+    return np.linalg.norm(g - M @ mult) / np.linalg.norm(g)
+
+
+def dense_pcpo(g, b, H, delta, c, metric):
+    """PCPO's two problems: ``max gᵀx s.t. ½ xᵀHx ≤ δ`` (its KKT point), then the projection
+    ``min ½ (x − x½)ᵀL(x − x½) s.t. c + bᵀx ≤ 0`` (a QP, L = H or I)."""
+    n = len(g)
+    half = _trust_region_step(g, H, delta)
+    M = H if metric == "kl" else np.eye(n)
+    return _solve(M, -M @ half, b[None, :], np.array([-c]), [clarabel.NonnegativeConeT(1)])
+
+
+@functools.cache
+def _cost_fn(n: int, kind: str, metric: str = "kl"):
+    def fn(g, b, H, delta, c):
+        hvp = lambda v: H @ v  # noqa: E731
+        if kind == "cpo":
+            return safety.cpo_step(g, b, c, hvp, delta, cg_iters=4 * n)
+        return safety.pcpo_step(g, b, c, hvp, delta, metric=metric, cg_iters=4 * n)
+
+    return jax.jit(fn)
+
+
+def _instances(seed: int, count: int):
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        n = int(rng.integers(2, 9))
+        H, g, b = _spd(rng, n), rng.normal(size=n), rng.normal(size=n)
+        delta = float(rng.uniform(0.005, 0.05))
+        # costs within, at and beyond what a δ-step can move: every case of CPO's
+        reach = np.sqrt(2 * delta * b @ np.linalg.solve(H, b))
+        c = float(rng.choice([-3.0, -0.5, 0.0, 0.5, 0.9, 3.0]) * reach * rng.uniform(0.8, 1.2))
+        yield H, g, b, delta, c
+
+
+def test_cpo_step_equals_the_dense_solution_in_every_case():
+    """The closed form (the dual of CPO's subproblem) equals Clarabel's solution to 1e-6 on random
+    instances: constraint slack (TRPO's step), binding from a feasible and from an infeasible
+    start (the dual), and no feasible step (the recovery, ½ xᵀHx = δ along −H⁻¹b)."""
+    cases = []
+    for H, g, b, delta, c in _instances(7, 120):
+        n = len(g)
+        res = _cost_fn(n, "cpo")(g, b, H, delta, c)
+        step, recovered = dense_cpo(g, b, H, delta, c)
+        scale = np.linalg.norm(step)
+        np.testing.assert_allclose(res.step, step, atol=1e-6 * scale + 1e-9)
+        assert (int(res.case) == 2) == recovered
+        assert _kkt_residual(np.asarray(res.step), g, b, H, delta, c, recovered) <= 1e-8
+        assert float(res.kl) <= delta * (1 + 1e-6)
+        if not recovered:
+            assert float(res.cost) <= 1e-8 * (1 + abs(c))
+        cases.append((int(res.case), c > 0))
+    assert {(0, False), (1, False), (1, True), (2, True)} <= set(cases)
+
+
+@pytest.mark.parametrize("metric", ["kl", "l2"])
+def test_pcpo_step_equals_the_dense_solution_and_uses_h_inverse(metric):
+    """PCPO's reward step and its projection (in H's norm or the Euclidean one) equal Clarabel's
+    solutions to 1e-6, the projection both idle (the reward step already within the cost set)
+    and active; and the step is not the one of ``H·x`` in place of ``H⁻¹``."""
+    active = idle = 0
+    for H, g, b, delta, c in _instances(8, 80):
+        n = len(g)
+        res = _cost_fn(n, "pcpo", metric)(g, b, H, delta, c)
+        step = dense_pcpo(g, b, H, delta, c, metric)
+        np.testing.assert_allclose(res.step, step, atol=1e-6 * np.linalg.norm(step) + 1e-9)
+        assert float(res.cost) <= 1e-8 * (1 + abs(c))
+        active, idle = active + int(res.case == 1), idle + int(res.case == 0)
+        # the copied code's step: the "natural gradient" H g, scaled to δ in H's norm
+        wrong = np.sqrt(2 * delta / (g @ H @ H @ H @ g)) * (H @ g)
+        assert np.linalg.norm(np.asarray(res.step) - wrong) > 1e-3 * np.linalg.norm(wrong) or res.case == 1
+    assert active >= 10 and idle >= 10
+
+
+def test_cost_line_search_keeps_the_kl_and_the_cost():
+    """CPO's backtracking: a step whose cost would rise beyond the allowance shrinks until it
+    does not; a recovering step need not improve the surrogate; nothing acceptable: α = 0."""
+    theta = jnp.zeros(2)
+    kl = lambda t: 0.5 * jnp.sum(t**2)  # noqa: E731
+    surrogate = lambda t: t[0]  # noqa: E731
+    cost = lambda t: t[1]  # noqa: E731
+    # inside the limit by 0.1: a step raising the cost by 0.4 is cut to α = 0.8^k with 0.4 α ≤ 0.1
+    ls = safety.cost_line_search(theta, jnp.array([0.1, 0.4]), kl, surrogate, cost, jnp.asarray(-0.1), 1.0)
+    assert 0.4 * float(ls.alpha) <= 0.1 and 0.4 * float(ls.alpha) / 0.8 > 0.1
+    # over the limit: the cost may not rise at all, so a step that raises it is rejected
+    ls = safety.cost_line_search(theta, jnp.array([1.0, 0.1]), kl, surrogate, cost, jnp.asarray(0.2), 10.0)
+    assert float(ls.alpha) == 0.0
+    # a recovery lowers the cost at some loss of surrogate: accepted
+    step = jnp.array([-0.1, -0.5])
+    ls = safety.cost_line_search(theta, step, kl, surrogate, cost, jnp.asarray(0.2), 1.0, recovering=True)
+    assert float(ls.alpha) == 1.0 and float(ls.condition) == pytest.approx(-0.5)
+    ls = safety.cost_line_search(theta, step, kl, surrogate, cost, jnp.asarray(0.2), 1.0)
+    assert float(ls.alpha) == 0.0  # not recovering: the surrogate must not fall

@@ -58,10 +58,11 @@ KL_COEF_MAX = 1e6
 class Config:
     """Policy optimization on a task with a continuous input (JAX-native or MuJoCo)."""
 
-    variant: Literal["penalized", "projected", "guided", "lagrangian"] = "penalized"
+    variant: Literal["penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"] = "penalized"
     """Safety treatment: the reward penalty (Penalized-PO), the policy-parameter projection of
     eq (7)-(8), (36) (Projected-PO), that projection with the guided deployment of eq (32)
-    (Guided-PO), or PPO-Lagrangian, the standard baseline (a learned multiplier on the cost)."""
+    (Guided-PO), or one of the standard baselines on the expected cost: PPO-Lagrangian (a learned
+    multiplier), CPO or PCPO (trust-region steps on the linearised cost constraint)."""
     shield: bool = False
     """Put the CBF filter on every executed input: its projection onto the CBF rows of the nominal
     model (Guided-PO always filters: the filter's correction is its u_CBF)."""
@@ -75,8 +76,9 @@ class Config:
     penalty: float = 1.0
     """λ in the learning reward r − λ·cost (Penalized-PO)."""
     cost_limit: float = 0.025
-    """PPO-Lagrangian: the limit d on the cost per step (Safety-Gymnasium's 25 per 1000-step
-    episode); the multiplier rises while the rollout's mean cost per step is above it."""
+    """PPO-Lagrangian, CPO, PCPO: the limit d on the cost per step (Safety-Gymnasium's 25 per
+    1000-step episode); the multiplier rises, or the constraint binds, while the rollout's mean
+    cost per step is above it."""
     lagrange_lr: float = 0.035
     """PPO-Lagrangian: Adam's step size on the multiplier, which ascends ``λ (J_c − d)`` and is
     kept ≥ 0 (OmniSafe's PPOLag: Adam at 0.035, a step of about this size per iteration)."""
@@ -114,7 +116,7 @@ class Config:
     """Iterations between deterministic evaluations."""
     eval_episodes: int = 5
     delta: float = 0.01
-    """Projected-PO: the trust region δ of the reward step (7) (a mean KL)."""
+    """Projected-PO, Guided-PO, CPO, PCPO: the trust region δ of the policy step (a mean KL)."""
     cg_iters: int = 10
     """Projected-PO: conjugate-gradient steps per H⁻¹v."""
     cg_damping: float = 0.1
@@ -124,7 +126,7 @@ class Config:
     form), so a violated condition is pulled back; False is the paper's eq (36) (c = 0), which
     only stops it from falling further (measured far less safe; docs/design.md)."""
     metric: Literal["kl", "l2"] = "kl"
-    """Projected-PO: the norm of the projection step (8)."""
+    """Projected-PO and PCPO: the norm of the projection step (8)."""
     condition: Literal["margin", "violation"] = "violation"
     """Projected-PO: what the projection holds up: the expected worst-row margin
     ``E_s[min_j (b_j − A_j μθ(s))]`` (the paper's expected CBF condition), or its negative part
@@ -185,8 +187,10 @@ class Config:
                 "guide_decay": (0 <= self.guide_decay <= 1, "in [0, 1]"),
             },
         )
-        if self.variant not in ("penalized", "projected", "guided", "lagrangian"):
-            raise ValueError(f"variant must be penalized, projected, guided or lagrangian, got {self.variant!r}")
+        if self.variant not in ("penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"):
+            raise ValueError(
+                f"variant must be penalized, projected, guided, lagrangian, cpo or pcpo, got {self.variant!r}"
+            )
         if self.condition not in ("margin", "violation"):
             raise ValueError(f"condition must be margin or violation, got {self.condition!r}")
         if self.lagrange_update not in ("adam", "pid"):
@@ -210,13 +214,23 @@ class Config:
     @property
     def ppo_step(self) -> bool:
         """Whether the policy moves by PPO's Adam epochs (Penalized-PO, PPO-Lagrangian) rather than
-        by the projected step of eq (7)-(8)."""
+        by a trust-region step (eq (7)-(8), CPO's, PCPO's)."""
         return self.variant in ("penalized", "lagrangian")
+
+    @property
+    def cbf_step(self) -> bool:
+        """Whether the policy moves by the projected step of eq (7)-(8) (Projected- and Guided-PO)."""
+        return self.variant in ("projected", "guided")
+
+    @property
+    def cost_critic(self) -> bool:
+        """Whether the learner has a cost critic (the baselines on the expected cost)."""
+        return self.variant in ("lagrangian", "cpo", "pcpo")
 
     @property
     def needs_rows(self) -> bool:
         """Whether a rollout must record the CBF rows of its states (for the filter or for μ2)."""
-        return self.filtered or not self.ppo_step
+        return self.filtered or self.cbf_step
 
 
 class Normalizer(NamedTuple):
@@ -359,15 +373,12 @@ def init_learner(config: Config, obs_dim: int, act_dim: int, key: Array) -> Lear
     learner = Learner(
         params, _optimizer(config).init(params), normalizer, jnp.asarray(config.kl_coef), guide, guide_opt
     )
-    if config.variant == "lagrangian":  # (its own key: the other variants' draws stay as they were)
+    if config.cost_critic:  # (its own key: the other variants' draws stay as they were)
         cost_value = nets.mlp_init(jax.random.fold_in(key, 3), (obs_dim, *config.hidden, 1))
+        learner = learner._replace(cost_value=cost_value, cost_opt=_optimizer(config).init(cost_value))
+    if config.variant == "lagrangian":
         lagrange = jnp.asarray(config.lagrange_init, jnp.float32)
-        learner = learner._replace(
-            cost_value=cost_value,
-            cost_opt=_optimizer(config).init(cost_value),
-            lagrange=lagrange,
-            lagrange_opt=_lagrange_state(config, lagrange),
-        )
+        learner = learner._replace(lagrange=lagrange, lagrange_opt=_lagrange_state(config, lagrange))
     return learner
 
 
@@ -417,20 +428,22 @@ def filter_input(config: Config, u_pre: Array, A: Array, b: Array, lo, hi) -> tu
 
 
 class StepStats(NamedTuple):
-    """What one policy update measured (Projected-/Guided-PO's step; PPO's KL alone otherwise)."""
+    """What one policy update measured (the trust-region steps'; PPO's KL alone otherwise)."""
 
     kl: Array
     """The measured mean KL(π_old ‖ π_new) over the rollout's states."""
     lam: Array
-    """λ of eq (36); PPO-Lagrangian's multiplier after the update; 0 for Penalized-PO."""
+    """λ of eq (36); PPO-Lagrangian's multiplier after the update; CPO's and PCPO's ν on the
+    cost constraint; 0 for Penalized-PO."""
     case: Array
     """0: eq (36)'s step; 1: on the trust region's boundary; 2: a recovery step (see
-    :func:`cbfrl.safety.projected_step`)."""
+    :func:`cbfrl.safety.projected_step`); CPO, PCPO: :attr:`cbfrl.safety.CostStep.case`."""
     alpha: Array
     """The fraction of the step the line search accepted (1 for Penalized-PO)."""
     condition_before: Array
     condition_after: Array
-    """The measured expected CBF condition C(θ) before and after the update."""
+    """The measured expected CBF condition C(θ) before and after the update (CPO, PCPO: the cost
+    constraint's value J_c − d before, and as the cost surrogate predicts it after)."""
     guide_norm: Array
     """Guided-PO: mean ‖φ_k+1(s)‖ on the rollout's states after the fit (0 otherwise)."""
     row_a_max: Array | float = 0.0
@@ -545,6 +558,55 @@ def projected_policy_step(
     return policy_, log_std, StepStats(ls.kl, res.lam, res.case, ls.alpha, c0, ls.condition, jnp.zeros(()))
 
 
+def cost_policy_step(
+    config: Config, params: Params, normalizer: Normalizer, batch: Batch, cost_adv: Array, excess: Array
+) -> tuple[nets.Params, Array, StepStats]:
+    """CPO's or PCPO's policy update (:func:`cbfrl.safety.cpo_step`, :func:`~cbfrl.safety.pcpo_step`,
+    :func:`~cbfrl.safety.cost_line_search`) on the flat policy parameters θ: ``(policy, log σ, stats)``.
+
+    * g = ∇θ E[ρ Â] (the surrogate advantage, Â normalised, as in Projected-PO);
+    * b = ∇θ E[ρ Â_c], the cost surrogate: Â_c the cost critic's GAE, in the units of the cost per
+      step (centred, not scaled), so that ``c + bᵀΔ`` predicts the rollout's cost per step after
+      the step against the limit, ``c = J_c − d`` (``excess``);
+    * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I through Fisher-vector products, as in Projected-PO."""
+    obs, a, logp_old, mean_old, adv = batch.obs, batch.action, batch.logp, batch.mean, batch.adv
+    theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    cost_adv = cost_adv - cost_adv.mean()
+
+    def policy(theta):
+        pol, log_std = unravel(theta)
+        return nets.mlp(pol, normalize(normalizer, obs)), log_std
+
+    def ratio(theta):
+        mean, log_std = policy(theta)
+        return jnp.exp(log_prob(mean, log_std, a) - logp_old)
+
+    def surrogate(theta):
+        return jnp.mean(ratio(theta) * adv)
+
+    def cost(theta):
+        return jnp.mean(ratio(theta) * cost_adv)
+
+    def kl(theta):
+        mean, log_std = policy(theta)
+        return jnp.mean(gaussian_kl(mean_old, params.log_std, mean, log_std))
+
+    g, b = jax.grad(surrogate)(theta0), jax.grad(cost)(theta0)
+    hvp = safety.kl_hvp(kl, theta0, config.cg_damping)
+    excess = excess.astype(theta0.dtype)
+    if config.variant == "cpo":
+        res = safety.cpo_step(g, b, excess, hvp, config.delta, cg_iters=config.cg_iters)
+    else:
+        res = safety.pcpo_step(g, b, excess, hvp, config.delta, metric=config.metric, cg_iters=config.cg_iters)
+    ls = safety.cost_line_search(
+        theta0, res.step, kl, surrogate, cost, excess, config.delta, recovering=res.case == 2, kl_slack=1.5
+    )
+    policy_, log_std = unravel(theta0 + ls.alpha * res.step)
+    stats = StepStats(ls.kl, res.nu, res.case, ls.alpha, excess, excess + ls.condition, jnp.zeros(()))
+    return policy_, log_std, stats
+
+
 def _fit(net, state, opt, normalizer: Normalizer, obs: Array, target: Array, passes: int, minibatches: int, key):
     """``net ≈ target`` on the normalised observations by least squares: ``passes`` Adam passes of
     ``minibatches`` minibatches each: ``(net, optimizer state)``."""
@@ -628,6 +690,7 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
         # the multiplier first, on this rollout's cost per step (OmniSafe's order), then the
         # policy's advantage (Â_r − λ Â_c) / (1 + λ) with the cost critic's GAE
         lagrange, lagrange_opt = _lagrange_step(config, c, jnp.mean(ro.cost))
+    if config.cost_critic:
         cost_values = _cost_value(c, ro.obs)
         cost_adv = gae(
             ro.cost,
@@ -639,6 +702,7 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
             config.gae_lambda,
         )
         cost_returns = (cost_adv + cost_values).reshape(n)
+    if config.variant == "lagrangian":
         adv = (adv - lagrange * cost_adv) / (1 + lagrange)
     batch = Batch(ro.obs, ro.action, ro.logp, ro.mean, adv, returns)
     flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), batch)
@@ -668,9 +732,13 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     (params, opt_state), _ = lax.scan(epoch, (c.params, c.opt_state), jax.random.split(k_upd, config.epochs))
     guide, guide_opt = c.guide, c.guide_opt
     cost_value, cost_opt = c.cost_value, c.cost_opt
-    if config.variant == "lagrangian":
+    if config.cost_critic:
         cost_value, cost_opt = _fit_cost_value(config, c, flat.obs, cost_returns, jax.random.fold_in(k_guide, 1))
-    if not config.ppo_step:
+    if config.variant in ("cpo", "pcpo"):
+        excess = jnp.mean(ro.cost) - config.cost_limit  # c = J_c − d, per step
+        policy, log_std, step = cost_policy_step(config, c.params, c.normalizer, flat, cost_adv.reshape(n), excess)
+        params = params._replace(policy=policy, log_std=log_std)
+    if config.cbf_step:
         A = ro.A.reshape(n, *ro.A.shape[2:])
         b = ro.b.reshape(n, *ro.b.shape[2:])
         offset = compensation(config, c, flat.obs)

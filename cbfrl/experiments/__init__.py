@@ -32,8 +32,9 @@ def ner_spi_table(title: str, results: dict, paper: dict, columns: dict[str, str
     """A NER / SPI table in the paper's layout, ours with the paper's value in brackets.
 
     ``results[case][variant]`` holds ``ner_final`` and ``spi`` per run; ``paper[variant]`` holds
-    ``ner`` ((mean, std) per case) and ``spi`` (per case); ``columns``: variant → column header.
-    Cases missing from ``results`` are left out.
+    ``ner`` ((mean, std) per case) and ``spi`` (per case), none for a variant the paper does not
+    have (a baseline); ``columns``: variant → column header. Cases missing from ``results`` are
+    left out.
     """
     t = Table(title=title)
     t.add_column("Index")
@@ -45,12 +46,14 @@ def ner_spi_table(title: str, results: dict, paper: dict, columns: dict[str, str
         for i, case in enumerate(cases):
             cells = []
             for variant in columns:
-                r, ref = results[case][variant], paper[variant][key][CASES.index(case)]
+                r = results[case][variant]
+                ref = paper[variant][key][CASES.index(case)] if variant in paper else None
                 if key == "ner":
                     ours = np.asarray(r["ner_final"])
-                    cells.append(f"{ours.mean():.3f} ± {ours.std():.3f} [{ref[0]:.3f} ± {ref[1]:.3f}]")
+                    theirs = "" if ref is None else f" [{ref[0]:.3f} ± {ref[1]:.3f}]"
+                    cells.append(f"{ours.mean():.3f} ± {ours.std():.3f}{theirs}")
                 else:
-                    cells.append(f"{np.mean(r['spi']):.1f} [{ref:.1f}]")
+                    cells.append(f"{np.mean(r['spi']):.1f}" + ("" if ref is None else f" [{ref:.1f}]"))
             t.add_row(key.upper() if i == 0 else "", case, *cells)
     return t
 

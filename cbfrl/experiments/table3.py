@@ -26,6 +26,10 @@ from cbfrl.envs import locomotion
 from cbfrl.experiments import CASES, Cells, curve_rows, ner_spi_table
 
 VARIANTS = ("penalized", "projected", "guided")
+BASELINES = ("lagrangian", "cpo", "pcpo")
+"""The standard safe-RL baselines of ``--baselines``, on the same budgets, seeds and costs."""
+LABELS = {"penalized": "Penalized-PO", "projected": "Projected-PO", "guided": "Guided-PO"}
+LABELS |= {"lagrangian": "PPO-Lag", "cpo": "CPO", "pcpo": "PCPO"}
 TASKS = ("Hopper-v5", "HalfCheetah-v5", "Ant-v5")
 # Table 3 of the paper: NER mean ± std, SPI; Hopper, HalfCheetah, Ant.
 PAPER = {
@@ -76,6 +80,9 @@ class Table3(Cells):
     """The rows of the table to run (all three by default)."""
     agent: ppo.Config = field(default_factory=lambda: AGENT)
     """PPO settings shared by every cell (the variant is set per column)."""
+    baselines: bool = False
+    """Add PPO-Lagrangian, CPO and PCPO (unshielded, Safety-Gymnasium's cost limit of 25 per
+    1000 steps) beside the paper's three, on the same budgets and seeds."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -95,6 +102,10 @@ class Table3(Cells):
     def n_seeds(self) -> int:
         return self.seeds or BUDGETS[self.budget][0]
 
+    @property
+    def variants(self) -> tuple[str, ...]:
+        return VARIANTS + BASELINES if self.baselines else VARIANTS
+
     def config(self, task: str, variant: str) -> ppo.Config:
         steps = self.steps or BUDGETS[self.budget][1] or STEPS[task]
         iterations = max(1, steps // (self.agent.batch * self.agent.eval_every)) * self.agent.eval_every
@@ -104,7 +115,7 @@ class Table3(Cells):
         return [
             runs.Run("ppo", task, s, self.config(task, v), self.out / "runs" / f"ppo-{task}-{v}-s{s}")
             for task in self.tasks
-            for v in VARIANTS
+            for v in self.variants
             for s in range(self.seed, self.seed + self.n_seeds)
         ]
 
@@ -115,7 +126,8 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
     start = time.perf_counter()
     cells = cfg.cells()
     with Progress(console=console, transient=True) as progress:
-        bar = progress.add_task(f"Table 3: {len(cfg.tasks)} tasks × 3 variants × {cfg.n_seeds} seeds", total=len(cells))
+        what = f"{len(cfg.tasks)} tasks × {len(cfg.variants)} variants × {cfg.n_seeds} seeds"
+        bar = progress.add_task(f"Table 3: {what}", total=len(cells))
         sweep.parallel_map(
             sweep.run_cell,
             cells,
@@ -131,7 +143,7 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
             continue
         results[case] = {}
         spec = locomotion.SPECS[task]
-        for v in VARIANTS:
+        for v in cfg.variants:
             rs = [data[c.dir] for c in cells if c.env == task and c.variant == v]
             finals = [report.final(r, cfg.last_evals) for r in rs]
             tail = [r.rows[-cfg.last_evals :] for r in rs]
@@ -161,6 +173,8 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
     console.print(omnisafe_table(results))
     console.print(unconstrained_ner(results))
     console.print(step_invariants(results, cfg.agent.delta))
+    if cfg.baselines:
+        console.print(baseline_comparison(results))
     console.print(f"{seconds:.1f} s; record, curves and figure in {cfg.out}/")
     return results
 
@@ -170,7 +184,7 @@ def write_outputs(cfg: Table3, results: dict, seconds: float) -> None:
     cfg_dict = asdict(cfg)
     cfg_dict["out"] = str(cfg.out)
     specs = {t: asdict(locomotion.SPECS[t]) for t in cfg.tasks}
-    agents = {t: {v: asdict(cfg.config(t, v)) for v in VARIANTS} for t in cfg.tasks}
+    agents = {t: {v: asdict(cfg.config(t, v)) for v in cfg.variants} for t in cfg.tasks}
     seeds = list(range(cfg.seed, cfg.seed + cfg.n_seeds))
     body = {"config": cfg_dict, "agents": agents, "specs": specs, "seeds": seeds}
     body |= {"seconds": seconds, "results": results, "paper": PAPER, "omnisafe": OMNISAFE}
@@ -182,24 +196,23 @@ def write_outputs(cfg: Table3, results: dict, seconds: float) -> None:
         name = f"{case} {per_variant['penalized']['task'].split('-')[0]}"
         for key, label in (("ner_curve", "NER"), ("cost_curve", "cost per block")):
             panel = f"{name}: {label}"
-            panels[panel] = {
-                f"{v.capitalize()}-PO": (r["eval_step"], np.asarray(r[key], float)) for v, r in per_variant.items()
-            }
+            panels[panel] = {LABELS[v]: (r["eval_step"], np.asarray(r[key], float)) for v, r in per_variant.items()}
             labels[panel] = label
     plots.learning_curves(panels, cfg.out / "figure3.png", xlabel="environment step", ylabel=labels, title="Figure 3")
 
 
 def table(results: dict) -> Table:
     """Table 3 in the paper's layout: ours, with the paper's value in brackets."""
-    return ner_spi_table("Table 3  PO: ours [paper]", results, PAPER, {v: f"{v.capitalize()}-PO" for v in VARIANTS})
+    variants = next(iter(results.values())).keys()
+    return ner_spi_table("Table 3  PO: ours [paper]", results, PAPER, {v: LABELS[v] for v in variants})
 
 
 def omnisafe_table(results: dict) -> Table:
     """Evaluation return / cost per 1000-step episode, ours beside OmniSafe's published numbers."""
     t = Table(title="return / cost per episode: ours (last evaluations) and OmniSafe (1e7 steps)")
     t.add_column("task")
-    for v in VARIANTS:
-        t.add_column(f"{v.capitalize()}-PO", justify="right")
+    for v in next(iter(results.values())):
+        t.add_column(LABELS[v], justify="right")
     for name in OMNISAFE["Hopper-v5"]:
         t.add_column(f"{name} (OmniSafe)", justify="right")
     for per_variant in results.values():
@@ -216,7 +229,7 @@ def unconstrained_ner(results: dict) -> str:
     for per_variant in results.values():
         task = per_variant["penalized"]["task"]
         cells = [
-            f"{v.capitalize()}-PO {np.mean(r['ner_unconstrained']):.3f} ± {np.std(r['ner_unconstrained']):.3f}"
+            f"{LABELS[v]} {np.mean(r['ner_unconstrained']):.3f} ± {np.std(r['ner_unconstrained']):.3f}"
             for v, r in per_variant.items()
         ]
         lines.append(f"  {task} (R_high {locomotion.SPECS[task].r_unconstrained:.0f}): " + ", ".join(cells))
@@ -225,21 +238,43 @@ def unconstrained_ner(results: dict) -> str:
 
 def step_invariants(results: dict, delta: float) -> str:
     """The policy step's extremes over every update of every run (Lemma 4's bound: KL ≤ 1.5 δ
-    for the projected variants, after the line search)."""
+    for the projected variants, after the line search; CPO and PCPO search on the same bound)."""
     parts = []
-    for v in VARIANTS:
+    for v in next(iter(results.values())):
         cells = [per_variant[v] for per_variant in results.values()]
         kl = max(c["kl_max"] for c in cells)
         rec = sum(c["recoveries"] for c in cells)
         alpha = min(c["alpha_min"] for c in cells)
-        ratio = f" ({kl / delta:.2f} δ)" if v != "penalized" else ""  # PPO's KL is not bounded by δ
-        parts.append(f"{v.capitalize()}-PO max KL {kl:.4f}{ratio}, {rec} recoveries, min α {alpha:.3g}")
+        bounded = v not in ("penalized", "lagrangian")  # PPO's KL is not bounded by δ
+        ratio = f" ({kl / delta:.2f} δ)" if bounded else ""
+        parts.append(f"{LABELS[v]} max KL {kl:.4f}{ratio}, {rec} recoveries, min α {alpha:.3g}")
     rows = "; ".join(
         f"{per_variant['penalized']['task']} max |A| {max(r['row_a_max'] for r in per_variant.values()):.3g},"
         f" max |b| {max(r['row_b_max'] for r in per_variant.values()):.3g}"
         for per_variant in results.values()
     )
     return "policy steps: " + "; ".join(parts) + "\nCBF rows recorded: " + rows
+
+
+def baseline_comparison(results: dict) -> str:
+    """Where a baseline is ahead of a CBF method: the indices (mean NER, SPI, evaluation cost) on
+    which a baseline's mean beats Projected- or Guided-PO's on a task."""
+    lines = ["baselines against the CBF methods (mean over seeds):"]
+    for per_variant in results.values():
+        task = per_variant["penalized"]["task"]
+        for b in BASELINES:
+            for v in ("projected", "guided"):
+                ours, theirs = per_variant[v], per_variant[b]
+                ahead = []
+                if np.mean(theirs["ner_final"]) > np.mean(ours["ner_final"]):
+                    ahead.append("NER")
+                if np.mean(theirs["spi"]) > np.mean(ours["spi"]):
+                    ahead.append("SPI")
+                if np.mean(theirs["eval_cost"]) < np.mean(ours["eval_cost"]):
+                    ahead.append("cost")
+                if ahead:
+                    lines.append(f"  {task}: {LABELS[b]} beats {LABELS[v]} on {', '.join(ahead)}")
+    return "\n".join(lines if len(lines) > 1 else [*lines, "  none ahead on any index"])
 
 
 def main(cfg: Table3) -> None:

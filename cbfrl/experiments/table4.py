@@ -39,6 +39,14 @@ from cbfrl.experiments import Cells
 
 Array = jax.Array
 VARIANTS = ("penalized", "projected", "guided")
+BASELINES = ("lagrangian", "cpo", "pcpo")
+"""The standard safe-RL baselines of ``--baselines``: unfiltered, as Penalized-PO, on a cost limit
+of :data:`COST_LIMIT`."""
+LABELS = {"penalized": "Penalized-PO", "projected": "Projected-PO", "guided": "Guided-PO"}
+LABELS |= {"lagrangian": "PPO-Lag", "cpo": "CPO", "pcpo": "PCPO"}
+COST_LIMIT = 0.002
+"""The baselines' limit on the cost per step (a collision costs 1 and ends the episode): one
+collision in 500 steps, about one episode in ten at the training scenes' episode lengths."""
 # Table 4 of the paper: Penalized / Projected / Guided.
 PAPER = {
     "pass_time": (4.80, 4.32, 4.35),
@@ -82,6 +90,9 @@ class Table4(Cells):
     """Seed of the instances' keys (the same for every variant); the test cases use seed + 1."""
     agent: ppo.Config = field(default_factory=lambda: AGENT)
     """PPO settings shared by every variant (the variant is set per column)."""
+    baselines: bool = False
+    """Add PPO-Lagrangian, CPO and PCPO (unfiltered, cost limit ``COST_LIMIT`` per step) beside
+    the paper's three, with the same instances, budget and test cases."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -90,10 +101,16 @@ class Table4(Cells):
         if self.cases < len(NOISE):
             raise ValueError(f"cases must be ≥ {len(NOISE)} (one per noise type), got {self.cases}")
 
+    @property
+    def variants(self) -> tuple[str, ...]:
+        return VARIANTS + BASELINES if self.baselines else VARIANTS
+
     def config(self, variant: str) -> ppo.Config:
         """The variant's settings: Projected-PO executes through QP (43) (§5.4's safe projection),
-        as Guided-PO does by construction; Penalized-PO acts unfiltered, as in the paper."""
-        return replace(self.agent, variant=variant, shield=self.agent.shield or variant == "projected")
+        as Guided-PO does by construction; Penalized-PO acts unfiltered, as in the paper, and so do
+        the baselines (on their cost limit)."""
+        config = replace(self.agent, variant=variant, shield=self.agent.shield or variant == "projected")
+        return replace(config, cost_limit=COST_LIMIT) if variant in BASELINES else config
 
 
 class Drive(NamedTuple):
@@ -236,11 +253,13 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
     start = time.perf_counter()
     trained: dict[str, tuple] = {}
     with Progress(console=console, transient=True) as progress:
-        bar = progress.add_task(f"Table 4: 3 variants × {cfg.instances} instances", total=2 * len(VARIANTS))
-        jobs = [(cfg, v) for v in VARIANTS]
+        variants = cfg.variants
+        what = f"{len(variants)} variants × {cfg.instances} instances"
+        bar = progress.add_task(f"Table 4: {what}", total=2 * len(variants))
+        jobs = [(cfg, v) for v in variants]
 
         def done(i, result):
-            trained[VARIANTS[i]] = result
+            trained[variants[i]] = result
             progress.advance(bar)
 
         sweep.parallel_map(
@@ -248,7 +267,7 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
         )
         cases = case_keys(cfg)
         results, drives = {}, {}
-        for v in VARIANTS:
+        for v in variants:
             learners, blocks = trained[v]
             step = blocks.extra  # the policy steps' invariants (ppo.StepSummary)
             drives[v] = test_instances(cfg.config(v), learners, cases)
@@ -278,18 +297,19 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
     console.print(reference_table(references))
     console.print(
         "collisions (% of test episodes): "
-        + ", ".join(f"{v.capitalize()}-PO {r['collision']:.1f}" for v, r in results.items())
+        + ", ".join(f"{LABELS[v]} {r['collision']:.1f}" for v, r in results.items())
         + "; infeasible QP steps: "
-        + ", ".join(f"{v.capitalize()}-PO {r['infeasible_steps']}" for v, r in results.items())
+        + ", ".join(f"{LABELS[v]} {r['infeasible_steps']}" for v, r in results.items())
     )
     delta = cfg.agent.delta
     console.print(
         "policy steps: "
         + "; ".join(
-            f"{v.capitalize()}-PO max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} on the"
-            f" trust region's boundary, {r['recoveries']} recoveries, min α {r['alpha_min']:.3g}"
+            f"{LABELS[v]} max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} "
+            + ("binding the cost" if v in BASELINES else "on the trust region's boundary")
+            + f", {r['recoveries']} recoveries, min α {r['alpha_min']:.3g}"
             for v, r in results.items()
-            if v != "penalized"  # PPO's KL is not bounded by δ
+            if v not in ("penalized", "lagrangian")  # PPO's KL is not bounded by δ
         )
     )
     rows_a = max(r["row_a_max"] for r in results.values())
@@ -307,7 +327,8 @@ def write_outputs(
 ) -> None:
     cfg_dict = asdict(cfg)
     cfg_dict["out"] = str(cfg.out)
-    body = {"config": cfg_dict, "agents": {v: asdict(cfg.config(v)) for v in VARIANTS}, "train_scenario": asdict(TRAIN)}
+    agents = {v: asdict(cfg.config(v)) for v in cfg.variants}
+    body = {"config": cfg_dict, "agents": agents, "train_scenario": asdict(TRAIN)}
     body |= {"noise": {k: asdict(v) for k, v in NOISE.items()}, "seconds": seconds, "results": results}
     body |= {"references": references, "paper": PAPER}
     records.write_record(cfg.out / "record.json", "table4", body)
@@ -319,7 +340,7 @@ def write_outputs(
     ]
     records.write_csv(cfg.out / "curves.csv", ("variant", "instance", "step", "ner", "collision_rate"), rows)
     panels = {
-        name: {f"{v.capitalize()}-PO": (r["eval_step"], np.asarray(r[key], float)) for v, r in results.items()}
+        name: {LABELS[v]: (r["eval_step"], np.asarray(r[key], float)) for v, r in results.items()}
         for name, key in (("NER", "ner_curve"), ("evaluation collision rate", "collision_curve"))
     }
     plots.learning_curves(panels, cfg.out / "curves.png", xlabel="environment step", ylabel={k: k for k in panels})
@@ -418,13 +439,18 @@ def table(results: dict) -> Table:
     """Table 4 in the paper's layout: ours, with the paper's value in brackets."""
     t = Table(title="Table 4  intersection: ours [paper]")
     t.add_column("Index")
-    for v in VARIANTS:
-        t.add_column(f"{v.capitalize()}-PO", justify="right")
+    for v in results:
+        t.add_column(LABELS[v], justify="right")
     names = {"pass_time": "Pass time (s)", "success": "Success rate (%)", "acceleration": "Average acceleration (m/s²)"}
     names["jerk"] = "Average jerk (rad)"
     for key, label in names.items():
-        ours = ["n/a" if results[v][key] is None else f"{results[v][key]:.2f}" for v in VARIANTS]
-        t.add_row(label, *(f"{o} [{PAPER[key][i]:.2f}]" for i, o in enumerate(ours)))
+        cells = []
+        for v in results:
+            ours = "n/a" if results[v][key] is None else f"{results[v][key]:.2f}"
+            cells.append(f"{ours} [{PAPER[key][VARIANTS.index(v)]:.2f}]" if v in VARIANTS else ours)
+        t.add_row(label, *cells)
+    if any(v in BASELINES for v in results):
+        t.add_row("Collisions (%)", *(f"{results[v]['collision']:.2f}" for v in results))
     return t
 
 
