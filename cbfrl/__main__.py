@@ -7,8 +7,6 @@ import sys
 
 import tyro
 
-from cbfrl import cache
-
 USAGE = """usage: cbfrl COMMAND ...
 
 commands:
@@ -33,11 +31,13 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--no-compilation-cache"]:
         argv = argv[1:]
-        os.environ[cache.ENV] = "off"  # (for the workers of a sweep too)
-    cache.enable()
+        os.environ["CBFRL_COMPILATION_CACHE"] = "off"  # (for the workers of a sweep too)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0
+    from cbfrl import cache
+
+    cache.enable()
     command, rest = argv[0], argv[1:]
     if command == "reproduce":
         from cbfrl.experiments import table1, table2, table3, table4

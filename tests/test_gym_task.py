@@ -116,7 +116,7 @@ def cartpole_spec() -> SafetySpec:
     return SafetySpec(violation=violation, r_low=20.0, r_high=500.0)
 
 
-def test_gym_envs_restore_keeps_the_episode_or_starts_it_again():
+def test_gym_envs_restore_keeps_the_episode_or_starts_it_again_and_the_time_limit_truncates():
     task = GymTask(my_gym_env.make, my_gym_env.spec)
     envs = task.make(2)
     first = envs.reset(0, 3)
@@ -130,6 +130,13 @@ def test_gym_envs_restore_keeps_the_episode_or_starts_it_again():
     assert fresh is not None and fresh.shape == first.shape
     assert other.restore(0, other.snapshot(0)) is None
     assert (task.horizon, task.obs_dim, task.rows, task.discrete) == (200, 2, 1, False)
+    # the env's time limit at the task's horizon is a truncation (the drivers bootstrap there); one
+    # before a longer horizon ends the episode as if terminated
+    for horizon, last in ((None, False), (300, True)):
+        envs = GymTask(my_gym_env.make, replace(my_gym_env.spec, horizon=horizon)).make(1)
+        envs.reset(0, 0)
+        ends = [envs.step(0, np.zeros(1))[2] for _ in range(200)]
+        assert not any(ends[:-1]) and ends[-1] == last
 
 
 class _NoLimit(gym.Env):

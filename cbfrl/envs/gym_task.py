@@ -186,6 +186,7 @@ class GymEnvs:
         if not self.horizon:
             raise ValueError(f"task {task.env_id!r}: the env has no time limit; give SafetySpec(horizon=...)")
         self._obs: list[Any] = [None] * n
+        self._t = [0] * n  # steps since the copy's reset
         # tokens of the episodes under way: a fresh nonce per instance, so no other process matches
         self._nonce, self._count = secrets.randbelow(2**31) + 1, 0
         self._tokens = np.zeros(n)
@@ -203,7 +204,7 @@ class GymEnvs:
 
     def reset(self, i: int, seed: int) -> np.ndarray:
         obs, _ = self.envs[i].reset(seed=int(seed))
-        self._obs[i] = obs
+        self._obs[i], self._t[i] = obs, 0
         self._count += 1
         self._tokens[i] = float(self._nonce * 2**20 + self._count % 2**20)
         return self._flat(obs)
@@ -231,8 +232,9 @@ class GymEnvs:
         return v
 
     def step(self, i: int, u) -> tuple[np.ndarray, float, bool, float]:
-        """``(observation, reward, terminated, cost)``. An episode the env itself truncates
-        before the task's horizon ends as if terminated (the drivers count the horizon)."""
+        """``(observation, reward, terminated, cost)``. The drivers end an episode at the task's
+        horizon themselves (a truncation, bootstrapped); one the env truncates before it ends as
+        if terminated."""
         action = int(u) if self.discrete else np.asarray(u, self._dtype)
         out = self.envs[i].step(action)
         if len(out) == 6:  # Safety-Gymnasium: (obs, reward, cost, terminated, truncated, info)
@@ -241,9 +243,11 @@ class GymEnvs:
             obs, reward, terminated, truncated, info = out
             cost = info.get("cost") if isinstance(info, dict) else None
         self._obs[i] = obs
+        self._t[i] += 1
+        early = truncated and self._t[i] < self.horizon
         if cost is None:
             cost = self.spec.cost(self._state(i)) if self.spec.cost is not None else 0.0
-        return self._flat(obs), float(reward), bool(terminated or truncated), float(cost)
+        return self._flat(obs), float(reward), bool(terminated or early), float(cost)
 
     def step_all(self, u_hat: np.ndarray, choose=None):
         """Every copy's rows at its clipped proposal, then each stepped at that proposal or at
