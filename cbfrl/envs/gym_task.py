@@ -249,7 +249,9 @@ class GymEnvs:
             cost = self.spec.cost(self._state(i)) if self.spec.cost is not None else 0.0
         return self._flat(obs), float(reward), bool(terminated or early), float(cost)
 
-    def step_all(self, u_hat: np.ndarray, choose=None):
+    def step_all(
+        self, u_hat: np.ndarray, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    ) -> tuple[np.ndarray, list[tuple[np.ndarray, float, bool, float]], np.ndarray, np.ndarray]:
         """Every copy's rows at its clipped proposal, then each stepped at that proposal or at
         ``choose(A, b)``."""
         clipped = np.clip(np.asarray(u_hat, np.float64), self.lo, self.hi)
