@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--no-compilation-cache"]:
         argv = argv[1:]
-        os.environ["CBFRL_COMPILATION_CACHE"] = "off"  # (for the workers of a sweep too)
+        os.environ["CBFRL_COMPILATION_CACHE"] = "off"  # (cache.ENV, for a sweep's workers too)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0

@@ -376,6 +376,8 @@ def _host_task_episodes(spec, policy: Policy, filtered: bool, draw: bool) -> Cal
 
 
 def _discrete_host_episodes(spec, envs, policy: Policy, filtered: bool) -> Callable[[int, bool], _Episode]:
+    from cbfrl.projection import safe_argmax
+
     def episode(seed: int, draw: bool) -> _Episode:
         ep = _Episode()
         obs = envs.reset(0, seed)
@@ -385,13 +387,10 @@ def _discrete_host_episodes(spec, envs, policy: Policy, filtered: bool) -> Calla
             q = policy.scores(obs)
             a = greedy = int(np.argmax(q))
             infeasible = False
-            if filtered:
+            if filtered:  # a⊥ (the least unsafe action, ties by q, when none is safe)
                 v = envs.violation(0)
-                safe = v <= 0
-                infeasible = not safe.any()
-                # a⊥: the best safe action, or the least unsafe one (ties by q) when none is safe
-                pool = safe if safe.any() else v <= v.min()
-                a = int(np.argmax(np.where(pool, q, -np.inf)))
+                pick = safe_argmax(q, v <= 0, v)
+                a, infeasible = int(pick.action), not bool(pick.feasible)
             obs, r, terminal, c = envs.step(0, a)
             ep.record(r, c, terminal or c > 0 or t + 1 == spec.horizon, a != greedy, infeasible)
             if draw:

@@ -10,6 +10,13 @@ import numpy as np
 from rich.table import Table
 
 CASES = ("(a)", "(b)", "(c)")
+PO_VARIANTS = ("penalized", "projected", "guided")
+"""The paper's policy-optimization columns (Tables 3 and 4)."""
+BASELINES = ("lagrangian", "cpo", "pcpo")
+"""The standard safe-RL baselines that ``--baselines`` adds beside them (same budgets and seeds)."""
+LABELS = {"penalized": "Penalized-PO", "projected": "Projected-PO", "guided": "Guided-PO"}
+LABELS |= {"lagrangian": "PPO-Lag", "cpo": "CPO", "pcpo": "PCPO"}
+"""Each PO variant's column header."""
 
 
 @dataclass(frozen=True)

@@ -23,13 +23,9 @@ from rich.table import Table
 from cbfrl import metrics, plots, records, report, runs, sweep
 from cbfrl.algos import ppo
 from cbfrl.envs import locomotion
-from cbfrl.experiments import CASES, Cells, curve_rows, ner_spi_table
+from cbfrl.experiments import BASELINES, CASES, LABELS, Cells, curve_rows, ner_spi_table
+from cbfrl.experiments import PO_VARIANTS as VARIANTS
 
-VARIANTS = ("penalized", "projected", "guided")
-BASELINES = ("lagrangian", "cpo", "pcpo")
-"""The standard safe-RL baselines of ``--baselines``, on the same budgets, seeds and costs."""
-LABELS = {"penalized": "Penalized-PO", "projected": "Projected-PO", "guided": "Guided-PO"}
-LABELS |= {"lagrangian": "PPO-Lag", "cpo": "CPO", "pcpo": "PCPO"}
 TASKS = ("Hopper-v5", "HalfCheetah-v5", "Ant-v5")
 # Table 3 of the paper: NER mean ± std, SPI; Hopper, HalfCheetah, Ant.
 PAPER = {

@@ -35,18 +35,14 @@ from rich.table import Table
 from cbfrl import plots, records, sweep
 from cbfrl.algos import ppo, ppo_jax
 from cbfrl.envs import intersection
-from cbfrl.experiments import Cells
+from cbfrl.experiments import BASELINES, LABELS, Cells
+from cbfrl.experiments import PO_VARIANTS as VARIANTS
 
 Array = jax.Array
-VARIANTS = ("penalized", "projected", "guided")
-BASELINES = ("lagrangian", "cpo", "pcpo")
-"""The standard safe-RL baselines of ``--baselines``: unfiltered, as Penalized-PO, on a cost limit
-of :data:`COST_LIMIT`."""
-LABELS = {"penalized": "Penalized-PO", "projected": "Projected-PO", "guided": "Guided-PO"}
-LABELS |= {"lagrangian": "PPO-Lag", "cpo": "CPO", "pcpo": "PCPO"}
 COST_LIMIT = 0.002
-"""The baselines' limit on the cost per step (a collision costs 1 and ends the episode): one
-collision in 500 steps, about one episode in ten at the training scenes' episode lengths."""
+"""The baselines' limit on the cost per step (they act unfiltered, as Penalized-PO; a collision
+costs 1 and ends the episode): one collision in 500 steps, about one episode in ten at the
+training scenes' episode lengths."""
 # Table 4 of the paper: Penalized / Projected / Guided.
 PAPER = {
     "pass_time": (4.80, 4.32, 4.35),
