@@ -19,10 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -30,7 +27,7 @@ import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cbfrl import cache
+from benchmarks import isolated
 from cbfrl.algos import dqn
 from cbfrl.envs import control
 
@@ -95,22 +92,16 @@ def main() -> None:
         parser.error("--steps and --rounds must be positive")
     cfg = dqn.Config(variant="vanilla", total_steps=args.steps, eval_every=args.steps)
     if args.ours_only:
-        if not cache.enable():
-            raise SystemExit("a JAX compilation cache is already set (JAX_COMPILATION_CACHE_DIR): unset it")
+        isolated.enable_in_child()
         print(json.dumps(ours(cfg, args.seed)))
         return
     print(f"CartPole-v1, {args.steps} steps, seed {args.seed}, settings: {cfg}")
     print(f"{'':42s} {'env steps/s':>12s} {'final return':>13s} {'compile s':>10s} {'vs SB3':>7s}")
     for r in range(args.rounds):
         # each of ours in a process of its own, on a cache that starts empty in every round
-        env = {**os.environ, cache.ENV: tempfile.mkdtemp(prefix="cbfrl-bench-xla-")}
-        cmd = [sys.executable, __file__, "--ours-only", "--steps", str(args.steps), "--seed", str(args.seed)]
-
-        def own_process():
-            done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)  # noqa: B023
-            return tuple(json.loads(done.stdout.strip().splitlines()[-1]))
-
-        cold, warm, theirs = own_process(), own_process(), sb3(cfg, args.seed)
+        folder, flags = isolated.fresh_cache(), ["--ours-only", "--steps", str(args.steps), "--seed", str(args.seed)]
+        cold, warm = (isolated.run(__file__, flags, folder) for _ in range(2))
+        theirs = sb3(cfg, args.seed)
         for name, (rate, ret, comp) in (("cbfrl, cold cache", cold), ("cbfrl, warm cache", warm)):
             print(f"{name + f' (round {r + 1})':42s} {rate:12.0f} {ret:13.1f} {comp:10.2f} {rate / theirs[0]:6.1f}x")
         print(f"{f'Stable-Baselines3 DQN, 1 thread (round {r + 1})':42s} {theirs[0]:12.0f} {theirs[1]:13.1f}")

@@ -12,13 +12,17 @@ every step: finite differences of the engine's step over the input, and a batche
 projection). Reported: environment steps per second, wall clock from the start of training to its
 end (ours including tracing and compilation, and one deterministic evaluation episode at the end;
 SB3 with torch on 1 thread), and the training episodes' mean return and cost per 1000 steps. The
-four runs repeat in ``--rounds`` interleaved rounds, and each ratio is taken within a round. The
-default budget is Hopper's in ``cbfrl reproduce table3`` (204,800 steps, about 10 minutes a round
-here); at a quarter of it our one-time compilation (about 5 s) is some 15 % of a run."""
+runs repeat in ``--rounds`` interleaved rounds, and each ratio is taken within a round. Each of
+ours runs twice per round, each time in a process of its own on a compilation cache that starts
+empty in the round: cold (it compiles and fills the cache) and warm (the programs read back, as
+the next ``cbfrl`` command of the same settings reads them). The default budget is Hopper's in
+``cbfrl reproduce table3`` (204,800 steps; a round of the default runs takes about 12 minutes
+here)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import replace
@@ -29,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks import isolated
 from cbfrl.algos import ppo, ppo_host
 from cbfrl.envs import locomotion
 
@@ -95,42 +100,58 @@ def sb3(cfg: ppo.Config, seed: int, n_envs: int) -> tuple[float, float, float]:
     return steps / seconds, float(np.mean(tally.returns)) if tally.returns else float("nan"), 1000 * tally.cost / steps
 
 
+OURS = {
+    "penalized": ("cbfrl Penalized-PO (no shield)", {"variant": "penalized"}),
+    "projected-shield": ("cbfrl Projected-PO + shield", {"variant": "projected", "shield": True}),
+    "lagrangian": ("cbfrl PPO-Lagrangian", {"variant": "lagrangian"}),
+    "cpo": ("cbfrl CPO", {"variant": "cpo"}),
+    "pcpo": ("cbfrl PCPO", {"variant": "pcpo"}),
+}
+"""Our runs: the name a ``--ours-only`` process is given, its label and its config."""
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=204_800)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", type=int, default=1, help="interleaved rounds of all the runs")
     parser.add_argument("--baselines", action="store_true", help="also time PPO-Lagrangian, CPO and PCPO")
+    parser.add_argument("--ours-only", choices=list(OURS), help=argparse.SUPPRESS)  # (one cold or warm run)
     args = parser.parse_args()
     if args.steps < 1 or args.rounds < 1:
         parser.error("--steps and --rounds must be positive")
     base = ppo.Config(n_envs=8, n_steps=256, minibatches=32, epochs=10, eval_episodes=1)
     iterations = max(1, args.steps // base.batch)
     base = replace(base, iterations=iterations, eval_every=iterations)
-    runs = {
-        "cbfrl Penalized-PO (no shield)": lambda: ours(replace(base, variant="penalized"), args.seed),
-        "cbfrl Projected-PO + shield": lambda: ours(replace(base, variant="projected", shield=True), args.seed),
-    }
-    if args.baselines:
-        for variant, name in (("lagrangian", "PPO-Lagrangian"), ("cpo", "CPO"), ("pcpo", "PCPO")):
-            runs[f"cbfrl {name}"] = lambda v=variant: ours(replace(base, variant=v), args.seed)
-    ours_names = list(runs)
-    runs["Stable-Baselines3 PPO, 8 envs (no safety)"] = lambda: sb3(base, args.seed, 8)
-    runs["Stable-Baselines3 PPO, 1 env (no safety)"] = lambda: sb3(base, args.seed, 1)
+    if args.ours_only:
+        isolated.enable_in_child()
+        print(json.dumps(ours(replace(base, **OURS[args.ours_only][1]), args.seed)))
+        return
+    names = list(OURS) if args.baselines else ["penalized", "projected-shield"]
+    flags = ["--steps", str(args.steps), "--seed", str(args.seed)]
+    layouts = {"Stable-Baselines3 PPO, 8 envs (no safety)": 8, "Stable-Baselines3 PPO, 1 env (no safety)": 1}
     # this machine's speed drifts by tens of percent over minutes: the runs alternate, and each
     # round's ratios are taken between runs made minutes apart, never across rounds
-    rounds = [{name: run() for name, run in runs.items()} for _ in range(args.rounds)]
+    rounds = []
+    for _ in range(args.rounds):
+        folder, r = isolated.fresh_cache(), {}  # a cache that starts empty in every round
+        for name in names:
+            label = OURS[name][0]
+            for state in ("cold", "warm"):  # the first process fills the cache, the second reads it
+                r[f"{label}, {state} cache"] = tuple(isolated.run(__file__, [*flags, "--ours-only", name], folder))
+        for label, n_envs in layouts.items():
+            r[label] = sb3(base, args.seed, n_envs)
+        rounds.append(r)
     print(f"Hopper-v5, {iterations * base.batch} steps, seed {args.seed}, velocity limit {SPEC.v_max} m/s")
-    print(f"{'':44s} {'env steps/s (each round)':>26s} {'train return':>13s} {'cost/1000':>10s}")
-    for name in runs:
-        rates = " ".join(f"{r[name][0]:6.0f}" for r in rounds)
-        _, ret, cost = rounds[0][name]
-        print(f"{name:44s} {rates:>26s} {ret:13.1f} {cost:10.1f}")
-    sb3_names = [n for n in runs if n not in ours_names]
-    for name in ours_names:
-        ratios = [r[name][0] / max(r[n][0] for n in sb3_names) for r in rounds]
+    print(f"{'':50s} {'env steps/s (each round)':>26s} {'train return':>13s} {'cost/1000':>10s}")
+    for label in rounds[0]:
+        rates = " ".join(f"{r[label][0]:6.0f}" for r in rounds)
+        _, ret, cost = rounds[0][label]
+        print(f"{label:50s} {rates:>26s} {ret:13.1f} {cost:10.1f}")
+    for label in (x for x in rounds[0] if x not in layouts):
+        ratios = [r[label][0] / max(r[x][0] for x in layouts) for r in rounds]
         per_round = " ".join(f"{x:.2f}x" for x in ratios)
-        print(f"{name} / SB3 (faster layout), per round: {per_round}; median {np.median(ratios):.2f}x")
+        print(f"{label} / SB3 (faster layout), per round: {per_round}; median {np.median(ratios):.2f}x")
 
 
 if __name__ == "__main__":

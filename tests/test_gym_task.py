@@ -7,14 +7,16 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import ClassVar
 
 import gymnasium as gym
+import jax
 import numpy as np
 import pytest
 
 import cbfrl
 from cbfrl import runs
-from cbfrl.algos import dqn, ppo
+from cbfrl.algos import dqn, ppo, ppo_host
 from cbfrl.envs.gym_task import GymTask, SafetySpec
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -177,3 +179,49 @@ def test_bad_gymnasium_tasks_are_named(tmp_path):
 
 def empty_spec() -> SafetySpec:
     return SafetySpec()
+
+
+class Countdown(gym.Env):
+    """Episodes as long as their reset seed says (3 + seed % 7 steps), 1 reward a step and a cost
+    on every third step: what an evaluation must count, whatever the policy does."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    made: ClassVar[list["Countdown"]] = []
+
+    def __init__(self):
+        self.seeds: list[int] = []
+        Countdown.made.append(self)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.seeds.append(seed)
+        self.t, self.length = 0, 3 + seed % 7
+        return np.zeros(1, np.float32), {}
+
+    def step(self, u):
+        self.t += 1
+        return np.array([self.t], np.float32), 1.0, self.t >= self.length, False, {"cost": float(self.t % 3 == 0)}
+
+
+@pytest.mark.parametrize("variant", ["penalized", "guided"])
+def test_evaluation_episodes_run_side_by_side_each_counted_once(variant):
+    """The host driver's evaluation steps its episodes together and an env whose episode ended
+    steps on unrecorded: the return, cost and share of costly steps are those of each env's first
+    episode (unfiltered and filtered)."""
+    rows = lambda state, u: (np.zeros((1, 1)), np.ones(1))  # noqa: E731 (every input safe)
+    task = GymTask(Countdown, SafetySpec(rows=rows, horizon=20))
+    config = replace(PPO, variant=variant, iterations=1, eval_every=1, n_steps=16, eval_episodes=4)
+    assert task.rows == 1  # (its probe copy is built now)
+    Countdown.made.clear()
+    block = ppo_host.make_block(config, task)
+    assert len(Countdown.made) == config.n_envs + 4  # the training copies, then the evaluation's
+    evaluation = Countdown.made[config.n_envs :]
+    key = jax.random.key(0)
+    _, out = block(ppo_host.init(config, task, key), next(iter(ppo.block_keys(config, key))))
+    lengths = np.array([3 + env.seeds[0] % 7 for env in evaluation])
+    assert len(set(lengths)) > 1  # episodes of different lengths
+    costs = lengths // 3
+    np.testing.assert_allclose(out.eval.ret, lengths.mean())
+    np.testing.assert_allclose(out.eval.cost, costs.mean())
+    np.testing.assert_allclose(out.eval.violation_rate, costs.sum() / lengths.sum())

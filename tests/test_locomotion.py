@@ -193,6 +193,18 @@ def test_env_snapshot_restores_exactly():
         assert (r1, t1, c1) == (r2, t2, c2)
 
 
+def test_halfcheetah_builds_without_mujoco_deprecation_noise(tmp_path, monkeypatch, capfd):
+    """Gymnasium's HalfCheetah asset uses a deprecated attribute; MuJoCo's default handler would
+    print it per env and append it to MUJOCO_LOG.TXT in the working directory."""
+    monkeypatch.chdir(tmp_path)
+    previous = mujoco.get_mju_user_warning()
+    envs = locomotion.SPECS["HalfCheetah-v5"].make(2)
+    assert len(envs) == 2
+    assert "settotalmass" not in capfd.readouterr().out
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is previous  # the handler is put back
+
+
 def test_spec_checks():
     with pytest.raises(ValueError, match="margin"):
         replace(locomotion.SPECS["Hopper-v5"], margin=1.0)
@@ -290,6 +302,8 @@ def test_table3_budgets():
     # --baselines: PPO-Lag, CPO and PCPO on the same budgets, seeds and (unshielded) cost limit
     both = table3.Table3(baselines=True).cells()
     assert len(both) == 54 and {c.variant for c in both} == set(table3.VARIANTS + table3.BASELINES)
+    kinds = [(c.config.filtered, c.config.needs_rows) for c in both]
+    assert kinds == sorted(kinds, reverse=True) and kinds[0] == (True, True)  # the slowest cells first
     for c in both:
         if c.variant in table3.BASELINES:
             twin = default.config(c.env, "guided")

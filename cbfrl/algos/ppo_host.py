@@ -124,7 +124,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
     if config.filter_refine:
         raise ValueError("filter_refine is for JAX-native tasks: a host task's rows come from probes at the proposal")
     _host_kind(config, spec)
-    envs, eval_envs = spec.make(config.n_envs), spec.make(1)
+    envs, eval_envs = spec.make(config.n_envs), spec.make(config.eval_episodes)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
     act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
@@ -132,11 +132,12 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
     cbf_filter = jax.jit(lambda u_pre, A, b: _joined(ppo.filter_input(config, u_pre, A, b, lo, hi)))
     update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key, lo, hi))
 
-    def stepped(envs_: HostEnvs, u_pre: np.ndarray):
+    def stepped(envs_: HostEnvs, u_pre: np.ndarray, rows: bool = True):
         """Step every env at its clipped proposal, filtered when the config says, recording the
-        rows there: ``(u, [(obs, reward, terminal, cost)], feasible, A, b)``."""
+        rows there (when the config needs them and ``rows``): ``(u, [(obs, reward, terminal,
+        cost)], feasible, A, b)``."""
         feasible = np.ones(len(envs_), bool)
-        if not m:
+        if not (m and rows):
             u = np.clip(u_pre, lo, hi)
             none = np.zeros((len(envs_), 0, d))
             return u, [envs_.step(i, u[i]) for i in range(len(envs_))], feasible, none, none[..., 0]
@@ -200,21 +201,27 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
         return c, stats, float(rec["cost"].sum()), jax.device_get(step)
 
     def evaluate(learner: ppo.Learner, key: Array) -> tuple[float, float, float]:
-        """Deterministic episodes (filtered when the config says): mean return, the share of
-        steps with cost, and the mean cost per episode."""
-        rets, costs, steps = [], [], 0
+        """``eval_episodes`` deterministic episodes side by side, one env each (filtered when the
+        config says; without the rows' probes when it does not: Projected-PO's rows serve only
+        its update): the mean return, the share of steps with cost, and the mean cost per
+        episode. An env whose episode has ended is reset and stepped on unrecorded until the
+        last one ends, so that every call has the same shapes (one program each)."""
         learner = _acting(learner)
-        for seed in _seeds(key, (config.eval_episodes,)):
-            obs, ret, cost = eval_envs.reset(0, seed), 0.0, 0.0
-            for _ in range(spec.horizon):
-                u_pre = np.asarray(act_mean(learner, obs[None]), np.float64)
-                _, ((obs, r, terminal, c),), *_ = stepped(eval_envs, u_pre)
-                ret, cost, steps = ret + r, cost + c, steps + 1
-                if terminal:
-                    break
-            rets.append(ret)
-            costs.append(cost)
-        return float(np.mean(rets)), float(np.sum(costs)) / steps, float(np.mean(costs))
+        e = config.eval_episodes
+        seeds = _seeds(key, (e,))
+        obs = np.stack([eval_envs.reset(i, s) for i, s in enumerate(seeds)])
+        ret, cost, steps, live = np.zeros(e), np.zeros(e), 0, np.ones(e, bool)
+        for _ in range(spec.horizon):
+            u_pre = np.asarray(act_mean(learner, obs), np.float64)
+            _, out, *_ = stepped(eval_envs, u_pre, rows=config.filtered)
+            for i, (o, r, terminal, c) in enumerate(out):
+                if live[i]:
+                    ret[i], cost[i], steps = ret[i] + r, cost[i] + c, steps + 1
+                    live[i] = not terminal
+                obs[i] = eval_envs.reset(i, seeds[i]) if terminal else o
+            if not live.any():
+                break
+        return float(np.mean(ret)), float(np.sum(cost)) / steps, float(np.mean(cost))
 
     def block(c: Carry, key: Array) -> tuple[Carry, base.Block]:
         for i in range(n):  # the carry is the truth: a resumed run continues exactly

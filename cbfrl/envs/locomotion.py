@@ -31,9 +31,12 @@ tightened by a margin for the model's error, is then
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
-from collections.abc import Callable
+import threading
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Literal
 
@@ -112,6 +115,30 @@ SPECS: dict[str, Spec] = {
 }
 """The locomotion tasks ``cbfrl train ppo`` and ``cbfrl reproduce table3`` know."""
 
+_WARNING_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def quiet_deprecations() -> Iterator[None]:
+    """Within the block, MuJoCo's deprecation warnings are dropped and its other warnings become
+    Python ``RuntimeWarning``s. Gymnasium's HalfCheetah asset uses the deprecated ``settotalmass``,
+    and MuJoCo's default handler prints that for every env built and appends it to a
+    ``MUJOCO_LOG.TXT`` in the working directory: 27 lines per Table 3 cell, nothing the user can
+    act on. The previous handler is put back on leaving (the lock keeps threads from interleaving)."""
+
+    def handler(message: str) -> None:
+        if "deprecated" not in message:
+            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+    with _WARNING_LOCK:
+        previous = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(handler)
+        try:
+            yield
+        finally:
+            mujoco.set_mju_user_warning(previous)
+
+
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 _PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel, act, ...]: qpos[0] at index 1
 
@@ -132,7 +159,8 @@ class VelocityEnvs:
         if threads < 1:
             raise ValueError(f"need threads ≥ 1, got {threads}")
         self.spec = spec
-        self.envs = [gym.make(spec.env_id).unwrapped for _ in range(n)]
+        with quiet_deprecations():
+            self.envs = [gym.make(spec.env_id).unwrapped for _ in range(n)]
         self.model = self.envs[0].model
         self._probe = mujoco.MjData(self.model)
         self._fd_model = self.model  # the model the Jacobian's probes step

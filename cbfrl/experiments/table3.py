@@ -108,12 +108,17 @@ class Table3(Cells):
         return replace(self.agent, variant=variant, iterations=iterations)
 
     def cells(self) -> list[runs.Run]:
-        return [
+        """Every (task, variant, seed) run, the slowest kinds first: the filtered variants (the
+        rows' probes, the filter and re-steps at every step), then Projected-PO (the probes),
+        then the rest. Workers take cells in this order, so the short unfiltered runs fill the
+        end instead of one long run finishing alone."""
+        cells = [
             runs.Run("ppo", task, s, self.config(task, v), self.out / "runs" / f"ppo-{task}-{v}-s{s}")
             for task in self.tasks
             for v in self.variants
             for s in range(self.seed, self.seed + self.n_seeds)
         ]
+        return sorted(cells, key=lambda r: (not r.config.filtered, not r.config.needs_rows))
 
 
 def run(cfg: Table3, console: Console | None = None) -> dict:
@@ -165,7 +170,9 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
             }
     seconds = time.perf_counter() - start
     write_outputs(cfg, results, seconds)
-    console.print(table(results))
+    console.print(table(results, VARIANTS))
+    if cfg.baselines:  # their own table: nine columns do not fit a terminal's width
+        console.print(table(results, BASELINES, "Table 3's baselines, the same budgets and seeds"))
     console.print(omnisafe_table(results))
     console.print(unconstrained_ner(results))
     console.print(step_invariants(results, cfg.agent.delta))
@@ -197,25 +204,25 @@ def write_outputs(cfg: Table3, results: dict, seconds: float) -> None:
     plots.learning_curves(panels, cfg.out / "figure3.png", xlabel="environment step", ylabel=labels, title="Figure 3")
 
 
-def table(results: dict) -> Table:
-    """Table 3 in the paper's layout: ours, with the paper's value in brackets."""
-    variants = next(iter(results.values())).keys()
-    return ner_spi_table("Table 3  PO: ours [paper]", results, PAPER, {v: LABELS[v] for v in variants})
+def table(results: dict, variants: tuple[str, ...] = VARIANTS, title: str = "Table 3  PO: ours [paper]") -> Table:
+    """Table 3 in the paper's layout for ``variants``: ours, with the paper's value in brackets."""
+    return ner_spi_table(title, results, PAPER, {v: LABELS[v] for v in variants})
 
 
 def omnisafe_table(results: dict) -> Table:
-    """Evaluation return / cost per 1000-step episode, ours beside OmniSafe's published numbers."""
+    """Evaluation return / cost per 1000-step episode, ours beside OmniSafe's published numbers:
+    a row per method (ours, then OmniSafe's), a column per task."""
     t = Table(title="return / cost per episode: ours (last evaluations) and OmniSafe (1e7 steps)")
-    t.add_column("task")
+    t.add_column("method")
+    tasks = [per_variant["penalized"]["task"] for per_variant in results.values()]
+    for task in tasks:
+        t.add_column(task, justify="right")
     for v in next(iter(results.values())):
-        t.add_column(LABELS[v], justify="right")
+        cells = [results[case][v] for case in results]
+        t.add_row(LABELS[v], *(f"{np.mean(r['eval_return']):.0f} / {np.mean(r['eval_cost']):.1f}" for r in cells))
     for name in OMNISAFE["Hopper-v5"]:
-        t.add_column(f"{name} (OmniSafe)", justify="right")
-    for per_variant in results.values():
-        task = per_variant["penalized"]["task"]
-        ours = [f"{np.mean(r['eval_return']):.0f} / {np.mean(r['eval_cost']):.1f}" for r in per_variant.values()]
-        theirs = [f"{r:.0f} / {c:.1f}" for r, c in OMNISAFE[task].values()]
-        t.add_row(task, *ours, *theirs)
+        published = (OMNISAFE[task][name] for task in tasks)
+        t.add_row(f"{name} (OmniSafe)", *(f"{ret:.0f} / {cost:.1f}" for ret, cost in published))
     return t
 
 
