@@ -214,29 +214,31 @@ def line_search(
     _check_search(shrink, max_backtracks, kl_slack)
     surr0, cond0 = surrogate(theta), condition(theta)
 
-    def measure(alpha):
+    def accept(alpha):
         t = theta + alpha * step
         k, gain, cond = kl(t), surrogate(t) - surr0, condition(t)
         better = cond > cond0
         ok = (k <= kl_slack * delta) & jnp.where(recovering, better, (gain >= 0) | better)
         return ok, k, gain, cond
 
-    def go_on(c):
-        i, ok = c[0], c[1]
-        return ~ok & (i <= max_backtracks)
+    return _backtrack(step, accept, shrink, max_backtracks, cond0)
+
+
+def _backtrack(step: Array, accept: Callable, shrink: float, max_backtracks: int, third0: Array) -> LineSearch:
+    """The loop both line searches share: the first α in ``1, shrink, …`` (at most
+    ``max_backtracks`` shrinks) for which ``accept(α) -> (ok, kl, gain, third)`` says ok. None
+    accepted: α = 0, and θᵏ's own values (KL 0, gain 0, ``third0``)."""
 
     def body(c):
         i = c[0]
         alpha = shrink ** i.astype(step.dtype)
-        ok, k, gain, cond = measure(alpha)
-        return i + 1, ok, jnp.where(ok, alpha, 0.0), k, gain, cond
+        ok, k, gain, third = accept(alpha)
+        return i + 1, ok, jnp.where(ok, alpha, 0.0), k, gain, third
 
     zero = jnp.zeros((), step.dtype)
-    i, ok, alpha, k, gain, cond = lax.while_loop(
-        go_on, body, (jnp.zeros((), jnp.int32), jnp.array(False), zero, zero, zero, cond0)
-    )
-    # none accepted: report θᵏ itself
-    return LineSearch(alpha, jnp.where(ok, k, 0.0), jnp.where(ok, gain, 0.0), jnp.where(ok, cond, cond0), i - ok)
+    init = (jnp.zeros((), jnp.int32), jnp.array(False), zero, zero, zero, third0)
+    i, ok, alpha, k, gain, third = lax.while_loop(lambda c: ~c[1] & (c[0] <= max_backtracks), body, init)
+    return LineSearch(alpha, jnp.where(ok, k, 0.0), jnp.where(ok, gain, 0.0), jnp.where(ok, third, third0), i - ok)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -379,15 +381,10 @@ def cost_line_search(
     surr0, cost0 = surrogate(theta), cost(theta)
     allowed = jnp.maximum(-c, 0.0)
 
-    def body(carry):
-        i = carry[0]
-        alpha = shrink ** i.astype(step.dtype)
+    def accept(alpha):
         t = theta + alpha * step
         k, gain, rise = kl(t), surrogate(t) - surr0, cost(t) - cost0
         ok = (k <= kl_slack * delta) & (rise <= allowed) & (recovering | (gain >= 0))
-        return i + 1, ok, jnp.where(ok, alpha, 0.0), k, gain, rise
+        return ok, k, gain, rise
 
-    zero = jnp.zeros((), step.dtype)
-    init = (jnp.zeros((), jnp.int32), jnp.array(False), zero, zero, zero, zero)
-    i, ok, alpha, k, gain, rise = lax.while_loop(lambda c_: ~c_[1] & (c_[0] <= max_backtracks), body, init)
-    return LineSearch(alpha, jnp.where(ok, k, 0.0), jnp.where(ok, gain, 0.0), jnp.where(ok, rise, 0.0), i - ok)
+    return _backtrack(step, accept, shrink, max_backtracks, jnp.zeros((), step.dtype))
