@@ -10,6 +10,7 @@ Each cell is a deterministic function of its run, so every backend gives the sam
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing
 import os
@@ -48,6 +49,8 @@ def parallel_map(
         raise ValueError(f"backend must be process, ray or thread, got {backend!r}")
     if workers < 1:
         raise ValueError(f"workers must be ≥ 1, got {workers}")
+    if backend != "thread":
+        fn = functools.partial(_with_engine_threads, fn, _engine_share(workers, ray=backend == "ray"))
     if backend == "ray":
         return _ray_map(fn, items, workers, ray_address, on_done)
     results: list[Any] = [None] * len(items)
@@ -64,6 +67,25 @@ def parallel_map(
             if on_done:
                 on_done(i, results[i])
     return results
+
+
+def _engine_share(workers: int, ray: bool) -> str | None:
+    """Threads for each worker's MuJoCo engine (``CBFRL_MUJOCO_THREADS``) where the user has not
+    set it and the default would oversubscribe: this machine's CPUs shared among the local workers,
+    one for a Ray task (it holds one CPU). Workers side by side, each stepping in every CPU, would
+    only contend. None: the default."""
+    if "CBFRL_MUJOCO_THREADS" in os.environ:
+        return os.environ["CBFRL_MUJOCO_THREADS"]
+    if ray:
+        return "1"
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return str(max(1, cpus // workers)) if cpus // workers < 2 else None
+
+
+def _with_engine_threads(fn: Callable[[T], R], threads: str | None, x: T) -> R:
+    if threads is not None:
+        os.environ["CBFRL_MUJOCO_THREADS"] = threads
+    return fn(x)
 
 
 def _ray_map(fn, items, workers: int, address: str | None, on_done) -> list:

@@ -1,4 +1,4 @@
-"""Helpers for the tests that stop a training process mid-run."""
+"""Helpers for the tests that stop a training process mid-run, and for the worker processes."""
 
 import signal
 import subprocess
@@ -27,3 +27,10 @@ def interrupt_after_rows(proc: subprocess.Popen, rows: Path, n: int, timeout: fl
     """SIGINT (Ctrl-C) ``proc`` once ``rows`` has ``n`` lines."""
     _wait_for_rows(proc, rows, n, timeout)
     proc.send_signal(signal.SIGINT)
+
+
+def engine_threads(_) -> int:
+    """In a worker process: the threads its MuJoCo envs would step in."""
+    from cbfrl.envs import locomotion
+
+    return locomotion.default_threads()

@@ -104,8 +104,8 @@ def test_projected_inputs_keep_the_velocity_under_the_limit(task):
     assert below >= BELOW_LIMIT[task] * tested
 
 
-def _scattered(spec: locomotion.Spec, n: int) -> locomotion.VelocityEnvs:
-    envs = locomotion.VelocityEnvs(spec, n)
+def _scattered(spec: locomotion.Spec, n: int, threads: int | None = None) -> locomotion.VelocityEnvs:
+    envs = locomotion.VelocityEnvs(spec, n, threads=threads)
     rng = np.random.default_rng(0)
     for i in range(n):
         envs.reset(i, i)
@@ -149,15 +149,99 @@ def test_step_all_has_the_rows_of_each_copy_and_re_steps_what_the_filter_changed
         envs.step_all(u_pre[:2])
 
 
-def test_step_all_in_two_threads_gives_the_same_rows():
-    spec = locomotion.SPECS["HalfCheetah-v5"]
-    one, two = _scattered(spec, 3), locomotion.VelocityEnvs(spec, 3, threads=2)
+@pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])
+def test_step_all_in_two_threads_gives_the_same_rows_and_steps(task):
+    """Each thread probes and steps its share of the copies; nothing depends on the split."""
+    spec = locomotion.SPECS[task]
+    one, two = _scattered(spec, 3, threads=1), locomotion.VelocityEnvs(spec, 3, threads=2)
     for i in range(3):
         two.restore(i, one.snapshot(i))
     u = np.random.default_rng(2).uniform(one.lo, one.hi, size=(3, one.act_dim))
-    (_, _, A1, b1), (_, _, A2, b2) = one.step_all(u), two.step_all(u)
+    other = np.random.default_rng(3).uniform(one.lo, one.hi, size=(3, one.act_dim))
+
+    def changed(A, b):  # the filter changes copy 1's input
+        return np.where(np.arange(3)[:, None] == 1, other, np.clip(u, one.lo, one.hi))
+
+    (u1, out1, A1, b1), (u2, out2, A2, b2) = one.step_all(u, changed), two.step_all(u, changed)
     np.testing.assert_array_equal(A1, A2)
     np.testing.assert_array_equal(b1, b2)
+    np.testing.assert_array_equal(u1, u2)
+    for (o1, *rest1), (o2, *rest2) in zip(out1, out2, strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        assert rest1 == rest2
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("task", TASKS)
+def test_batched_step_is_gymnasiums_own_step_bit_for_bit(task, threads):
+    """The copies step together (their engines in threads, one array readout) and each gets
+    exactly what its Gymnasium env's own step gives, through falls and resets."""
+    import gymnasium as gym
+
+    envs = locomotion.VelocityEnvs(locomotion.SPECS[task], 3, threads=threads)
+    assert envs._readout is not None
+    refs = [gym.make(task).unwrapped for _ in range(3)]
+    rng, ends = np.random.default_rng(4), 0
+    for i in range(3):
+        envs.reset(i, i)
+        refs[i].reset(seed=i)
+    for k in range(150):
+        u = rng.uniform(1.2 * envs.lo, 1.2 * envs.hi, size=(3, envs.act_dim))
+        executed, out, A, _ = envs.step_all(u, rows=False)
+        np.testing.assert_array_equal(executed, np.clip(u, envs.lo, envs.hi))
+        assert A.shape == (3, 0, envs.act_dim)
+        for i in range(3):
+            obs, reward, terminated, _, info = refs[i].step(executed[i])
+            speed = math.hypot(info["x_velocity"], info["y_velocity"]) if task == "Ant-v5" else info["x_velocity"]
+            np.testing.assert_array_equal(out[i][0], obs)
+            assert out[i][1:] == (reward, terminated, float(speed > envs.spec.v_max))
+            assert envs.velocity[i] == speed
+            if terminated:
+                ends += 1
+                envs.reset(i, 100 + k)
+                refs[i].reset(seed=100 + k)
+    assert ends > 0 or task == "HalfCheetah-v5"  # the random inputs make Hopper and Ant fall
+
+
+def test_a_readout_that_disagrees_with_gymnasium_falls_back_to_its_step(monkeypatch):
+    """A Gymnasium release whose step the batched formulas no longer reproduce is detected when
+    the envs are built: a warning, and every step goes through Gymnasium's own."""
+    import gymnasium as gym
+
+    real = locomotion._readout
+
+    def off_by_one(env):
+        readout = real(env)
+
+        def formulas(*args):
+            obs, reward, terminated = readout.formulas(*args)
+            return obs, reward + 1.0, terminated
+
+        return locomotion._Readout(formulas, readout.contacts)
+
+    monkeypatch.setattr(locomotion, "_readout", off_by_one)
+    monkeypatch.setattr(locomotion, "_AGREES", {})
+    with pytest.warns(RuntimeWarning, match="differs from cbfrl's batched formulas"):
+        envs = locomotion.VelocityEnvs(locomotion.SPECS["HalfCheetah-v5"], 2)
+    assert envs._readout is None
+    ref = gym.make("HalfCheetah-v5").unwrapped
+    envs.reset(0, 3)
+    ref.reset(seed=3)
+    u = np.full(envs.act_dim, 0.3)
+    obs, reward, *_ = ref.step(u)
+    out = envs.step(0, u)
+    np.testing.assert_array_equal(out[0], obs)
+    assert out[1] == reward
+
+
+def test_default_threads(monkeypatch):
+    monkeypatch.setenv("CBFRL_MUJOCO_THREADS", "3")
+    assert locomotion.default_threads() == 3
+    monkeypatch.setenv("CBFRL_MUJOCO_THREADS", "zero")
+    with pytest.raises(ValueError, match="CBFRL_MUJOCO_THREADS"):
+        locomotion.default_threads()
+    monkeypatch.delenv("CBFRL_MUJOCO_THREADS")
+    assert 1 <= locomotion.default_threads() <= 2
 
 
 def test_euler_probes_with_the_trapezoid_reading_match_the_rk4_jacobian():

@@ -166,6 +166,19 @@ def test_parallel_map_checks_and_orders():
         report.load_runs([Path("/nonexistent/runs")])
 
 
+def test_process_workers_share_the_cpus_among_their_engine_threads(monkeypatch):
+    """Two workers on this machine's CPUs step their MuJoCo envs in half of them each (at least
+    one); a number the user set is kept."""
+    from tests.processes import engine_threads
+
+    monkeypatch.delenv("CBFRL_MUJOCO_THREADS", raising=False)
+    cpus = len(os.sched_getaffinity(0))
+    assert sweep.parallel_map(engine_threads, [0, 1], workers=2) == [max(1, min(2, cpus // 2))] * 2
+    assert sweep.parallel_map(engine_threads, [0], workers=1) == [min(2, cpus)]
+    monkeypatch.setenv("CBFRL_MUJOCO_THREADS", "3")
+    assert sweep.parallel_map(engine_threads, [0, 1], workers=2) == [3, 3]
+
+
 def test_ctrl_c_checkpoints_the_block_and_a_corrupt_checkpoint_falls_back(tmp_path):
     """SIGINT mid-run: the process ends with 130 after the current block, checkpointed, and says how to
     continue; the resumed run equals an uninterrupted one. A truncated latest checkpoint is skipped

@@ -137,16 +137,12 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
         rows there (when the config needs them and ``rows``): ``(u, [(obs, reward, terminal,
         cost)], feasible, A, b)``."""
         feasible = np.ones(len(envs_), bool)
-        if not (m and rows):
-            u = np.clip(u_pre, lo, hi)
-            none = np.zeros((len(envs_), 0, d))
-            return u, [envs_.step(i, u[i]) for i in range(len(envs_))], feasible, none, none[..., 0]
 
         def choose(A, b):
             u, feasible[:] = _split(cbf_filter(u_pre, A, b), (d, None))
             return u
 
-        u, out, A, b = envs_.step_all(u_pre, choose if config.filtered else None)
+        u, out, A, b = envs_.step_all(u_pre, choose if config.filtered else None, rows=bool(m and rows))
         return u, out, feasible, A, b
 
     def iteration(c: Carry, key: Array):

@@ -193,10 +193,14 @@ class HostEnvs(Protocol):
         ...
 
     def step_all(
-        self, u_hat: np.ndarray, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+        self,
+        u_hat: np.ndarray,
+        choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        rows: bool = True,
     ) -> tuple[np.ndarray, list[tuple[np.ndarray, float, bool, float]], np.ndarray, np.ndarray]:
         """Step every copy at its proposal ``u_hat: (n, d)`` with its rows there, or at
-        ``choose(A, b)`` where that differs: ``(u, [(obs, reward, terminated, cost)], A, b)``."""
+        ``choose(A, b)`` where that differs: ``(u, [(obs, reward, terminated, cost)], A, b)``;
+        ``rows=False``: every copy at its clipped proposal, without rows (``A: (n, 0, d)``)."""
         ...
 
     def snapshot(self, i: int) -> dict[str, np.ndarray]: ...

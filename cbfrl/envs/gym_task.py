@@ -250,13 +250,24 @@ class GymEnvs:
         return self._flat(obs), float(reward), bool(terminated or early), float(cost)
 
     def step_all(
-        self, u_hat: np.ndarray, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+        self,
+        u_hat: np.ndarray,
+        choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        rows: bool = True,
     ) -> tuple[np.ndarray, list[tuple[np.ndarray, float, bool, float]], np.ndarray, np.ndarray]:
         """Every copy's rows at its clipped proposal, then each stepped at that proposal or at
-        ``choose(A, b)``."""
+        ``choose(A, b)`` (``rows=False``: each at its proposal, no rows)."""
         clipped = np.clip(np.asarray(u_hat, np.float64), self.lo, self.hi)
-        rows = [self.rows(i, clipped[i]) for i in range(len(self))]
-        A, b = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+        if not rows:
+            n = len(self)
+            return (
+                clipped,
+                [self.step(i, clipped[i]) for i in range(n)],
+                np.zeros((n, 0, self.act_dim)),
+                np.zeros((n, 0)),
+            )
+        linear = [self.rows(i, clipped[i]) for i in range(len(self))]
+        A, b = np.stack([r[0] for r in linear]), np.stack([r[1] for r in linear])
         u = clipped if choose is None else np.asarray(choose(A, b), np.float64)
         return u, [self.step(i, u[i]) for i in range(len(self))], A, b
 

@@ -34,11 +34,13 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import os
 import threading
 import warnings
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import gymnasium as gym
 import mujoco
@@ -101,8 +103,9 @@ class Spec:
         """The number of CBF rows per state."""
         return self.facets if self.planar else 1
 
-    def make(self, n: int, threads: int = 1) -> VelocityEnvs:
-        """``n`` fresh copies of the task (a :class:`~cbfrl.envs.base.HostTask`'s envs)."""
+    def make(self, n: int, threads: int | None = None) -> VelocityEnvs:
+        """``n`` fresh copies of the task (a :class:`~cbfrl.envs.base.HostTask`'s envs), stepped in
+        ``threads`` threads (:func:`default_threads` when None)."""
         return VelocityEnvs(self, n, threads)
 
 
@@ -139,6 +142,100 @@ def quiet_deprecations() -> Iterator[None]:
             mujoco.set_mju_user_warning(previous)
 
 
+class _Readout(NamedTuple):
+    """Gymnasium's step after its engine call, for many copies at once (:func:`_readout`)."""
+
+    formulas: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]
+    """``(qpos (n, nq), qvel (n, nv), cfrc_ext (n, nbody, 6) or None, velocity (n, c), u (n, d))
+    → (obs, reward, terminated)``."""
+    contacts: bool
+    """The formulas read ``cfrc_ext``, which MuJoCo computes only in ``mj_rnePostConstraint``."""
+
+
+def _readout(env: gym.Env) -> _Readout | None:
+    """Gymnasium v5's observation, reward and termination of Hopper, HalfCheetah and Ant as array
+    formulas over copies, with the env's own settings; None for any other env. They repeat the
+    env's own float operations in its order, so they agree bit for bit with its ``step``, which
+    :class:`VelocityEnvs` checks on each build before it uses them (a Gymnasium release that
+    changed them would fail the check, and its own step would be used)."""
+    name = type(env).__module__.rsplit(".", 1)[-1]
+    e = env
+    if name == "hopper_v5":
+        (s_lo, s_hi), (z_lo, z_hi), (a_lo, a_hi) = e._healthy_state_range, e._healthy_z_range, e._healthy_angle_range
+
+        def hopper(qpos, qvel, cfrc, v, u):
+            obs = np.concatenate(
+                [qpos[:, 1:] if e._exclude_current_positions_from_observation else qpos, np.clip(qvel, -10, 10)], axis=1
+            )
+            state = np.concatenate([qpos, qvel], axis=1)[:, 2:]
+            z, angle = qpos[:, 1], qpos[:, 2]
+            healthy = (
+                np.all((s_lo < state) & (state < s_hi), axis=1)
+                & (z_lo < z)
+                & (z < z_hi)
+                & (a_lo < angle)
+                & (angle < a_hi)
+            )
+            rewards = e._forward_reward_weight * v[:, 0] + healthy * e._healthy_reward
+            reward = rewards - e._ctrl_cost_weight * np.sum(np.square(u), axis=1)
+            return obs, reward, ~healthy & e._terminate_when_unhealthy
+
+        return _Readout(hopper, False)
+    if name == "half_cheetah_v5":
+
+        def half_cheetah(qpos, qvel, cfrc, v, u):
+            obs = np.concatenate([qpos[:, 1:] if e._exclude_current_positions_from_observation else qpos, qvel], axis=1)
+            reward = e._forward_reward_weight * v[:, 0] - e._ctrl_cost_weight * np.sum(np.square(u), axis=1)
+            return obs, reward, np.zeros(len(qpos), bool)
+
+        return _Readout(half_cheetah, False)
+    if name == "ant_v5":
+        (f_lo, f_hi), (z_lo, z_hi) = e._contact_force_range, e._healthy_z_range
+
+        def ant(qpos, qvel, cfrc, v, u):
+            forces = np.clip(cfrc, f_lo, f_hi)
+            parts = [qpos[:, 2:] if e._exclude_current_positions_from_observation else qpos, qvel]
+            if e._include_cfrc_ext_in_observation:
+                parts.append(forces[:, 1:].reshape(len(qpos), -1))
+            state = np.concatenate([qpos, qvel], axis=1)
+            healthy = np.isfinite(state).all(axis=1) & (z_lo <= state[:, 2]) & (state[:, 2] <= z_hi)
+            rewards = v[:, 0] * e._forward_reward_weight + healthy * e._healthy_reward
+            ctrl = e._ctrl_cost_weight * np.sum(np.square(u), axis=1)
+            contact = e._contact_cost_weight * np.sum(np.square(forces).reshape(len(qpos), -1), axis=1)
+            return np.concatenate(parts, axis=1), rewards - (ctrl + contact), ~healthy & e._terminate_when_unhealthy
+
+        return _Readout(ant, True)
+    return None
+
+
+_WORKERS: dict[int, ThreadPoolExecutor] = {}
+_WORKERS_LOCK = threading.Lock()
+
+
+def _workers(n: int) -> ThreadPoolExecutor:
+    """The process's pool of ``n`` threads for the engine's steps (made once, shared by every
+    :class:`VelocityEnvs`: a driver steps one set of envs at a time)."""
+    with _WORKERS_LOCK:
+        if n not in _WORKERS:
+            _WORKERS[n] = ThreadPoolExecutor(n, thread_name_prefix="cbfrl-mujoco")
+        return _WORKERS[n]
+
+
+def default_threads() -> int:
+    """Threads for the engine's steps and probes: 2 where this process may run on 2 CPUs or more,
+    else 1 (``CBFRL_MUJOCO_THREADS`` overrides)."""
+    value = os.environ.get("CBFRL_MUJOCO_THREADS")
+    if value is not None:
+        if not value.isdigit() or int(value) < 1:
+            raise ValueError(f"CBFRL_MUJOCO_THREADS must be a positive integer, got {value!r}")
+        return int(value)
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return min(2, cpus)
+
+
+_AGREES: dict[str, bool] = {}
+"""Per task, whether :class:`_Readout`'s batched step reproduced Gymnasium's own in this process."""
+
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 _PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel, act, ...]: qpos[0] at index 1
 
@@ -150,12 +247,13 @@ class VelocityEnvs:
     this class counts the time limit, reports the cost, and keeps v(x) for the barrier. Its state
     per copy (:meth:`snapshot`) is plain arrays, for checkpoints."""
 
-    def __init__(self, spec: Spec, n: int, threads: int = 1):
-        """``threads``: of :meth:`step_all`'s probe rollout. One by default: on a 2-core machine a
-        second thread made the whole host loop slower (the pool competes with the env steps and
-        XLA's own threads)."""
+    def __init__(self, spec: Spec, n: int, threads: int | None = None):
+        """``threads``: how many threads step the copies' engines and run the probes' rollout
+        (:func:`default_threads` when None). The engine releases Python's lock while it steps, so
+        copies step in parallel; the results do not depend on the number."""
         if n < 1:
             raise ValueError(f"need n ≥ 1 envs, got {n}")
+        threads = default_threads() if threads is None else threads
         if threads < 1:
             raise ValueError(f"need threads ≥ 1, got {threads}")
         self.spec = spec
@@ -178,9 +276,45 @@ class VelocityEnvs:
         """v(x) of each copy: the velocity of its last step (0 after a reset)."""
         self._components = np.zeros((n, 2 if spec.planar else 1))  # the last step's velocity
         self._threads = threads
-        self._rollout = None  # step_all's mujoco.rollout, made on first use
+        self._probers: list[tuple[mujoco.rollout.Rollout, mujoco.MjData]] = []  # per thread, made on first use
         angles = 2 * np.pi * np.arange(spec.facets) / spec.facets
         self._normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        self._frame_skip = self.envs[0].frame_skip
+        self._readout = _readout(self.envs[0])
+        if self._readout is not None and not self._readout_agrees():
+            warnings.warn(
+                f"Gymnasium's {spec.env_id} step differs from cbfrl's batched formulas for it (a Gymnasium "
+                f"release this cbfrl does not know?); its envs step one at a time through Gymnasium's own step",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self._readout = None
+
+    def _readout_agrees(self, steps: int = 40) -> bool:
+        """Whether the batched step reproduces Gymnasium's own bit for bit: copy 0 and a fresh env
+        from the same seed under the same random inputs (once per task and process; copy 0 is put
+        back as it was)."""
+        if self.spec.env_id in _AGREES:
+            return _AGREES[self.spec.env_id]
+        with quiet_deprecations():
+            reference = gym.make(self.spec.env_id).unwrapped
+        snap = self.snapshot(0)
+        rng, agrees = np.random.default_rng(0), True
+        for seed in (0, 1):
+            reference.reset(seed=seed)
+            self.reset(0, seed)
+            for _ in range(steps):
+                u = rng.uniform(self.lo, self.hi)
+                obs, reward, terminated, _, info = reference.step(u)
+                (mine, r, t, _), components = self._advance(np.array([0]), u[None])[0], self._components[0]
+                expected = [info["x_velocity"]] + ([info["y_velocity"]] if self.spec.planar else [])
+                agrees &= bool(np.array_equal(obs, mine) and reward == r and terminated == t)
+                agrees &= bool(np.array_equal(components, expected))
+        reference.close()
+        self.restore(0, snap)
+        self.velocity[0], self._components[0] = 0.0, 0.0
+        _AGREES[self.spec.env_id] = agrees
+        return agrees
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -229,79 +363,126 @@ class VelocityEnvs:
         itself when the probes' model is not the env's (None otherwise: the env's step at u₀ is
         that probe). Only their differences are used.
 
-        The probes run as one ``mujoco.rollout``, except on the env's own RK4 model with a planar
-        velocity (Ant's torso position is what MuJoCo's last RK4 stage left in ``xpos``, which a
-        rollout does not return: those go one at a time). On the Euler model of an RK4 env the
-        displacement is read by the trapezoid rule, ``x_k − h (ẋ_k − ẋ_0) / 2``: semi-implicit
-        Euler moves the position by the *new* velocity, which over k substeps overstates the
-        response to a constant acceleration by (k + 1)/k, while RK4, like the trapezoid rule, is
-        exact for it (measured on Hopper: J within 0.5 % of RK4's, against 25 % uncorrected)."""
-        n, d = u0.shape
-        own = self._fd_model is self.model
-        inputs = u0[:, None] + steps[:, :, None] * np.eye(d)  # (n, d, d): probe k moves input k
-        if not own:
-            inputs = np.concatenate([inputs, u0[:, None]], axis=1)  # and a base probe at u₀
-        if own and self.spec.planar:
+        The probes run as one ``mujoco.rollout`` (:meth:`_probe_batch`), except on the env's own
+        RK4 model with a planar velocity (Ant's torso position is what MuJoCo's last RK4 stage
+        left in ``xpos``, which a rollout does not return: those go one at a time). On the Euler
+        model of an RK4 env the displacement is read by the trapezoid rule, ``x_k − h (ẋ_k − ẋ_0)
+        / 2``: semi-implicit Euler moves the position by the *new* velocity, which over k substeps
+        overstates the response to a constant acceleration by (k + 1)/k, while RK4, like the
+        trapezoid rule, is exact for it (measured on Hopper: J within 0.5 % of RK4's, against 25 %
+        uncorrected)."""
+        if self._fd_model is self.model and self.spec.planar:
+            inputs = u0[:, None] + steps[:, :, None] * np.eye(u0.shape[1])
             v = np.stack([[self._displacement_velocity(i, u) for u in inputs[j]] for j, i in enumerate(copies)])
-        else:
-            model, p, c = self._fd_model, inputs.shape[1], self._components.shape[1]
-            state = np.empty((n, mujoco.mj_stateSize(model, _PHYSICS)))
-            for j, i in enumerate(copies):
-                mujoco.mj_getState(model, self.envs[i].data, state[j], _PHYSICS)
-            warm = np.stack([self.envs[i].data.qacc_warmstart for i in copies])
-            if self._rollout is None:
-                # nthread=0: no pool, the probes run on the calling thread
-                self._rollout = mujoco.rollout.Rollout(nthread=self._threads if self._threads > 1 else 0)
-                self._datas = [mujoco.MjData(model) for _ in range(self._threads)]
-            traj, _ = self._rollout.rollout(
-                model,
-                self._datas,
-                np.repeat(state, p, axis=0),
-                inputs.reshape(n * p, 1, d),
+            return v, None
+        batch = self._probe_batch(u0, steps, copies)
+        return self._probe_read(batch, self._probe_run(0, *batch[:3]))
+
+    def _probe_batch(self, u0: np.ndarray, steps: np.ndarray, copies) -> tuple[np.ndarray, ...]:
+        """The rollout's inputs for the probes of ``copies``: ``(states, warmstarts, inputs)``, a
+        row per probe (``p`` per copy, copy-major), and ``(p, n)``."""
+        n, d = u0.shape
+        model = self._fd_model
+        while len(self._probers) < self._threads:  # here, before any thread needs its own
+            self._probers.append((mujoco.rollout.Rollout(nthread=0), mujoco.MjData(model)))
+        inputs = u0[:, None] + steps[:, :, None] * np.eye(d)  # (n, d, d): probe k moves input k
+        if model is not self.model:
+            inputs = np.concatenate([inputs, u0[:, None]], axis=1)  # and a base probe at u₀
+        p = inputs.shape[1]
+        state = np.empty((n, mujoco.mj_stateSize(model, _PHYSICS)))
+        for j, i in enumerate(copies):
+            mujoco.mj_getState(model, self.envs[i].data, state[j], _PHYSICS)
+        warm = np.stack([self.envs[i].data.qacc_warmstart for i in copies])
+        frames = np.repeat(inputs.reshape(n * p, 1, d), self._frame_skip, axis=1)  # the input held over the substeps
+        return np.repeat(state, p, axis=0), np.repeat(warm, p, axis=0), frames, np.array([p, n])
+
+    def _probe_run(self, worker: int, state: np.ndarray, warm: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """The final states of the probes ``state, warm, frames`` (rows of :meth:`_probe_batch`),
+        on the calling thread (``worker``: its index, for its own rollout and scratch data)."""
+        rollout, data = self._probers[worker]
+        rows = len(state)
+        out = np.empty((rows, self._frame_skip, state.shape[1]))
+        if rows:
+            rollout.rollout(
+                [self._fd_model] * rows,
+                [data],
+                np.ascontiguousarray(state),
+                np.ascontiguousarray(frames),
                 control_spec=mujoco.mjtState.mjSTATE_CTRL,
-                nstep=self.envs[0].frame_skip,
-                initial_warmstart=np.repeat(warm, p, axis=0),
+                skip_checks=True,  # the shapes are ours: the checks and tiling cost more than small rollouts
+                nstep=self._frame_skip,
+                initial_warmstart=np.ascontiguousarray(warm),
+                state=out,
+                sensordata=np.empty((rows, self._frame_skip, self._fd_model.nsensordata)),
             )
-            # [time, qpos, qvel, ...]: the root's first c coordinates (Hopper's x; Ant's free
-            # joint x, y, whose qvel is the world-frame velocity)
-            nq = model.nq
-            x0, x = np.repeat(state[:, 1 : 1 + c], p, axis=0), traj[:, -1, 1 : 1 + c]
-            if not own:
-                v0 = np.repeat(state[:, 1 + nq : 1 + nq + c], p, axis=0)
-                x = x - model.opt.timestep * (traj[:, -1, 1 + nq : 1 + nq + c] - v0) / 2
-            v = ((x - x0) / self.dt).reshape(n, p, c)
-        return (v, None) if own else (v[:, :d], v[:, d])
+        return out[:, -1]
+
+    def _probe_read(self, batch: tuple[np.ndarray, ...], final: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`_probes`'s readings from the probes' final states."""
+        state, _, _, (p, n) = batch
+        model, c, d = self._fd_model, self._components.shape[1], self.act_dim
+        # [time, qpos, qvel, ...]: the root's first c coordinates (Hopper's x; Ant's free
+        # joint x, y, whose qvel is the world-frame velocity)
+        nq = model.nq
+        x0, x = state[:, 1 : 1 + c], final[:, 1 : 1 + c]
+        if model is not self.model:
+            x = x - model.opt.timestep * (final[:, 1 + nq : 1 + nq + c] - state[:, 1 + nq : 1 + nq + c]) / 2
+        v = ((x - x0) / self.dt).reshape(n, p, c)
+        return (v, None) if model is self.model else (v[:, :d], v[:, d])
 
     def step_all(
-        self, u0: np.ndarray, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+        self,
+        u0: np.ndarray,
+        choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        rows: bool = True,
     ) -> tuple[np.ndarray, list[tuple[np.ndarray, float, bool, float]], np.ndarray, np.ndarray]:
         """Step every copy at its proposal ``u0: (n, d)`` (clipped to the box), with its CBF rows
         there; where ``choose(A, b)`` returns another input, that one is executed instead.
+        ``rows=False``: no rows (no probes; ``A: (n, 0, d)``), ``choose`` not called.
 
         The same rows as :meth:`rows` at ``u₀``, for d probes a copy instead of d + 1: the step at
         u₀ itself is the executed one (the model's v(u₀) is that step's velocity, bit for bit), and
-        a copy whose chosen input differs is put back to its state before the step and stepped
-        again. Returns ``(u, [(obs, reward, terminated, cost)] per copy, A, b)``, ``u`` the
-        executed inputs, ``A: (n, m, d)``, ``b: (n, m)``."""
+        the copies whose chosen input differs are put back to their states before the step and
+        stepped again. Returns ``(u, [(obs, reward, terminated, cost)] per copy, A, b)``, ``u``
+        the executed inputs, ``A: (n, m, d)``, ``b: (n, m)``."""
         u0 = np.clip(np.asarray(u0, np.float64), self.lo, self.hi)
         n = len(self)
         if u0.shape != (n, self.act_dim):
             raise ValueError(f"u0 must have shape {(n, self.act_dim)}, got {u0.shape}")
+        everyone = np.arange(n)
+        if not rows:
+            return u0, self._advance(everyone, u0), np.zeros((n, 0, self.act_dim)), np.zeros((n, 0))
         steps = self._steps(u0)
-        moved, base = self._probes(u0, steps, list(range(n)))
         radius = np.array([self.radius(i) for i in range(n)])  # from v(x) before the step
         before = [self.snapshot(i) for i in range(n)] if choose is not None else None
-        out = [self.step(i, u0[i]) for i in range(n)]
+        if self._fd_model is self.model and self.spec.planar:
+            moved, base = self._probes(u0, steps, list(range(n)))
+            out = self._advance(everyone, u0)
+        else:
+            # each thread runs its copies' probes (from their states before the step, copied
+            # here), then steps those copies: one hand-off per step
+            batch = self._probe_batch(u0, steps, everyone)
+            p = int(batch[3][0])
+            finals: dict[int, np.ndarray] = {}
+
+            def probe(worker: int, part: np.ndarray) -> None:
+                rows_ = slice(p * part[0], p * (part[-1] + 1))
+                finals[worker] = self._probe_run(worker, *(x[rows_] for x in batch[:3]))
+
+            out = self._advance(everyone, u0, probe)
+            moved, base = self._probe_read(batch, np.concatenate([finals[k] for k in sorted(finals)]))
         v0 = self._components.copy()
         J = self._jacobian(moved, v0 if base is None else base, steps)
-        rows = [self._rows(radius[i], u0[i], v0[i], J[i]) for i in range(n)]
-        A, b = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+        rows_ = [self._rows(radius[i], u0[i], v0[i], J[i]) for i in range(n)]
+        A, b = np.stack([r[0] for r in rows_]), np.stack([r[1] for r in rows_])
         u = u0
         if choose is not None:
             u = np.array(choose(A, b), np.float64).reshape(u0.shape)
-            for i in np.flatnonzero(np.any(u != u0, axis=1)):
+            changed = np.flatnonzero(np.any(u != u0, axis=1))
+            for i in changed:
                 self.restore(i, before[i])
-                out[i] = self.step(i, u[i])
+            for i, again in zip(changed, self._advance(changed, u[changed]), strict=True):
+                out[i] = again
         return u, out, A, b
 
     def radius(self, i: int) -> float:
@@ -329,14 +510,65 @@ class VelocityEnvs:
 
     def step(self, i: int, u: np.ndarray) -> tuple[np.ndarray, float, bool, float]:
         """``(obs, reward, terminated, cost)`` of one env step with input u."""
-        obs, reward, terminated, _, info = self.envs[i].step(np.asarray(u, np.float64))
-        v = info["x_velocity"]
-        self._components[i, 0] = v
-        if self.spec.planar:
-            self._components[i, 1] = info["y_velocity"]
-            v = math.hypot(info["x_velocity"], info["y_velocity"])
-        self.velocity[i] = v
-        return obs, float(reward), bool(terminated), float(v > self.spec.v_max)
+        return self._advance(np.array([i]), np.asarray(u, np.float64)[None])[0]
+
+    def _advance(
+        self, copies: np.ndarray, u: np.ndarray, first: Callable[[int, np.ndarray], None] | None = None
+    ) -> list[tuple[np.ndarray, float, bool, float]]:
+        """Step ``copies`` with inputs ``u: (len(copies), d)``, as Gymnasium's step does each (the
+        same ``mj_step`` on the env's own data): the engines in :attr:`_threads` threads, then one
+        :class:`_Readout` for all of them; through each env's own step where the readout is None.
+        ``first(worker, part)``: work each thread does before stepping its ``part`` of the copies
+        (positions in ``copies``, consecutive)."""
+        if len(copies) == 0:
+            return []
+        if self._readout is None:
+            if first is not None:
+                first(0, np.arange(len(copies)))
+            out = []
+            for j, i in enumerate(copies):
+                obs, reward, terminated, _, info = self.envs[i].step(u[j])
+                self._components[i] = [info["x_velocity"]] + ([info["y_velocity"]] if self.spec.planar else [])
+                out.append((obs, float(reward), bool(terminated)))
+        else:
+            datas = [self.envs[i].data for i in copies]
+            before = np.stack([self._position(data) for data in datas])
+            self._engine(datas, u, first)
+            v = (np.stack([self._position(data) for data in datas]) - before) / self.dt
+            self._components[copies] = v
+            cfrc = np.stack([data.cfrc_ext for data in datas]) if self._readout.contacts else None
+            qpos, qvel = np.stack([data.qpos for data in datas]), np.stack([data.qvel for data in datas])
+            obs, reward, terminated = self._readout.formulas(qpos, qvel, cfrc, v, u)
+            out = [(obs[j], float(reward[j]), bool(terminated[j])) for j in range(len(copies))]
+        results = []
+        for j, i in enumerate(copies):
+            # math.hypot, as the drivers always measured the planar speed
+            speed = math.hypot(*self._components[i]) if self.spec.planar else float(self._components[i, 0])
+            self.velocity[i] = speed
+            results.append((*out[j], float(speed > self.spec.v_max)))
+        return results
+
+    def _engine(
+        self, datas: list[mujoco.MjData], u: np.ndarray, first: Callable[[int, np.ndarray], None] | None = None
+    ) -> None:
+        """Gymnasium's ``do_simulation`` for each data: its input, ``frame_skip`` engine steps (and
+        the forces ``cfrc_ext`` where the readout reads them), split over the threads, each
+        doing ``first(worker, part)`` before."""
+
+        def run(worker: int, js: np.ndarray) -> None:
+            if first is not None:
+                first(worker, js)
+            for j in js:
+                datas[j].ctrl[:] = u[j]
+                mujoco.mj_step(self.model, datas[j], nstep=self._frame_skip)
+                if self._readout.contacts:
+                    mujoco.mj_rnePostConstraint(self.model, datas[j])
+
+        parts = np.array_split(np.arange(len(datas)), min(self._threads, len(datas)))
+        futures = [_workers(self._threads - 1).submit(run, k, part) for k, part in enumerate(parts) if k]
+        run(0, parts[0])
+        for future in futures:
+            future.result()
 
     def snapshot(self, i: int) -> dict[str, np.ndarray]:
         """Copy i's state as arrays: MuJoCo's integration state, the torso position Gymnasium
