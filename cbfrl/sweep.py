@@ -49,10 +49,10 @@ def parallel_map(
         raise ValueError(f"backend must be process, ray or thread, got {backend!r}")
     if workers < 1:
         raise ValueError(f"workers must be ≥ 1, got {workers}")
-    if backend != "thread":
-        fn = functools.partial(_with_engine_threads, fn, _engine_share(workers, ray=backend == "ray"))
     if backend == "ray":
         return _ray_map(fn, items, workers, ray_address, on_done)
+    if backend == "process":
+        fn = functools.partial(_with_engine_threads, fn, _engine_share(workers, ray=False))
     results: list[Any] = [None] * len(items)
     pool: Executor
     if backend == "thread":
@@ -101,8 +101,9 @@ def _ray_map(fn, items, workers: int, address: str | None, on_done) -> list:
         # a private local cluster on the loopback interface, without the dashboard
         ray.init(_node_ip_address="127.0.0.1", include_dashboard=False, num_cpus=workers, log_to_driver=False)
     try:
-        remote = ray.remote(num_cpus=1)(fn)
-        refs = [remote.remote(x) for x in items]
+        remote = ray.remote(num_cpus=1)(_with_engine_threads)
+        threads = _engine_share(workers, ray=True)
+        refs = [remote.remote(fn, threads, x) for x in items]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list[Any] = [None] * len(items)
         pending = list(refs)

@@ -147,6 +147,8 @@ def test_step_all_has_the_rows_of_each_copy_and_re_steps_what_the_filter_changed
     np.testing.assert_array_equal(u[1], other[1])
     with pytest.raises(ValueError, match="shape"):
         envs.step_all(u_pre[:2])
+    with pytest.raises(ValueError, match="shape"):
+        envs.step(0, 0.5)  # Gymnasium's step refuses a scalar input too
 
 
 @pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])

@@ -510,7 +510,10 @@ class VelocityEnvs:
 
     def step(self, i: int, u: np.ndarray) -> tuple[np.ndarray, float, bool, float]:
         """``(obs, reward, terminated, cost)`` of one env step with input u."""
-        return self._advance(np.array([i]), np.asarray(u, np.float64)[None])[0]
+        u = np.asarray(u, np.float64)
+        if u.shape != (self.act_dim,):
+            raise ValueError(f"u must have shape {(self.act_dim,)}, got {u.shape}")
+        return self._advance(np.array([i]), u[None])[0]
 
     def _advance(
         self, copies: np.ndarray, u: np.ndarray, first: Callable[[int, np.ndarray], None] | None = None
