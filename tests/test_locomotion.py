@@ -234,6 +234,9 @@ def test_a_readout_that_disagrees_with_gymnasium_falls_back_to_its_step(monkeypa
     out = envs.step(0, u)
     np.testing.assert_array_equal(out[0], obs)
     assert out[1] == reward
+    envs.reset(1, 4)
+    _, stepped, A, b = envs.step_all(np.zeros((2, envs.act_dim)))  # the probes run before Gymnasium's steps
+    assert A.shape == (2, 1, envs.act_dim) and np.isfinite(b).all() and len(stepped) == 2
 
 
 def test_default_threads(monkeypatch):
