@@ -3,6 +3,7 @@ driver (every variant, kill-and-resume) and Table 3's command."""
 
 import json
 import math
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -246,7 +247,7 @@ def test_default_threads(monkeypatch):
     with pytest.raises(ValueError, match="CBFRL_MUJOCO_THREADS"):
         locomotion.default_threads()
     monkeypatch.delenv("CBFRL_MUJOCO_THREADS")
-    assert 1 <= locomotion.default_threads() <= 2
+    assert locomotion.default_threads() == min(2, len(os.sched_getaffinity(0)))  # 2 where two CPUs are free
 
 
 def test_euler_probes_with_the_trapezoid_reading_match_the_rk4_jacobian():
