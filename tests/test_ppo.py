@@ -286,3 +286,33 @@ def test_cpo_and_pcpo_bind_under_violation_and_are_trpo_when_safe(variant):
     assert np.asarray(safe.extra.lam_max).max() == 0.0
     assert np.asarray(safe.extra.kl_max).max() <= 1.5 * base.delta * (1 + 1e-6)
     assert learner.cost_value != () and learner.lagrange == ()  # a cost critic, no multiplier
+
+
+def test_guided_po_reward_step_is_eq_7_alone_whatever_the_rows():
+    """``guide_step="reward"`` (Corollary 2's proof: the RL part takes the reward step only): the
+    step is the natural-gradient step to the trust region, the same for any rows, hugely violated
+    ones included, and equal to Projected-PO's step where the rows leave nothing to project; the
+    condition is still measured before and after."""
+    task = control.cart_pole(position_band=False)
+    cfg = ppo.Config(variant="guided", n_envs=4, n_steps=64, delta=0.01, cg_iters=20, guide_step="reward")
+    c, batch, A, b = _projected_batch(task, cfg, key=1, seed=5, spread=0.3)
+    step = jax.jit(ppo.projected_policy_step, static_argnums=0)
+    theta0 = jax.flatten_util.ravel_pytree((c.params.policy, c.params.log_std))[0]
+
+    def delta(config, A, b):
+        policy, log_std, stats = step(config, c.params, c.normalizer, batch, A, b, 0.0, -10.0, 10.0)
+        return np.asarray(jax.flatten_util.ravel_pytree((policy, log_std))[0] - theta0), stats
+
+    d, stats = delta(cfg, A, b)
+    d_violated, violated = delta(cfg, A, b - 500.0)
+    np.testing.assert_allclose(d_violated, d, rtol=1e-6, atol=1e-9)
+    free, _ = delta(replace(cfg, variant="projected"), jnp.zeros_like(A), jnp.ones_like(b))
+    np.testing.assert_allclose(free, d, rtol=1e-5, atol=1e-8)
+    projected, _ = delta(replace(cfg, guide_step="projected"), A, b - 500.0)
+    assert np.linalg.norm(projected - d) > 0.05 * np.linalg.norm(d)  # the rows do move the projected step
+    assert 0.3 * cfg.delta < float(stats.kl) <= 1.5 * cfg.delta and float(stats.alpha) > 0
+    assert int(stats.case) == 0 and float(stats.lam) == 0.0
+    # (the violation counts only up to what the box can deliver, so it is small, but it is there)
+    assert float(violated.condition_before) < 0 and float(violated.condition_after) != float(violated.condition_before)
+    with pytest.raises(ValueError, match="guide_step"):
+        ppo.Config(variant="guided", guide_step="ppo")

@@ -21,9 +21,10 @@ host loop); both hand the same :class:`Rollout` to the same jitted :func:`update
   where φ_k, a small regression network, holds the CBF compensations accumulated so far: after
   each iteration it is fitted to ``guide_decay · φ_k(s) + u_CBF`` on the rollout's states (eq 32's
   sum as a function of s, with old corrections fading so that φ cannot take over the policy).
-  The RL part is updated as in Projected-PO, its condition taken on the
-  compensated mean ``μθ(s) + φ_k(s)``. By eq (34) the compensation is a deterministic shift of
-  the action, so the likelihood ratio is that of the RL part's own sample ``a_RL`` under πθ.
+  The RL part is updated as in Projected-PO, its condition taken on the compensated mean
+  ``μθ(s) + φ_k(s)`` (or by eq (7)'s reward step alone, ``guide_step="reward"``). By eq (34) the
+  compensation is a deterministic shift of the action, so the likelihood ratio is that of the RL
+  part's own sample ``a_RL`` under πθ.
 * **The filter** (``shield=True``, any variant; always on in Guided-PO, where its correction is
   ``u_CBF``): the executed input is the projection of the proposed one onto the CBF rows
   ``A u ≤ b`` at the state (:func:`cbfrl.project`), within the input bounds; the ratio is
@@ -144,6 +145,11 @@ class Config:
     """Guided-PO: φ_{k+1} is fitted to ``guide_decay · φ_k(s) + u_CBF``: what the filter stops
     correcting fades (by this factor per iteration), so φ holds only the corrections still
     needed and cannot take over the policy (1: eq (32)'s plain sum)."""
+    guide_step: Literal["projected", "reward"] = "projected"
+    """Guided-PO: how its RL part moves: by Projected-PO's step, eq (7)-(8), its condition at the
+    compensated mean; or by eq (7)'s reward step alone, the natural-gradient step to the trust
+    region δ (as Corollary 2's proof takes it, and as Cheng et al.'s TRPO with a CBF layer: the
+    filter, not the RL step, keeps the input safe)."""
 
     def __post_init__(self):
         widths = "one or more widths ≥ 1"
@@ -197,6 +203,8 @@ class Config:
             raise ValueError(f"lagrange_update must be adam or pid, got {self.lagrange_update!r}")
         if self.metric not in ("kl", "l2"):
             raise ValueError(f"metric must be kl or l2, got {self.metric!r}")
+        if self.guide_step not in ("projected", "reward"):
+            raise ValueError(f"guide_step must be projected or reward, got {self.guide_step!r}")
 
     @property
     def n_evals(self) -> int:
@@ -219,7 +227,8 @@ class Config:
 
     @property
     def cbf_step(self) -> bool:
-        """Whether the policy moves by the projected step of eq (7)-(8) (Projected- and Guided-PO)."""
+        """Whether the policy moves by the projected step of eq (7)-(8) (Projected- and Guided-PO;
+        Guided-PO's ``guide_step="reward"``: by eq (7)'s reward step alone)."""
         return self.variant in ("projected", "guided")
 
     @property
@@ -544,18 +553,24 @@ def projected_policy_step(
         return jnp.mean(gaussian_kl(mean_old, params.log_std, mean, log_std))
 
     c0 = condition(theta0)
+    reward_only = config.variant == "guided" and config.guide_step == "reward"
+    mu1 = jax.grad(surrogate)(theta0)
     res = safety.projected_step(
-        jax.grad(surrogate)(theta0),
-        jax.grad(condition)(theta0),
+        mu1,
+        jnp.zeros_like(mu1) if reward_only else jax.grad(condition)(theta0),  # a zero μ2: no projection
         safety.kl_hvp(kl, theta0, config.cg_damping),
         config.delta,
-        constraint=c0 if config.constraint_value else None,
+        constraint=c0 if config.constraint_value and not reward_only else None,
         metric=config.metric,
         cg_iters=config.cg_iters,
     )
-    ls = safety.line_search(theta0, res.step, kl, surrogate, condition, config.delta, recovering=res.case == 2)
-    policy_, log_std = unravel(theta0 + ls.alpha * res.step)
-    return policy_, log_std, StepStats(ls.kl, res.lam, res.case, ls.alpha, c0, ls.condition, jnp.zeros(()))
+    # the reward step alone is searched on the surrogate alone (TRPO's rule), the condition recorded
+    searched = (lambda theta: jnp.zeros((), theta.dtype)) if reward_only else condition
+    ls = safety.line_search(theta0, res.step, kl, surrogate, searched, config.delta, recovering=res.case == 2)
+    theta = theta0 + ls.alpha * res.step
+    policy_, log_std = unravel(theta)
+    after = condition(theta) if reward_only else ls.condition
+    return policy_, log_std, StepStats(ls.kl, res.lam, res.case, ls.alpha, c0, after, jnp.zeros(()))
 
 
 def cost_policy_step(
