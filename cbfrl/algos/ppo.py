@@ -523,7 +523,10 @@ def projected_policy_step(
       ``m_j = (b_j − A_j u) − min(0, b̄_j)`` with ``b̄_j = max_{lo≤u≤hi} (b_j − A_j u)``, so a state
       whose row no input satisfies asks for the best the box allows, not for more, and cannot
       dominate the gradient by the size of its violation;
-    * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products."""
+    * H = ∇² E_s[KL(π_θᵏ ‖ π_θ)] + damping·I, used only through Fisher-vector products.
+
+    Guided-PO with ``guide_step="reward"`` takes μ2 = 0: eq (7)'s reward step alone, its line
+    search on the surrogate and the KL only; the condition is still measured before and after."""
     obs, a, logp_old, mean_old, adv = batch.obs, batch.action, batch.logp, batch.mean, batch.adv
     theta0, unravel = jax.flatten_util.ravel_pytree((params.policy, params.log_std))
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
