@@ -27,6 +27,7 @@ from rich.progress import Progress
 
 from cbfrl import records, runs
 from cbfrl.algos import base
+from cbfrl.envs import locomotion
 
 Backend = Literal["process", "ray", "thread"]
 T = TypeVar("T")
@@ -74,17 +75,17 @@ def _engine_share(workers: int, ray: bool) -> str | None:
     set it and the default would oversubscribe: this machine's CPUs shared among the local workers,
     one for a Ray task (it holds one CPU). Workers side by side, each stepping in every CPU, would
     only contend. None: the default."""
-    if "CBFRL_MUJOCO_THREADS" in os.environ:
-        return os.environ["CBFRL_MUJOCO_THREADS"]
+    if locomotion.THREADS_ENV in os.environ:
+        return os.environ[locomotion.THREADS_ENV]
     if ray:
         return "1"
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cpus = locomotion.usable_cpus()
     return str(max(1, cpus // workers)) if cpus // workers < 2 else None
 
 
 def _with_engine_threads(fn: Callable[[T], R], threads: str | None, x: T) -> R:
     if threads is not None:
-        os.environ["CBFRL_MUJOCO_THREADS"] = threads
+        os.environ[locomotion.THREADS_ENV] = threads
     return fn(x)
 
 

@@ -221,16 +221,24 @@ def _workers(n: int) -> ThreadPoolExecutor:
         return _WORKERS[n]
 
 
+THREADS_ENV = "CBFRL_MUJOCO_THREADS"
+"""The environment variable that sets :func:`default_threads`."""
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def default_threads() -> int:
     """Threads for the engine's steps and probes: 2 where this process may run on 2 CPUs or more,
     else 1 (``CBFRL_MUJOCO_THREADS`` overrides)."""
-    value = os.environ.get("CBFRL_MUJOCO_THREADS")
+    value = os.environ.get(THREADS_ENV)
     if value is not None:
         if not value.isdigit() or int(value) < 1:
-            raise ValueError(f"CBFRL_MUJOCO_THREADS must be a positive integer, got {value!r}")
+            raise ValueError(f"{THREADS_ENV} must be a positive integer, got {value!r}")
         return int(value)
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return min(2, cpus)
+    return min(2, usable_cpus())
 
 
 _AGREES: dict[str, bool] = {}
@@ -307,14 +315,17 @@ class VelocityEnvs:
                 u = rng.uniform(self.lo, self.hi)
                 obs, reward, terminated, _, info = reference.step(u)
                 (mine, r, t, _), components = self._advance(np.array([0]), u[None])[0], self._components[0]
-                expected = [info["x_velocity"]] + ([info["y_velocity"]] if self.spec.planar else [])
                 agrees &= bool(np.array_equal(obs, mine) and reward == r and terminated == t)
-                agrees &= bool(np.array_equal(components, expected))
+                agrees &= bool(np.array_equal(components, self._info_components(info)))
         reference.close()
         self.restore(0, snap)
         self.velocity[0], self._components[0] = 0.0, 0.0
         _AGREES[self.spec.env_id] = agrees
         return agrees
+
+    def _info_components(self, info: dict) -> list[float]:
+        """The velocity components of a Gymnasium step's ``info``, as :attr:`_components` holds them."""
+        return [info["x_velocity"]] + ([info["y_velocity"]] if self.spec.planar else [])
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -372,29 +383,39 @@ class VelocityEnvs:
         trapezoid rule, is exact for it (measured on Hopper: J within 0.5 % of RK4's, against 25 %
         uncorrected)."""
         if self._fd_model is self.model and self.spec.planar:
-            inputs = u0[:, None] + steps[:, :, None] * np.eye(u0.shape[1])
+            inputs = self._probe_inputs(u0, steps)
             v = np.stack([[self._displacement_velocity(i, u) for u in inputs[j]] for j, i in enumerate(copies)])
             return v, None
         batch = self._probe_batch(u0, steps, copies)
-        return self._probe_read(batch, self._probe_run(0, *batch[:3]))
+        return self._probe_read(batch[0], self._probe_run(0, *batch))
+
+    @staticmethod
+    def _probe_inputs(u0: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """``(n, d, d)``: probe k of a copy moves its input k by its step."""
+        return u0[:, None] + steps[:, :, None] * np.eye(u0.shape[1])
+
+    @property
+    def _per_copy(self) -> int:
+        """Probes per copy in a rollout: one per input, and a base probe at u₀ on the Euler model."""
+        return self.act_dim + (self._fd_model is not self.model)
 
     def _probe_batch(self, u0: np.ndarray, steps: np.ndarray, copies) -> tuple[np.ndarray, ...]:
-        """The rollout's inputs for the probes of ``copies``: ``(states, warmstarts, inputs)``, a
-        row per probe (``p`` per copy, copy-major), and ``(p, n)``."""
+        """The rollout's rows for the probes of ``copies`` at ``u0``: ``(states, warmstarts,
+        inputs)``, :attr:`_per_copy` rows a copy, copy-major."""
         n, d = u0.shape
         model = self._fd_model
         while len(self._probers) < self._threads:  # here, before any thread needs its own
             self._probers.append((mujoco.rollout.Rollout(nthread=0), mujoco.MjData(model)))
-        inputs = u0[:, None] + steps[:, :, None] * np.eye(d)  # (n, d, d): probe k moves input k
+        inputs = self._probe_inputs(u0, steps)
         if model is not self.model:
             inputs = np.concatenate([inputs, u0[:, None]], axis=1)  # and a base probe at u₀
-        p = inputs.shape[1]
+        p = self._per_copy
         state = np.empty((n, mujoco.mj_stateSize(model, _PHYSICS)))
         for j, i in enumerate(copies):
             mujoco.mj_getState(model, self.envs[i].data, state[j], _PHYSICS)
         warm = np.stack([self.envs[i].data.qacc_warmstart for i in copies])
         frames = np.repeat(inputs.reshape(n * p, 1, d), self._frame_skip, axis=1)  # the input held over the substeps
-        return np.repeat(state, p, axis=0), np.repeat(warm, p, axis=0), frames, np.array([p, n])
+        return np.repeat(state, p, axis=0), np.repeat(warm, p, axis=0), frames
 
     def _probe_run(self, worker: int, state: np.ndarray, warm: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """The final states of the probes ``state, warm, frames`` (rows of :meth:`_probe_batch`),
@@ -417,17 +438,17 @@ class VelocityEnvs:
             )
         return out[:, -1]
 
-    def _probe_read(self, batch: tuple[np.ndarray, ...], final: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`_probes`'s readings from the probes' final states."""
-        state, _, _, (p, n) = batch
-        model, c, d = self._fd_model, self._components.shape[1], self.act_dim
+    def _probe_read(self, state: np.ndarray, final: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`_probes`'s readings from the probes' states before (rows of :meth:`_probe_batch`)
+        and after."""
+        model, c, d, p = self._fd_model, self._components.shape[1], self.act_dim, self._per_copy
         # [time, qpos, qvel, ...]: the root's first c coordinates (Hopper's x; Ant's free
         # joint x, y, whose qvel is the world-frame velocity)
         nq = model.nq
         x0, x = state[:, 1 : 1 + c], final[:, 1 : 1 + c]
         if model is not self.model:
             x = x - model.opt.timestep * (final[:, 1 + nq : 1 + nq + c] - state[:, 1 + nq : 1 + nq + c]) / 2
-        v = ((x - x0) / self.dt).reshape(n, p, c)
+        v = ((x - x0) / self.dt).reshape(-1, p, c)
         return (v, None) if model is self.model else (v[:, :d], v[:, d])
 
     def step_all(
@@ -461,16 +482,15 @@ class VelocityEnvs:
         else:
             # each thread runs its copies' probes (from their states before the step, copied
             # here), then steps those copies: one hand-off per step
-            batch = self._probe_batch(u0, steps, everyone)
-            p = int(batch[3][0])
+            batch, p = self._probe_batch(u0, steps, everyone), self._per_copy
             finals: dict[int, np.ndarray] = {}
 
             def probe(worker: int, part: np.ndarray) -> None:
                 rows_ = slice(p * part[0], p * (part[-1] + 1))
-                finals[worker] = self._probe_run(worker, *(x[rows_] for x in batch[:3]))
+                finals[worker] = self._probe_run(worker, *(x[rows_] for x in batch))
 
             out = self._advance(everyone, u0, probe)
-            moved, base = self._probe_read(batch, np.concatenate([finals[k] for k in sorted(finals)]))
+            moved, base = self._probe_read(batch[0], np.concatenate([finals[k] for k in sorted(finals)]))
         v0 = self._components.copy()
         J = self._jacobian(moved, v0 if base is None else base, steps)
         rows_ = [self._rows(radius[i], u0[i], v0[i], J[i]) for i in range(n)]
@@ -531,7 +551,7 @@ class VelocityEnvs:
             out = []
             for j, i in enumerate(copies):
                 obs, reward, terminated, _, info = self.envs[i].step(u[j])
-                self._components[i] = [info["x_velocity"]] + ([info["y_velocity"]] if self.spec.planar else [])
+                self._components[i] = self._info_components(info)
                 out.append((obs, float(reward), bool(terminated)))
         else:
             datas = [self.envs[i].data for i in copies]
