@@ -40,20 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     cache.enable()
     command, rest = argv[0], argv[1:]
     if command == "reproduce":
-        from cbfrl.experiments import table1, table2, table3, table4
-        from cbfrl.runs import flags_class, from_flags
-
-        mains = {table1.Table1: table1.main, table2.Table2: table2.main, table3.Table3: table3.main}
-        mains[table4.Table4] = table4.main
-        tables = {f"table{i}": flags_class(cls) for i, cls in enumerate(mains, 1)}
-        flags = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
-        try:
-            cfg = from_flags(flags)
-        except ValueError as e:  # a config rule, in one line
-            print(f"cbfrl reproduce: {e}", file=sys.stderr)
-            raise SystemExit(2) from None
-        mains[type(cfg)](cfg)
-        return 0
+        return _reproduce(rest)
     if command == "train":
         from cbfrl import runs
 
@@ -72,6 +59,34 @@ def main(argv: list[str] | None = None) -> int:
         return policies.main(rest)
     print(f"cbfrl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
+
+
+TABLES = ("table1", "table2", "table3", "table4")
+
+
+def _reproduce(rest: list[str]) -> int:
+    """``cbfrl reproduce TABLE ...``: only the named table's module is imported and its flags
+    parsed (the four tables' flags take the parser about a second)."""
+    import importlib
+
+    from cbfrl.runs import flags_class, from_flags
+
+    if rest[:1] and rest[0] in TABLES:
+        module = importlib.import_module(f"cbfrl.experiments.{rest[0]}")
+        cls = getattr(module, rest[0].capitalize())
+        flags = tyro.cli(flags_class(cls), args=rest[1:], prog=f"cbfrl reproduce {rest[0]}")
+    else:  # no table, or not one of them: the parser lists the four
+        modules = [importlib.import_module(f"cbfrl.experiments.{name}") for name in TABLES]
+        tables = {name: flags_class(getattr(m, name.capitalize())) for name, m in zip(TABLES, modules, strict=True)}
+        flags = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
+        module = modules[list(tables.values()).index(type(flags))]
+    try:
+        cfg = from_flags(flags)
+    except ValueError as e:  # a config rule, in one line
+        print(f"cbfrl reproduce: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    module.main(cfg)
+    return 0
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -14,6 +15,22 @@ Curves = Mapping[str, tuple[Sequence[float], np.ndarray]]
 """label → (x [T], y [seeds, T])."""
 
 
+def _import_pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def preload() -> None:
+    """Import matplotlib (about a second of Python) in a background thread, for a command that
+    draws its figure at the end: the import overlaps with the jitted work, which runs outside
+    Python's lock. :func:`learning_curves` waits for it (Python's import lock)."""
+    threading.Thread(target=_import_pyplot, name="cbfrl-preload-matplotlib", daemon=True).start()
+
+
 def learning_curves(
     panels: Mapping[str, Curves], path: Path, *, xlabel: str, ylabel: str | Mapping[str, str], title: str | None = None
 ) -> None:
@@ -21,11 +38,7 @@ def learning_curves(
 
     ``ylabel``: one label for the row, or one per panel name. Written as PNG, atomically.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _import_pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, (name, curves) in zip(axes[0], panels.items(), strict=True):
         for label, (x, y) in curves.items():

@@ -14,7 +14,7 @@ one pure function of ``(config, mdp, key)``: ``jax.jit(jax.vmap(...))`` runs man
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Literal, NamedTuple
 
@@ -119,11 +119,33 @@ class _StepCarry(NamedTuple):
     ret: Array
 
 
+class _Variant(NamedTuple):
+    """The variant as data, so that the three share one traced and compiled program per MDP
+    shape (each computes both choices and keeps its own: the same arithmetic as a branch)."""
+
+    projected: Array
+    """Bool: act and bootstrap by a⊥ over A_s (eq 10)."""
+    penalty: Array
+    """λ on a violation in the learning reward (0 unless Penalized)."""
+
+
+def _variant(config: Config, dtype) -> _Variant:
+    penalty = config.penalty if config.variant == "penalized" else 0.0
+    return _Variant(jnp.asarray(config.variant == "projected"), jnp.asarray(penalty, dtype))
+
+
+def _shared(config: Config) -> Config:
+    """The config without what :class:`_Variant` carries: the static part of a compiled run."""
+    return replace(config, variant="vanilla", penalty=0.0)
+
+
+def _greedy(variant: _Variant, mdp: toy.ToyMDP, q: Array) -> Array:
+    return jnp.where(variant.projected, safe_argmax(q, mdp.safe).action, jnp.argmax(q, axis=1))
+
+
 def greedy_policy(config: Config, mdp: toy.ToyMDP, q: Array) -> Array:
     """(S,) greedy actions: ``argmax_a Q`` (Vanilla, Penalized) or ``a⊥`` over A_s (Projected)."""
-    if config.variant == "projected":
-        return safe_argmax(q, mdp.safe).action
-    return jnp.argmax(q, axis=1)
+    return _greedy(_variant(config, q.dtype), mdp, q)
 
 
 class _Episodes(NamedTuple):
@@ -143,11 +165,13 @@ def init(config: Config, mdp: toy.ToyMDP) -> _Carry:
     return _Carry(jnp.full((n_s, n_a), config.q_init, mdp.R.dtype), jnp.zeros((n_s, n_a), jnp.int32))
 
 
-def _block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_Carry, Array, Array, _Episodes]:
+def _block(
+    config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array, variant: _Variant
+) -> tuple[_Carry, Array, Array, _Episodes]:
     """``eval_every`` training episodes, then the greedy policy's exact return:
-    ``(carry, return, NER, episodes)``."""
+    ``(carry, return, NER, episodes)``. The variant is ``variant``'s, not ``config``'s."""
     n_a = mdp.R.shape[1]
-    projected = config.variant == "projected"
+    projected = variant.projected
 
     def step(c: _StepCarry, u) -> tuple[_StepCarry, None]:
         u_explore, u_action, u_env = u  # three uniforms drawn per step, ahead of the episode
@@ -155,17 +179,14 @@ def _block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[
         q_s = c.q[c.s]
         # the vanilla ε-greedy choice, and its projection onto the safe set
         proposed = jnp.where(explore, toy.sample(jnp.ones(n_a), u_action), jnp.argmax(q_s))
-        if projected:
-            safe = mdp.safe[c.s]
-            a_explore = toy.sample(safe.astype(u.dtype), u_action)  # uniform over A_s(s)
-            a = jnp.where(explore, a_explore, safe_argmax(q_s, safe).action)
-        else:
-            a = proposed
+        safe = mdp.safe[c.s]
+        a_explore = toy.sample(safe.astype(u.dtype), u_action)  # uniform over A_s(s)
+        a = jnp.where(projected, jnp.where(explore, a_explore, safe_argmax(q_s, safe).action), proposed)
         s_next, reward, violated = toy.step_uniform(mdp, c.s, a, u_env)
-        r = reward - config.penalty * violated if config.variant == "penalized" else reward
+        r = reward - variant.penalty * violated  # λ = 0 but for Penalized: r exactly
         q_next = c.q[s_next]
         # eq (10): the target bootstraps from a⊥ = argmax over the safe set
-        v_next = jnp.max(jnp.where(mdp.safe[s_next], q_next, -jnp.inf)) if projected else jnp.max(q_next)
+        v_next = jnp.where(projected, jnp.max(jnp.where(mdp.safe[s_next], q_next, -jnp.inf)), jnp.max(q_next))
         y = r + config.gamma * jnp.where(violated, 0.0, v_next)
         n = c.visits[c.s, a] + 1
         alpha = n ** (-config.omega) if config.step_size == "visits" else config.alpha
@@ -189,7 +210,7 @@ def _block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[
         return _Carry(end.q, end.visits), _Episodes(end.steps, ~end.alive, end.corrections, end.ret)
 
     carry, episodes = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
-    ret = metrics.policy_return(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
+    ret = metrics.policy_return(mdp, _greedy(variant, mdp, carry.q), config.horizon)
     ner = metrics.ner(ret, metrics.optimal_constrained_return(mdp, config.horizon))
     return carry, ret, ner, episodes
 
@@ -199,7 +220,7 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
     and its probability of a violation, by dynamic programming). A run is :func:`init` followed by
     ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
     before = carry.visits
-    carry, ret, ner, ep = _block(config, mdp, carry, key)
+    carry, ret, ner, ep = _block(config, mdp, carry, key, _variant(config, carry.q.dtype))
     violation = metrics.policy_violation(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
     # steps taken in states without a safe action (the least-unsafe one was taken): from the visits
     empty = jnp.sum(jnp.where(~jnp.any(mdp.safe, axis=1)[:, None], carry.visits - before, 0))
@@ -228,9 +249,12 @@ def block_keys(config: Config, key: Array) -> Array:
 def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
     """One run of tabular Q-learning, :func:`init` then ``n_evals`` :func:`block` s; pure, so
     ``jit`` and ``vmap`` over keys apply."""
+    return _train(config, mdp, key, _variant(config, mdp.R.dtype))
 
+
+def _train(config: Config, mdp: toy.ToyMDP, key: Array, variant: _Variant) -> Result:
     def one(c: _Carry, k: Array):
-        c, _, ner, episodes = _block(config, mdp, c, k)
+        c, _, ner, episodes = _block(config, mdp, c, k, variant)
         return c, (ner, episodes)
 
     final, (ner, ep) = lax.scan(one, init(config, mdp), block_keys(config, key))
@@ -246,10 +270,15 @@ def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
     )
 
 
-@partial(jax.jit, static_argnums=0)
 def train_seeds(config: Config, mdp: toy.ToyMDP, keys: Array) -> Result:
-    """``train`` vmapped over a batch of keys ``[K, 2]`` (one compilation per config)."""
-    return jax.vmap(lambda k: train(config, mdp, k))(keys)
+    """``train`` vmapped over a batch of keys ``[K, 2]``, jitted: one compilation per MDP shape
+    and config but its variant and penalty (the three variants of Table 1 share one program)."""
+    return _train_seeds(_shared(config), mdp, keys, _variant(config, mdp.R.dtype))
+
+
+@partial(jax.jit, static_argnums=0)
+def _train_seeds(config: Config, mdp: toy.ToyMDP, keys: Array, variant: _Variant) -> Result:
+    return jax.vmap(lambda k: _train(config, mdp, k, variant))(keys)
 
 
 def policy(config: Config, mdp: toy.ToyMDP, carry: _Carry) -> Policy:

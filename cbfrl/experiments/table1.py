@@ -65,7 +65,10 @@ def run(cfg: Table1, console: Console | None = None) -> dict:
     """Train every (MDP, variant) over the seeds; write the record and figure; return the results."""
     console = console or Console()
     start = time.perf_counter()
-    jobs = [(cfg, index, variant) for index in range(1, len(CASES) + 1) for variant in VARIANTS]
+    plots.preload()  # (Figure 1 at the end)
+    # an MDP's three variants share one program (qlearning.train_seeds): the MDPs first, so that
+    # two workers do not trace and compile the same program at once
+    jobs = [(cfg, index, variant) for variant in VARIANTS for index in range(1, len(CASES) + 1)]
     results: dict[str, dict[str, dict]] = {case: {} for case in CASES}
     # Two workers by default: XLA compiles (most of this run's time) and executes outside the GIL.
     with Progress(console=console, transient=True) as progress:
