@@ -131,7 +131,8 @@ class _Variant(NamedTuple):
 
 def _variant(config: Config, dtype) -> _Variant:
     penalty = config.penalty if config.variant == "penalized" else 0.0
-    return _Variant(jnp.asarray(config.variant == "projected"), jnp.asarray(penalty, dtype))
+    # numpy: outside a trace, jnp.asarray would compile a program for each
+    return _Variant(np.asarray(config.variant == "projected"), np.asarray(penalty, dtype))
 
 
 def _shared(config: Config) -> Config:

@@ -75,7 +75,9 @@ def make_mdp(
     keep = rng.integers(n_actions, size=n_states)  # one action per state stays safe
     forbidden[np.arange(n_states), keep] = False
     d0 = np.full(n_states, 1.0 / n_states)
-    return ToyMDP(P=jnp.asarray(P), R=jnp.asarray(R), forbidden=jnp.asarray(forbidden), d0=jnp.asarray(d0))
+    # device_put, not jnp.asarray: the same arrays (float32 without x64) without compiling an
+    # identity program per shape
+    return ToyMDP(*map(jax.device_put, (P, R, forbidden, d0)))
 
 
 def paper_mdp(index: int, seed: int = 0) -> ToyMDP:
