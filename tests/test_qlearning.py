@@ -67,3 +67,25 @@ def test_constant_step_size_and_config_validation():
     for bad in ({"gamma": 1.0}, {"omega": 0.5}, {"episodes": 0}, {"eval_every": 0}, {"variant": "other"}):
         with pytest.raises(ValueError):
             ql.Config(**bad)
+
+
+def test_the_variants_share_one_program_and_learn_as_if_compiled_alone():
+    """train_seeds takes the variant as data: after the first variant of an MDP, the other two
+    compile nothing new, and each learns exactly what a program compiled for its config alone
+    (the variant a constant there) learns."""
+    mdp = toy.paper_mdp(1)
+    keys = jax.random.split(jax.random.key(7), 2)
+    base = ql.Config(episodes=40, eval_every=10, penalty=2.5)
+    sizes, out = [], {}
+    for variant in ("vanilla", "penalized", "projected"):
+        cfg = replace(base, variant=variant)
+        out[variant] = ql.train_seeds(cfg, mdp, keys)
+        sizes.append(ql._train_seeds._cache_size())
+        alone = jax.jit(jax.vmap(lambda k, cfg=cfg: ql.train(cfg, mdp, k)))(keys)
+        for a, b in zip(jax.tree.leaves(out[variant]), jax.tree.leaves(alone), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert sizes[0] == sizes[1] == sizes[2]
+    # and the variants do differ: Projected never violates, Vanilla does on this budget, and the
+    # penalty changes what Penalized learns
+    assert not np.any(out["projected"].metrics.violated) and np.any(out["vanilla"].metrics.violated)
+    assert not np.array_equal(out["penalized"].q, out["vanilla"].q)
