@@ -71,15 +71,16 @@ def _reproduce(rest: list[str]) -> int:
 
     from cbfrl.runs import flags_class, from_flags
 
-    if rest[:1] and rest[0] in TABLES:
-        module = importlib.import_module(f"cbfrl.experiments.{rest[0]}")
-        cls = getattr(module, rest[0].capitalize())
-        flags = tyro.cli(flags_class(cls), args=rest[1:], prog=f"cbfrl reproduce {rest[0]}")
-    else:  # no table, or not one of them: the parser lists the four
-        modules = [importlib.import_module(f"cbfrl.experiments.{name}") for name in TABLES]
-        tables = {name: flags_class(getattr(m, name.capitalize())) for name, m in zip(TABLES, modules, strict=True)}
-        flags = tyro.extras.subcommand_cli_from_dict(tables, args=rest, prog="cbfrl reproduce")
-        module = modules[list(tables.values()).index(type(flags))]
+    def table(name: str) -> tuple:  # its module and flags class
+        module = importlib.import_module(f"cbfrl.experiments.{name}")
+        return module, flags_class(getattr(module, name.capitalize()))
+
+    if not (rest[:1] and rest[0] in TABLES):  # help, or no table: the four tables' parser says so
+        every = {name: table(name)[1] for name in TABLES}
+        tyro.extras.subcommand_cli_from_dict(every, args=rest, prog="cbfrl reproduce")
+        return 2  # (it exits: a table named first takes the branch below)
+    module, cls = table(rest[0])
+    flags = tyro.cli(cls, args=rest[1:], prog=f"cbfrl reproduce {rest[0]}")
     try:
         cfg = from_flags(flags)
     except ValueError as e:  # a config rule, in one line

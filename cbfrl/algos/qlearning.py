@@ -220,9 +220,9 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
     """``eval_every`` training episodes, then an exact evaluation of the greedy policy (its return
     and its probability of a violation, by dynamic programming). A run is :func:`init` followed by
     ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
-    before = carry.visits
-    carry, ret, ner, ep = _block(config, mdp, carry, key, _variant(config, carry.q.dtype))
-    violation = metrics.policy_violation(mdp, greedy_policy(config, mdp, carry.q), config.horizon)
+    before, variant = carry.visits, _variant(config, carry.q.dtype)
+    carry, ret, ner, ep = _block(config, mdp, carry, key, variant)
+    violation = metrics.policy_violation(mdp, _greedy(variant, mdp, carry.q), config.horizon)
     # steps taken in states without a safe action (the least-unsafe one was taken): from the visits
     empty = jnp.sum(jnp.where(~jnp.any(mdp.safe, axis=1)[:, None], carry.visits - before, 0))
     # every step counts once in visits: their sum is the steps of training so far
