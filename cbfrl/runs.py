@@ -163,6 +163,12 @@ def env_id(env: str | Callable[[], Any]) -> str:
 # what a run is
 
 
+_WRITTEN_BEFORE: dict[str, dict[str, Any]] = {"dqn": {"ensemble_select": "online"}}
+"""Config fields whose default differs from what a run recorded before the field existed did:
+such a run resumes as it was run (Ensembled-DQN chose a⊥ by the online Q⁰ before
+``ensemble_select`` existed)."""
+
+
 @dataclass(frozen=True)
 class Run:
     """Everything a run directory's host loop needs; ``config.json`` stores it."""
@@ -239,6 +245,8 @@ class Run:
             raise ValueError(f"{dir}/config.json has config fields this cbfrl does not know: {sorted(unknown)}")
         # JSON has no tuples: the only sequence fields of the configs are tuples
         cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in data["config"].items()}
+        # a field added with a default other than what its run did before it existed
+        cfg = {**_WRITTEN_BEFORE.get(data["algo"], {}), **cfg}
         extended, logging = tuple(data.get("extended", ())), data.get("logging", {})
         return Run(
             data["algo"],

@@ -93,7 +93,8 @@ def test_table2_columns_map_to_their_agents():
 
     cfg = table2.Table2(unconstrained=True, compare_targets=True, steps_scale=0.5)
     assert cfg.columns() == (
-        "vanilla", "projected", "ensembled", "unconstrained", "ensembled-min", "ensembled-pair", "ensembled-mean"
+        "vanilla", "projected", "ensembled", "unconstrained",
+        "ensembled-min", "ensembled-pair", "ensembled-mean", "ensembled-online",
     )  # fmt: skip
     assert table2.Table2().columns() == table2.VARIANTS
     base = table2.AGENTS["CartPole-v1"]
@@ -101,6 +102,9 @@ def test_table2_columns_map_to_their_agents():
     assert (pair.variant, pair.ensemble_target, pair.lr, pair.gradient_steps) == ("ensembled", "pair", base.lr, 128)
     assert cfg.agent("CartPole-v1", "unconstrained").variant == "vanilla"
     assert cfg.agent("CartPole-v1", "ensembled").ensemble_target == "mean"
+    online = cfg.agent("CartPole-v1", "ensembled-online")
+    assert (online.ensemble_select, online.ensemble_target) == ("online", "mean")
+    assert cfg.agent("CartPole-v1", "ensembled").ensemble_select == "target"
     half = cfg.agent("MountainCar-v0", "projected")
     assert half.eval_every == 7_200 and half.total_steps == 72_000 and half.eval_every % half.train_freq == 0
 

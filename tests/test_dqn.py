@@ -45,7 +45,8 @@ def test_vanilla_and_projected_targets():
 
 
 def test_ensembled_target_is_eq_17():
-    """a⊥ from the online Q⁰ over the safe set; the value the min over the N other targets."""
+    """a⊥ from the online Q⁰ over the safe set (``ensemble_select="online"``); the value the min
+    over the N other targets."""
     online = np.array([[0.0, 9.0, 4.0], [7, 7, 7], [7, 7, 7]])  # Q⁰ prefers 1, then 2
     target = np.array(
         [
@@ -54,11 +55,26 @@ def test_ensembled_target_is_eq_17():
             [2.0, -3.0, 5.0],
         ]
     )
-    cfg = dqn.Config(variant="ensembled", ensemble=2, gamma=0.9, ensemble_target="min")
+    cfg = dqn.Config(variant="ensembled", ensemble=2, gamma=0.9, ensemble_target="min", ensemble_select="online")
     b = batch(3, [[True, False, True], [True, True, True]], terminal=(0.0, 0.0))
     y = dqn.td_target(cfg, constant_ensemble(online, 3), constant_ensemble(target, 3), b)
     # row 0: A_s = {0, 2}, a⊥ = 2, min(6, 5) = 5;  row 1: a⊥ = 1, min(8, −3) = −3
     np.testing.assert_allclose(y, [1.0 + 0.9 * 5.0, 2.0 + 0.9 * -3.0])
+
+
+def test_ensembled_a_perp_from_the_target_q0():
+    """By default Q̄⁰ picks a⊥ over the safe set (as Projected-DQN's target does), not the online
+    Q⁰; the values are still the other members' targets at that action."""
+    online = np.array([[0.0, 9.0, 4.0], [7, 7, 7], [7, 7, 7]])  # Q⁰ prefers 1, then 2
+    target = np.array([[5.0, 1.0, 2.0], [1.0, 8.0, 6.0], [2.0, -3.0, 5.0]])  # Q̄⁰ prefers 0
+    b = batch(3, [[False, True, True], [True, True, True]], terminal=(0.0, 0.0))
+    cfg = dqn.Config(variant="ensembled", ensemble=2, gamma=0.9, ensemble_target="min")
+    assert cfg.ensemble_select == "target"
+    on, tg = constant_ensemble(online, 3), constant_ensemble(target, 3)
+    # row 0: A_s = {1, 2}, Q̄⁰ picks 2 (online Q⁰ would pick 1): min(6, 5) = 5;  row 1: 0, min(1, 2) = 1
+    np.testing.assert_allclose(dqn.td_target(cfg, on, tg, b), [1.0 + 0.9 * 5.0, 2.0 + 0.9 * 1.0])
+    online_choice = dqn.td_target(replace(cfg, ensemble_select="online"), on, tg, b)
+    np.testing.assert_allclose(online_choice, [1.0 + 0.9 * -3.0, 2.0 + 0.9 * -3.0])
 
 
 def test_ensembled_target_rules_pair_and_mean():
@@ -67,7 +83,7 @@ def test_ensembled_target_rules_pair_and_mean():
     target = np.array([[100.0, 100.0, 100.0], [1.0, 8.0, 6.0], [2.0, -3.0, 5.0], [0.0, 4.0, 1.0]])
     b = batch(3, [[True, False, True], [True, True, True]], terminal=(0.0, 0.0))
     on, tg = constant_ensemble(online, 3), constant_ensemble(target, 3)
-    mean = dqn.Config(variant="ensembled", ensemble=3, gamma=0.9, ensemble_target="mean")
+    mean = dqn.Config(variant="ensembled", ensemble=3, gamma=0.9, ensemble_target="mean", ensemble_select="online")
     # a⊥ = 2 then 1: means (6 + 5 + 1)/3 = 4 and (8 − 3 + 4)/3 = 3
     np.testing.assert_allclose(dqn.td_target(mean, on, tg, b), [1.0 + 0.9 * 4.0, 2.0 + 0.9 * 3.0], rtol=1e-6)
     pair = replace(mean, ensemble_target="pair")
@@ -210,6 +226,8 @@ def test_config_and_inputs_are_validated():
         dqn.Config(gradient_steps=0)
     with pytest.raises(ValueError, match="ensemble_target"):
         dqn.Config(ensemble_target="max")
+    with pytest.raises(ValueError, match="ensemble_select"):
+        dqn.Config(ensemble_select="mean")
     with pytest.raises(ValueError, match="ensemble ≥ 2"):
         dqn.Config(variant="ensembled", ensemble=1, ensemble_target="pair")
     with pytest.raises(ValueError, match="n ≥ 1"):

@@ -126,6 +126,18 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
         runs.Run.from_json({**data, "algo": "sac"}, run.dir)
 
 
+def test_a_run_recorded_before_a_default_changed_resumes_as_it_was_run(tmp_path):
+    """A DQN run's config.json from before ``ensemble_select`` existed reads as the online choice
+    it was trained with, not the new default; one that records the field keeps it."""
+    from cbfrl.algos import dqn
+
+    run = runs.Run("dqn", "CartPole-v1", 0, dqn.Config(variant="ensembled"), tmp_path / "e")
+    data = json.loads(json.dumps(run.to_json()))
+    assert runs.Run.from_json(data, run.dir).config.ensemble_select == "target"
+    older = {**data, "config": {k: v for k, v in data["config"].items() if k != "ensemble_select"}}
+    assert runs.Run.from_json(older, run.dir).config == replace(run.config, ensemble_select="online")
+
+
 def test_sweep_on_local_ray_cluster_equals_the_process_pool_and_reports(tmp_path):
     if not os.environ.get("CBFRL_REQUIRE_RAY"):  # CI sets it: there the test must run
         pytest.importorskip("ray")

@@ -6,8 +6,9 @@ The variants differ in a few lines:
 * **Vanilla**: ε-greedy over all actions; target ``y = r + γ max_a Q̄(s', a)``.
 * **Projected**: behaviour and target use ``a⊥ = argmax_{a ∈ A_s(s)} Q(s, a)`` (eq 10 with a
   network); exploration draws uniformly from the safe set ``A_s``.
-* **Ensembled**: ``1 + N`` networks (N = 5). Q⁰ acts (as Projected) and picks ``a⊥`` at s'; the
-  target combines the others' target networks at a⊥ and every member regresses on that y. The
+* **Ensembled**: ``1 + N`` networks (N = 5). Q⁰ acts (as Projected) and its target network picks
+  ``a⊥`` at s' (``ensemble_select``: or the online Q⁰); the target combines the others' target
+  networks at a⊥ and every member regresses on that y. The
   paper's eq (17) takes the most pessimistic, ``y = r + γ min_{i≥1} Q̄ⁱ(s', a⊥)`` (Corollary 1);
   ``ensemble_target`` offers it, the min over a random pair (REDQ, Chen et al. 2021) and the mean
   (as in Averaged-DQN, Anschel et al. 2017), the default by measurement. See :func:`td_target`.
@@ -60,6 +61,11 @@ class Config:
     eq 17), or the min of a pair drawn anew for every update (REDQ's in-target minimisation).
     The mean is the only one of the three that learned on all of Table 2's tasks (the min and the
     pair learned nothing on Acrobot; docs/design.md)."""
+    ensemble_select: Literal["target", "online"] = "target"
+    """Which Q⁰ picks a⊥ at s' for the ensemble's target (ensembled only): its target network Q̄⁰,
+    as Projected-DQN's target picks it (eq 17 with every Q_t read as its target network), or the
+    online Q⁰ (Double DQN's decoupling of the choice from the values). The target network learned
+    more on MountainCar at no cost elsewhere (docs/reproduction.md's Table 2 section)."""
     total_steps: int = 50_000
     """Environment steps of training."""
     hidden: tuple[int, ...] = (64, 64)
@@ -136,6 +142,8 @@ class Config:
             raise ValueError(f"variant must be vanilla, projected or ensembled, got {self.variant!r}")
         if self.ensemble_target not in ("min", "pair", "mean"):
             raise ValueError(f"ensemble_target must be min, pair or mean, got {self.ensemble_target!r}")
+        if self.ensemble_select not in ("target", "online"):
+            raise ValueError(f"ensemble_select must be target or online, got {self.ensemble_select!r}")
         if self.variant == "ensembled" and self.ensemble_target == "pair" and self.ensemble < 2:
             raise ValueError(f"ensemble_target='pair' needs ensemble ≥ 2, got {self.ensemble}")
         if self.safe_set not in ("model", "classifier"):
@@ -277,7 +285,8 @@ def act(config: Config, q0: Array, safe: Array, violation: Array, eps: Array, u:
 def td_target(config: Config, params, target, batch: Transition, pair: Array | None = None) -> Array:
     """``y = r + γ (1 − terminal) v(s')`` with v from the variant's rule (see the module docstring).
 
-    Ensembled: ``v = combine_i Q̄ⁱ(s', a⊥)`` over the N target members, with a⊥ from the online Q⁰.
+    Ensembled: ``v = combine_i Q̄ⁱ(s', a⊥)`` over the N target members, with a⊥ from Q̄⁰ or the
+    online Q⁰ (``ensemble_select``).
     ``pair``: the two members (indices in ``[0, N)``) whose min is taken when
     ``ensemble_target == "pair"``; the same pair serves the whole minibatch, as in REDQ."""
     if config.variant == "vanilla":
@@ -286,9 +295,10 @@ def td_target(config: Config, params, target, batch: Transition, pair: Array | N
         q_next = nets.ensemble(target, batch.next_obs)[0]
         a_perp = safe_argmax(q_next, batch.next_safe, batch.next_violation).action
         v = jnp.take_along_axis(q_next, a_perp[:, None], axis=-1)[:, 0]
-    else:  # Q̄⁰ is not needed: only the N others' targets enter
+    else:  # the values are the N others' targets only; Q̄⁰ (or Q⁰) only chooses
         q_next = nets.ensemble(jax.tree.map(lambda x: x[1:], target), batch.next_obs)  # [N, B, A]
-        q0 = nets.mlp(jax.tree.map(lambda x: x[0], params), batch.next_obs)
+        chooser = target if config.ensemble_select == "target" else params
+        q0 = nets.mlp(jax.tree.map(lambda x: x[0], chooser), batch.next_obs)
         a_perp = safe_argmax(q0, batch.next_safe, batch.next_violation).action
         v_i = jnp.take_along_axis(
             q_next, jnp.broadcast_to(a_perp[None, :, None], (config.ensemble, *a_perp.shape, 1)), axis=-1

@@ -7,7 +7,8 @@ accelerated safe-set classifier for each task and reports its false-safe rate.
 
 Two optional columns check the settings: ``--unconstrained`` adds Vanilla-DQN on the task without
 its barrier (the tuned source's own problem), ``--compare-targets`` adds Ensembled-DQN under every
-ensemble target rule (:attr:`cbfrl.algos.dqn.Config.ensemble_target`) beside the default one.
+ensemble target rule (:attr:`cbfrl.algos.dqn.Config.ensemble_target`) beside the default one, and
+with a⊥ picked by the online Q⁰ (:attr:`cbfrl.algos.dqn.Config.ensemble_select`).
 """
 
 from __future__ import annotations
@@ -118,7 +119,8 @@ class Table2(Cells):
     unconstrained: bool = False
     """Also run Vanilla-DQN on each task without its barrier (column ``unconstrained``)."""
     compare_targets: bool = False
-    """Also run Ensembled-DQN under every target rule (columns ``ensembled-min`` and so on)."""
+    """Also run Ensembled-DQN under every target rule (columns ``ensembled-min`` and so on) and with
+    a⊥ picked by the online Q⁰ (``ensembled-online``)."""
 
     def __post_init__(self):
         if self.seeds < 1:
@@ -135,14 +137,15 @@ class Table2(Cells):
     def columns(self) -> tuple[str, ...]:
         """The cells per task: the paper's three variants, then the optional checks."""
         extra = ("unconstrained",) if self.unconstrained else ()
-        return VARIANTS + extra + (tuple(f"ensembled-{rule}" for rule in RULES) if self.compare_targets else ())
+        checks = tuple(f"ensembled-{rule}" for rule in (*RULES, "online")) if self.compare_targets else ()
+        return VARIANTS + extra + checks
 
     def agent(self, task_id: str, column: str) -> dqn.Config:
         """The settings of one cell: the task's, the column's variant and rule, the scaled budget."""
         tuned = AGENTS[task_id]
         every = tuned.train_freq * max(1, round(tuned.eval_every * self.steps_scale / tuned.train_freq))
         variant, _, rule = column.partition("-")
-        changes = {"ensemble_target": rule} if rule else {}
+        changes = {"ensemble_select": "online"} if rule == "online" else {"ensemble_target": rule} if rule else {}
         variant = "vanilla" if variant == "unconstrained" else variant
         return replace(tuned, variant=variant, total_steps=every * tuned.n_evals, eval_every=every, **changes)
 
