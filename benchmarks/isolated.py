@@ -30,6 +30,8 @@ def run(script: str, args: list[str], cache_dir: str) -> list:
 
 
 def enable_in_child() -> None:
-    """In the child process: turn the cache on, at the folder the parent gave."""
+    """In the child process: set JAX up as a ``cbfrl`` command does (XLA's one-thread schedule,
+    the cache at the folder the parent gave)."""
+    cache.one_thread_schedule()
     if not cache.enable():
         raise SystemExit(f"no compilation cache: set {cache.ENV} to a folder (and unset JAX_COMPILATION_CACHE_DIR)")

@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from cbfrl import cache
 
+    cache.one_thread_schedule()  # before the first computation, which starts XLA
     cache.enable()
     command, rest = argv[0], argv[1:]
     if command == "reproduce":

@@ -1,4 +1,5 @@
-"""The persistent XLA compilation cache that every ``cbfrl`` command and :func:`cbfrl.train` use.
+"""What every ``cbfrl`` command and :func:`cbfrl.train` set up in JAX: the persistent XLA
+compilation cache (:func:`enable`) and XLA's one-thread schedule on CPU (:func:`one_thread_schedule`).
 
 A run compiles its programs before its first block (seconds to a minute); with the cache, the
 next process that compiles the same program (a second run of the same settings, a resumed run,
@@ -33,6 +34,28 @@ MIN_COMPILE_SECONDS = 0.2
 out most of a short run's programs; reading an entry costs milliseconds)."""
 
 _enabled: Path | None = None
+
+SCHEDULE_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
+"""XLA's CPU scheduler that orders a program's independent kernels so that its executor can run
+them on several threads at once; :func:`one_thread_schedule` turns it off."""
+
+
+def one_thread_schedule() -> bool:
+    """Have XLA on CPU schedule this process's programs for one thread (``XLA_FLAGS`` gets
+    ``--xla_cpu_enable_concurrency_optimized_scheduler=false``), unless ``XLA_FLAGS`` already
+    sets that flag: True when this call set it. XLA reads its flags when JAX starts its CPU
+    backend, so the call counts only before the process's first computation (the ``cbfrl``
+    commands make it first; sweeps' workers inherit it).
+
+    A DQN update is a chain of small kernels (a minibatch of 128 through 64-64 networks and Adam);
+    handed between the two cores of this machine, a 50k-step CartPole run's compiled program took
+    2.2-2.4 s, scheduled for one thread 1.43-1.52 s, to the same bits (docs/benchmarks.md). The
+    kernels and their arithmetic are the same: only the order of independent ones changes."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if SCHEDULE_FLAG in flags:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} --{SCHEDULE_FLAG}=false".strip()
+    return True
 
 
 def machine() -> str:

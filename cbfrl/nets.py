@@ -14,6 +14,8 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 
+from cbfrl import draws
+
 Array = jax.Array
 Params = list[dict[str, Array]]
 
@@ -33,7 +35,7 @@ def mlp_init(key: Array, sizes: Sequence[int], dtype=jnp.float32) -> Params:
         bound = 1.0 / jnp.sqrt(n_in)
         params.append(
             {
-                "w": jax.random.uniform(kw, (n_in, n_out), dtype, -bound, bound),
+                "w": draws.uniform(kw, (n_in, n_out), dtype, -bound, bound),
                 "b": jax.random.uniform(kb, (n_out,), dtype, -bound, bound),
             }
         )
@@ -57,7 +59,7 @@ def ensemble_init(key: Array, n: int, sizes: Sequence[int], dtype=jnp.float32) -
     _check_sizes(sizes)
     shapes = [shape for n_in, n_out in itertools.pairwise(sizes) for shape in ((n_in, n_out), (n_out,))]
     counts = [math.prod(shape) for shape in shapes]
-    u = jax.random.uniform(key, (n, sum(counts)), dtype, -1.0, 1.0)
+    u = draws.uniform(key, (n, sum(counts)), dtype, -1.0, 1.0)
     parts = jnp.split(u, list(itertools.accumulate(counts))[:-1], axis=1)
     params = []
     for i, n_in in enumerate(sizes[:-1]):

@@ -505,6 +505,7 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
     A fresh run refuses a directory that already holds one. A resumed run continues after its
     last checkpoint, or from the start when it has none; a finished run is left as it is."""
     console = console or Console(stderr=True)
+    cache.one_thread_schedule()  # (counts only before the process's first computation)
     cache.enable()  # (a sweep's workers and Ray's start here)
     d = Path(run.dir)
     config_path = d / "config.json"

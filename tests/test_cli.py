@@ -1,6 +1,7 @@
 """The command line and the run record of `cbfrl reproduce table1` on a tiny budget."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -186,3 +187,18 @@ def test_cli_keeps_compiled_programs_in_the_users_cache_unless_told_not_to(tmp_p
 
     assert enabled("off") == "None"
     assert enabled(str(tmp_path / "mine")) == str(tmp_path / "mine") and (tmp_path / "mine").is_dir()
+
+
+def test_one_thread_schedule_sets_the_flag_once(monkeypatch):
+    """XLA_FLAGS gains the scheduler flag, keeps what it had, and a flag the user set wins."""
+    from cbfrl import cache
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    assert cache.one_thread_schedule()
+    flags = os.environ["XLA_FLAGS"].split()
+    assert flags == ["--xla_cpu_enable_fast_math=false", f"--{cache.SCHEDULE_FLAG}=false"]
+    assert not cache.one_thread_schedule() and os.environ["XLA_FLAGS"].split() == flags  # once
+    monkeypatch.setenv("XLA_FLAGS", f"--{cache.SCHEDULE_FLAG}=true")
+    assert not cache.one_thread_schedule() and os.environ["XLA_FLAGS"] == f"--{cache.SCHEDULE_FLAG}=true"
+    monkeypatch.delenv("XLA_FLAGS")
+    assert cache.one_thread_schedule() and os.environ["XLA_FLAGS"] == f"--{cache.SCHEDULE_FLAG}=false"

@@ -194,6 +194,17 @@ def test_ensemble_init_draws_like_mlp_init():
     assert abs(np.corrcoef(w[:-1], w[1:])[0, 1]) < 0.02  # no structure between neighbours
 
 
+@pytest.mark.parametrize("make", [control.mountain_car, control.cart_pole, control.acrobot])
+def test_block_resets_are_the_vmapped_resets(make):
+    """The block's and the evaluation's initial states, reset one after another, are the states
+    of the vmapped reset they replace, bit for bit (the runs' streams are unchanged)."""
+    task = control.discrete(make())
+    key = jax.random.key(7)
+    ours = jax.jit(lambda k: dqn._resets(task, k, 64))(key)
+    theirs = jax.jit(lambda k: jax.vmap(task.reset)(jax.random.split(k, 64)))(key)
+    np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs))
+
+
 def test_obs_box_maps_the_box_onto_the_unit_cube():
     task = control.mountain_car()
     cfg = dqn.Config(obs_box=(-1.2, -0.07, 0.6, 0.07))

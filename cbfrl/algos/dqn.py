@@ -36,7 +36,7 @@ import numpy as np
 import optax
 from jax import lax
 
-from cbfrl import metrics, nets
+from cbfrl import draws, metrics, nets
 from cbfrl.algos import base
 from cbfrl.envs import control
 from cbfrl.envs.base import Discrete, SafeTask, require
@@ -335,7 +335,7 @@ def evaluate(config: Config, task: SafeTask, classifier, params, key: Array) -> 
     """Greedy (projected) episodes with Q⁰: ``(mean return, fraction ending on a violation)``."""
     q_params = jax.tree.map(lambda x: x[0], params)
 
-    def episode(key):
+    def episode(state0):
         def body(c, _):
             s, alive, ret, violated, t = c
             q0 = nets.mlp(q_params, observe(config, task, s))
@@ -350,12 +350,20 @@ def evaluate(config: Config, task: SafeTask, classifier, params, key: Array) -> 
                 t + 1,
             ), None
 
-        init = (task.reset(key), jnp.array(True), jnp.zeros(()), jnp.array(False), jnp.zeros((), jnp.int32))
+        init = (state0, jnp.array(True), jnp.zeros(()), jnp.array(False), jnp.zeros((), jnp.int32))
         (_, _, ret, violated, _), _ = lax.scan(body, init, None, length=task.horizon)
         return ret, violated
 
-    ret, violated = jax.vmap(episode)(jax.random.split(key, config.eval_episodes))
+    ret, violated = jax.vmap(episode)(_resets(task, key, config.eval_episodes))
     return jnp.mean(ret), jnp.mean(violated)
+
+
+def _resets(task: SafeTask, key: Array, n: int) -> Array:
+    """``n`` initial states from ``n`` keys split from ``key``, one reset after another: a vmapped
+    reset is a two-dimensional draw, whose kernels compile at twice the cost (:mod:`cbfrl.draws`);
+    the states are the same (a reset that draws uniforms, as every task here does; one that
+    computes a transcendental function of its draws may round its last bit otherwise)."""
+    return lax.map(task.reset, jax.random.split(key, n))
 
 
 def _check(config: Config, task: SafeTask, classifier) -> None:
@@ -471,12 +479,12 @@ def block(
     # per sampled transition.
     n_iter, freq = config.eval_every // config.train_freq, config.train_freq
     k_act, k_reset, k_batch, k_eval, k_pair = jax.random.split(key, 5)
-    u = jax.random.uniform(k_act, (n_iter, freq, 3))
-    states = jax.vmap(task.reset)(jax.random.split(k_reset, n_iter * freq))
+    u = draws.uniform(k_act, (n_iter, freq, 3))
+    states = _resets(task, k_reset, n_iter * freq)
     safe, violation = jax.vmap(lambda x: behaviour_safe_set(config, task, classifier, x))(states)
     resets = jax.tree.map(lambda x: x.reshape(n_iter, freq, *x.shape[1:]), (states, safe, violation))
     phase = (n_iter, config.gradient_steps)
-    bits = jax.random.bits(k_batch, (*phase, config.batch_size), jnp.uint32)
+    bits = draws.bits(k_batch, (*phase, config.batch_size), jnp.uint32)
     if config.variant == "ensembled" and config.ensemble_target == "pair":
         pairs = random_pairs(k_pair, config.ensemble, phase)
     else:  # unused: no draw site to compile
@@ -523,7 +531,7 @@ class ClassifierReport(NamedTuple):
 def sample_states(task: control.Task, key: Array, n: int) -> Array:
     """``n`` states uniform in the task's box ``[state_low, state_high]``."""
     lo, hi = jnp.asarray(task.state_low), jnp.asarray(task.state_high)
-    return jax.random.uniform(key, (n, lo.shape[0]), minval=lo, maxval=hi)
+    return draws.uniform(key, (n, lo.shape[0]), minval=lo, maxval=hi)
 
 
 @partial(jax.jit, static_argnums=(0, 2, 3, 4))

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from cbfrl import envs, metrics
+from cbfrl import draws, envs, metrics
 from cbfrl.algos import base
 from cbfrl.envs import toy
 from cbfrl.policies import Policy
@@ -207,7 +207,7 @@ def _block(
         k_reset, k_steps = jax.random.split(key)
         zero = jnp.zeros((), mdp.R.dtype)
         start = _StepCarry(carry.q, carry.visits, toy.reset(mdp, k_reset), jnp.array(True), 0, 0, zero)
-        end, _ = lax.scan(step, start, jax.random.uniform(k_steps, (config.horizon, 3), mdp.R.dtype))
+        end, _ = lax.scan(step, start, draws.uniform(k_steps, (config.horizon, 3), mdp.R.dtype))
         return _Carry(end.q, end.visits), _Episodes(end.steps, ~end.alive, end.corrections, end.ret)
 
     carry, episodes = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
