@@ -2,7 +2,7 @@
 
 ``jax.random`` hashes each entry's flat index with threefry. For a draw of shape ``(n₁, …, n_k)``
 it builds that index from k iotas in 64-bit arithmetic (two 32-bit halves), and on CPU the kernels
-of a multi-dimensional draw site compile several times slower than those of a flat one: a
+of a multi-dimensional draw site compile at up to three times the cost of a flat one's: a
 ``(12500, 4, 3)`` uniform compiled in 0.39 s, the same 150,000 numbers drawn flat and reshaped in
 0.14 s. The entries are the same numbers either way (entry ``i`` of the flat draw is entry
 ``unravel(i)`` of the shaped one; ``tests/test_draws.py`` checks both kinds here), so a run's
@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike, DTypeLike
 
 Array = jax.Array
 
@@ -28,7 +29,7 @@ def _size(shape: Sequence[int]) -> tuple[int, ...]:
     return shape
 
 
-def _flat_bound(x, shape: tuple[int, ...]):
+def _flat_bound(x: ArrayLike, shape: tuple[int, ...]) -> ArrayLike:
     """A bound of ``jax.random.uniform`` as the flat draw needs it: a scalar as it is, an array
     broadcast to ``shape`` and flattened (the same bound for the same entry)."""
     if jnp.ndim(x) == 0:
@@ -36,7 +37,9 @@ def _flat_bound(x, shape: tuple[int, ...]):
     return jnp.broadcast_to(x, shape).reshape(-1)
 
 
-def uniform(key: Array, shape: Sequence[int], dtype=float, minval=0.0, maxval=1.0) -> Array:
+def uniform(
+    key: Array, shape: Sequence[int], dtype: DTypeLike = float, minval: ArrayLike = 0.0, maxval: ArrayLike = 1.0
+) -> Array:
     """``jax.random.uniform(key, shape, dtype, minval, maxval)``, entry for entry (bounds may be
     arrays that broadcast to ``shape``)."""
     shape = _size(shape)
@@ -44,7 +47,7 @@ def uniform(key: Array, shape: Sequence[int], dtype=float, minval=0.0, maxval=1.
     return flat.reshape(shape)
 
 
-def bits(key: Array, shape: Sequence[int], dtype=None) -> Array:
+def bits(key: Array, shape: Sequence[int], dtype: DTypeLike | None = None) -> Array:
     """``jax.random.bits(key, shape, dtype)``, entry for entry."""
     shape = _size(shape)
     return jax.random.bits(key, (math.prod(shape),), dtype).reshape(shape)
