@@ -8,9 +8,10 @@ so the box and several rows are active). The references solve one problem per Py
 inputs built before the clock starts, reusing their workspaces where the API allows (DAQP: the
 faster of ``Model.update`` and ``daqp.solve``; OSQP ``update``); each is timed on up to
 ``--ref-problems`` problems of the batch and reported per problem. Ours is one call on the whole
-batch from numpy (validation, transfer, the jitted solve and the copy back; compilation excluded,
-done once before; a single numpy problem is solved on the host, one call to the C++ kernel), and once more from arrays
-already on the device ("on-device", as inside a training loop). On CPU the general case runs in
+batch from numpy as a user makes it (validation and the solve; with the kernel built, a float64
+numpy batch, like a single problem, is solved on the host by the C++ kernel, without a copy into
+JAX's buffers; compilation excluded, done once before), and once more from arrays already on the
+device ("on-device": the jitted call, as inside a training loop). On CPU the general case runs in
 the C++ kernel; "jax" is the same call on the pure-JAX solver (the path elsewhere). Speed-up: the fastest reference's
 time per problem over ours. Errors are max |u − u_daqp| over the timed problems. Float64.
 

@@ -39,6 +39,7 @@ Shapes follow the broadcasting rule ``û: (..., d)``, ``A: (..., m, d)``, ``b: (
 from __future__ import annotations
 
 import math
+import os
 import threading
 from functools import partial, reduce
 from typing import Literal, NamedTuple
@@ -122,7 +123,8 @@ def project(
     Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``.
     A single problem given as numpy arrays (the path of a Gymnasium wrapper) is solved on the host
     in one call to the C++ kernel (DAQP where the kernel is not built), exact too, and its record
-    holds numpy arrays.
+    holds numpy arrays; so is a float64 numpy batch where the kernel is built and JAX has float64
+    (the jitted path's points, without copying the inputs into JAX's buffers).
     """
     if solver not in ("auto", "jax"):
         raise ValueError(f"solver must be 'auto' or 'jax', got {solver!r}")
@@ -140,6 +142,10 @@ def project(
     # those views on would copy them to the device again)
     u_hat, A, b = (x if isinstance(x, jax.Array) else y for x, y in zip(given, (u_hat, A, b), strict=True))
     boxed = not (_all_equal(lo, -np.inf) and _all_equal(hi, np.inf))
+    if solver == "auto" and not any(isinstance(x, jax.Array) for x in (*given, lo, hi)):
+        out = _project_batch_host(u_hat, A, b, lo, hi, boxed)
+        if out is not None:
+            return out
     return _project(u_hat, A, b, lo, hi, boxed=boxed, native=solver == "auto")
 
 
@@ -219,6 +225,61 @@ def _host_filter(u_hat, A, b, lo, hi, margin: float, f32: bool) -> tuple[np.ndar
         return None
     d, m = len(u_hat), len(b)
     return out[:d].copy(), out[d + 2 + m : d + 5 + m].tolist()
+
+
+def _project_batch_host(u_hat, A, b, lo, hi, boxed: bool) -> Projection | None:
+    """A float64 batch given as numpy (checked), solved on the host by the kernel's batch entry:
+    the jitted path's solve (the same points, bit for bit) with the record computed in C, on every
+    core. Copying the inputs into XLA's buffers (numpy's memory is copied where it is not 64-byte
+    aligned) cost more than the solve at (8, 20). The empty sets' least-violation points come from
+    the jitted path. None to take the jitted path: no kernel, float32, float64 switched off in JAX
+    (that path then computes in float32), or d, m out of the kernel's range."""
+    entry = _native.batch()
+    if entry is None or _result_dtype(u_hat, A, b) != np.float64 or not jax.config.read("jax_enable_x64"):
+        return None
+    d, m = u_hat.shape[-1], A.shape[-2]
+    if m == 0 or d > _NATIVE_MAX_DIM:
+        return None
+    batch = np.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
+    n = math.prod(batch)
+
+    def flat(x, tail):
+        return np.ascontiguousarray(np.broadcast_to(x, (*batch, *tail)), np.float64).reshape(n, *tail)
+
+    u0, A0, b0, lo0, hi0 = flat(u_hat, (d,)), flat(A, (m, d)), flat(b, (m,)), flat(lo, (d,)), flat(hi, (d,))
+    u, correction, violation = np.empty((n, d)), np.empty(n), np.empty(n)
+    active, infeasible = np.empty((n, m), np.int8), np.empty(n, np.int32)
+    pointers = [x.ctypes.data for x in (u0, lo0, hi0, b0, A0)]
+    outputs = [x.ctypes.data for x in (u, correction, violation, active, infeasible)]
+    if entry(_FACTORS.ctypes.data, n, m, d, int(boxed), *pointers, _cores(), *outputs):
+        return None
+    empty = np.flatnonzero(infeasible)
+    if empty.size:  # the least-violation points, and their records, from the jitted path
+        sub = _project(*(jnp.asarray(x[empty]) for x in (u0, A0, b0, lo0, hi0)), boxed=boxed)
+        u[empty], correction[empty], violation[empty] = (
+            np.asarray(sub.u),
+            np.asarray(sub.correction),
+            np.asarray(sub.violation),
+        )
+        active[empty] = np.asarray(sub.active)
+    return Projection(
+        u=u.reshape(*batch, d),
+        correction=correction.reshape(batch),
+        violation=violation.reshape(batch),
+        feasible=(infeasible == 0).reshape(batch),
+        active=active.view(bool).reshape(*batch, m),
+    )
+
+
+_FACTORS = np.asarray(TOLERANCES, np.float64)
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 class _Buffers(threading.local):
@@ -448,7 +509,7 @@ def _check_inputs(u_hat, A, b, lo, hi):
     dtype = xp.result_type(u_hat, A, b, xp.float32)
     bounds = []
     for x, name, default in ((lo, "lo", -np.inf), (hi, "hi", np.inf)):
-        x = xp.full((d,), default, dtype) if x is None else arr(x, name).astype(dtype)
+        x = xp.full((d,), default, dtype) if x is None else arr(x, name).astype(dtype, copy=False)
         if x.ndim == 0:
             x = xp.broadcast_to(x, (d,))
         if x.shape[-1] != d:
@@ -464,20 +525,31 @@ def _check_inputs(u_hat, A, b, lo, hi):
         ) from None
     if concrete:
         for x, name in ((u_hat, "u_hat"), (A, "A")):
-            # a finite sum proves every entry finite, at a third of isfinite's cost; only an
-            # overflowing sum needs the entry-wise check
-            if not (np.isfinite(x.sum()) or np.isfinite(x).all()):
+            if not (_finite_sum(x) or np.isfinite(x).all()):
                 raise ValueError(f"{name} contains NaN or inf")
         if not (np.isfinite(b.sum()) or (b > -np.inf).all()):  # (NaN fails the comparison)
             raise ValueError("b contains NaN or -inf (b = +inf is allowed: a row left out)")
-        for x, name in ((lo, "lo"), (hi, "hi")):
-            if np.isnan(x).any():
-                raise ValueError(f"{name} contains NaN")
-        if (lo > hi).any():
-            raise ValueError("lo > hi in at least one coordinate: the action box is empty")
-        if np.isposinf(lo).any() or np.isneginf(hi).any():
+        # one pass for a valid box (NaN fails lo ≤ hi); the entry-wise checks name what is wrong
+        if not ((lo <= hi).all() and not (lo == np.inf).any() and not (hi == -np.inf).any()):
+            for x, name in ((lo, "lo"), (hi, "hi")):
+                if np.isnan(x).any():
+                    raise ValueError(f"{name} contains NaN")
+            if (lo > hi).any():
+                raise ValueError("lo > hi in at least one coordinate: the action box is empty")
             raise ValueError("lo must be < +inf and hi > -inf (use ±inf only for a missing bound)")
     return u_hat, A, b, lo, hi
+
+
+def _finite_sum(x: np.ndarray) -> bool:
+    """True when a sum over x is finite, which proves every entry finite (False may also mean an
+    overflowing sum: the caller then checks entry by entry). A contiguous float array's ``x·x``
+    (BLAS) costs about a third of ``x.sum()``, and a fifth of ``isfinite`` on the (8, 20) batch."""
+    if x.dtype.kind != "f":
+        return True  # integers and booleans are finite
+    if x.flags.c_contiguous and x.size:
+        flat = x.reshape(-1)
+        return bool(np.isfinite(np.dot(flat, flat)))
+    return bool(np.isfinite(x.sum()))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -399,6 +399,105 @@ def test_safe_argmax_checks_shapes():
 # the C++ kernel's build
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("boxed", [True, False])
+@pytest.mark.parametrize(("d", "m"), [(2, 4), (3, 5), (6, 8), (8, 20), (9, 3)])
+def test_kernel_batch_equals_one_problem_at_a_time_bit_for_bit(d, m, boxed, dtype):
+    """A batch runs in the kernel's vector lanes (several problems side by side, where the build
+    has them), a problem alone in the one-problem loop: the same arithmetic, so the same bits and
+    the same infeasibility flags, on every kind of instance. The kernel is called directly: XLA's
+    own preprocessing (the least-violation problem's rows) may round differently per shape."""
+    if PATHS == ["jax"]:
+        pytest.skip("no C++ compiler here")
+    from cbfrl import _active_set
+
+    inst = generate(np.random.default_rng(d * 100 + m), 67, d, m)  # 67: whole lane groups and a rest
+    lo, hi = inst.lo.copy(), inst.hi.copy()
+    if boxed:
+        lo[:, -1], hi[:, -1] = -np.inf, np.inf  # as in the least-violation problem: t unbounded
+    else:
+        lo[:], hi[:] = -np.inf, np.inf
+    u_hat, A, b, lo, hi = (jnp.asarray(x, dtype) for x in (inst.u_hat, inst.A, inst.b, lo, hi))
+    tol = cbfrl.projection._tolerance(u_hat.T)
+    solve = jax.jit(lambda *x: _active_set.solve(*x, boxed, True))
+    u, infeasible = solve(A, b, u_hat, lo, hi, tol)
+    assert u.dtype == dtype and bool(jnp.any(infeasible)) and not bool(jnp.all(infeasible))
+    for i in range(len(u_hat)):
+        one, flag = solve(*(x[i : i + 1] for x in (A, b, u_hat, lo, hi, tol)))
+        np.testing.assert_array_equal(np.asarray(one[0]), np.asarray(u[i]), err_msg=f"problem {i}")
+        assert bool(flag[0]) == bool(infeasible[i])
+
+
+def test_numpy_batch_on_the_host_equals_the_jitted_path():
+    """A float64 numpy batch is solved on the host (no copy into XLA's buffers): the jitted path's
+    points bit for bit and its feasibility; the empty sets' least-violation points from the
+    jitted path on those problems alone (XLA's preprocessing of the lifted rows rounds per
+    shape, as it does between two batch sizes on the jitted path); the record computed in C
+    agrees to the last bits; numpy arrays of the batch's shape."""
+    if PATHS == ["jax"]:
+        pytest.skip("no C++ compiler here")
+    inst = generate(np.random.default_rng(11), 600, 6, 8)  # every kind, empty sets included
+    shape = (20, 30)
+    args = [x.reshape(*shape, *x.shape[1:]) for x in inst[:5]]
+    host = cbfrl.project(*args)
+    jitted = cbfrl.project(*(jnp.asarray(x) for x in args))
+    for name in ("u", "correction", "violation", "feasible", "active"):
+        assert type(getattr(host, name)) is np.ndarray and getattr(host, name).shape == getattr(jitted, name).shape
+    assert host.u.dtype == np.float64 and host.feasible.dtype == bool and host.active.dtype == bool
+    assert not host.feasible.all() and host.feasible.any()
+    np.testing.assert_array_equal(host.feasible, np.asarray(jitted.feasible))
+    np.testing.assert_array_equal(host.u[host.feasible], np.asarray(jitted.u)[host.feasible])
+    np.testing.assert_allclose(host.u, np.asarray(jitted.u), rtol=0, atol=1e-8)
+    ok = host.feasible
+    for name in ("violation", "correction"):
+        ours, theirs = getattr(host, name), np.asarray(getattr(jitted, name))
+        np.testing.assert_allclose(ours[ok], theirs[ok], rtol=0, atol=1e-14, err_msg=name)
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-8, err_msg=name)
+    assert (host.active[ok] == np.asarray(jitted.active)[ok]).mean() > 0.999
+    # shared rows and scalar bounds broadcast over the batch, as on the jitted path
+    shared = cbfrl.project(inst.u_hat[:50], inst.A[0], inst.b[0], -1.0, 1.0)
+    np.testing.assert_array_equal(
+        shared.u,
+        np.asarray(
+            cbfrl.project(jnp.asarray(inst.u_hat[:50]), jnp.asarray(inst.A[0]), jnp.asarray(inst.b[0]), -1.0, 1.0).u
+        ),
+    )
+
+
+def test_kernel_compiled_for_the_host_instruction_set(tmp_path, monkeypatch):
+    """x86-64-v3 exactly where the compiler finds all of it on the host; the flag is part of the
+    library's key (a machine without the instructions builds its own), and no build fuses a
+    multiply and an add."""
+    if PATHS == ["jax"]:
+        pytest.skip("no C++ compiler here")
+    import shutil
+    import subprocess
+
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    probe = subprocess.run(
+        [cxx, "-march=native", "-dM", "-E", "-x", "c++", "-"], input="", capture_output=True, text=True
+    )
+    defined = {line.split()[1] for line in probe.stdout.splitlines() if line.startswith("#define ")}
+    assert _native.host_has_v3(cxx) == (probe.returncode == 0 and {"__AVX2__", "__FMA__", "__BMI2__"} <= defined)
+    monkeypatch.setenv("CBFRL_CACHE_DIR", str(tmp_path))
+    run, commands, compiles = subprocess.run, [], {}
+
+    def record(cmd, *args, **kwargs):  # a compile is recorded and an empty library written
+        if "-o" not in cmd:
+            return run(cmd, *args, **kwargs)
+        commands.append(cmd)
+        open(cmd[cmd.index("-o") + 1], "wb").close()
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(_native.subprocess, "run", record)
+    for has in (True, False):
+        monkeypatch.setattr(_native, "host_has_v3", lambda cxx, has=has: has)
+        compiles[has] = (_native.build(), commands[-1])
+    assert compiles[True][0] != compiles[False][0]
+    assert _native.V3 in compiles[True][1] and _native.V3 not in compiles[False][1]
+    assert all("-ffp-contract=off" in cmd for _, cmd in compiles.values())
+
+
 def test_kernel_builds_into_a_fresh_cache_atomically(tmp_path, monkeypatch):
     if PATHS == ["jax"]:
         pytest.skip("no C++ compiler here")

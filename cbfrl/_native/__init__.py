@@ -1,11 +1,17 @@
 """The projection's C++ kernel (``gi.cc``), compiled on first use: batches through XLA's FFI,
-single problems from the host through ctypes (:func:`one`).
+single problems and float64 numpy batches from the host through ctypes (:func:`one`, :func:`batch`).
 
 ``available()`` builds the shared library once per machine into a cache directory
 (``$CBFRL_CACHE_DIR``, else ``$XDG_CACHE_HOME/cbfrl`` or ``~/.cache/cbfrl``), keyed by the source,
 the compiler, its flags and the jaxlib version, and registers its handlers for the CPU. Without a
 C++ compiler (or with ``CBFRL_NATIVE=0``) it returns False and :mod:`cbfrl.projection` uses its
 pure-JAX solver, which computes the same points (exact too, and slower on CPU).
+
+Where the host has the x86-64-v3 instruction set (AVX2, FMA, BMI2: most x86 CPUs since 2015) the
+library is compiled for it, which lets the kernel solve four float64 problems (eight float32) in
+the lanes of one vector; the flag is part of the key, so a machine without those instructions
+builds its own library from the same cache directory. ``-ffp-contract=off`` in every build: no
+multiply and add fused into one rounding, so every build computes the same bits.
 """
 
 from __future__ import annotations
@@ -23,13 +29,16 @@ from pathlib import Path
 import jax
 
 SOURCE = Path(__file__).with_name("gi.cc")
-# no -march: the library may be shared across machines through the cache directory
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
+# the x86-64-v3 level (GCC ≥ 11, Clang ≥ 12) where the compiler finds all of it on the host
+V3 = "-march=x86-64-v3"
+_V3_MACROS = ("__AVX__", "__AVX2__", "__BMI__", "__BMI2__", "__F16C__", "__FMA__", "__LZCNT__", "__MOVBE__")
 # FFI target of each dtype, and the symbol that implements it
 TARGETS = {"float64": ("cbfrl_project_f64", "CbfrlProjectF64"), "float32": ("cbfrl_project_f32", "CbfrlProjectF32")}
 
 _state: bool | None = None  # None: not tried yet
 _one = None  # the single-problem entry point, a ctypes function, once loaded
+_batch = None  # the host batch entry point
 _lock = threading.Lock()  # one build and registration per process, whatever the threads
 
 
@@ -48,6 +57,13 @@ def one():
     return _one if available() else None
 
 
+def batch():
+    """The kernel's host batch entry ``CbfrlProjectBatch(factors, B, m, d, boxed, u0, lo, hi, b, A,
+    threads, u, correction, violation, active, infeasible) → int`` as a ctypes function, or None
+    where the kernel is unavailable."""
+    return _batch if available() else None
+
+
 def cache_dir() -> Path:
     root = os.environ.get("CBFRL_CACHE_DIR")
     if not root:
@@ -62,10 +78,14 @@ def _load() -> bool:
         lib = ctypes.cdll.LoadLibrary(str(build()))
         for target, symbol in TARGETS.values():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
-        global _one
+        global _one, _batch
         _one = lib.CbfrlProjectOne
         _one.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_void_p)
         _one.restype = ctypes.c_int
+        _batch = lib.CbfrlProjectBatch
+        _batch.argtypes = (ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_int)
+        _batch.argtypes += (ctypes.c_void_p,) * 5 + (ctypes.c_int,) + (ctypes.c_void_p,) * 5
+        _batch.restype = ctypes.c_int
     except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
         warnings.warn(
             f"cbfrl: the C++ projection kernel is unavailable ({err}); using the pure-JAX solver "
@@ -87,8 +107,9 @@ def build() -> Path:
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=True, timeout=60).stdout
     import jaxlib
 
+    flags = (*FLAGS, V3) if host_has_v3(cxx) else FLAGS
     key = hashlib.sha256(
-        "\0".join([SOURCE.read_text(), version, " ".join(FLAGS), jaxlib.__version__, include]).encode()
+        "\0".join([SOURCE.read_text(), version, " ".join(flags), jaxlib.__version__, include]).encode()
     ).hexdigest()[:16]
     cache = cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
@@ -107,10 +128,28 @@ def build() -> Path:
         print("cbfrl: compiling the projection kernel (once per machine, about 10 s)", file=sys.stderr, flush=True)
         tmp = cache / f".cbfrl_gi_{key}.{os.getpid()}.so"
         proc = subprocess.run(
-            [cxx, *FLAGS, f"-I{include}", str(SOURCE), "-o", str(tmp)], capture_output=True, text=True, timeout=600
+            [cxx, *flags, f"-I{include}", str(SOURCE), "-o", str(tmp)], capture_output=True, text=True, timeout=600
         )
         if proc.returncode != 0:
             tmp.unlink(missing_ok=True)
             raise RuntimeError(f"{cxx} failed: {proc.stderr[-2000:]}")
         os.replace(tmp, lib)
     return lib
+
+
+def host_has_v3(cxx: str) -> bool:
+    """True when ``cxx -march=native`` defines every macro of x86-64-v3 and accepts ``-march=x86-64-v3``
+    (False on other architectures, or when the compiler cannot tell)."""
+    try:
+        native = subprocess.run(
+            [cxx, "-march=native", "-dM", "-E", "-x", "c++", "-"], input="", capture_output=True, text=True, timeout=60
+        )
+        named = subprocess.run(
+            [cxx, V3, "-dM", "-E", "-x", "c++", "-"], input="", capture_output=True, text=True, timeout=60
+        )
+    except (OSError, subprocess.SubprocessError):
+        return False
+    if native.returncode != 0 or named.returncode != 0:
+        return False
+    defined = {line.split()[1] for line in native.stdout.splitlines() if line.startswith("#define ")}
+    return all(macro in defined for macro in _V3_MACROS)

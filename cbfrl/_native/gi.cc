@@ -1,23 +1,28 @@
-// The batched dual active-set projection of cbfrl.projection, one problem at a time in C++.
+// The batched dual active-set projection of cbfrl.projection, per problem in C++.
 //
 //   u* = argmin_u ½‖u − u0‖²  s.t.  a_j·u ≤ b_j (j < m),  lo ≤ u ≤ hi           (6), (43)
 //
 // The same Goldfarb-Idnani method as cbfrl.projection._gi_solve, step for step: the same start
 // (u0, no active row), the same choice of row (the most violated, first on ties), the same
 // tolerances, the same rank-1 updates of the inverse Gram matrix and the same final refinement,
-// so both paths return the same point up to rounding. Written per problem, everything lives in
-// registers and L1; XLA's batched form streams the whole batch's state through memory at every
-// step, which made it memory-bound on CPU (docs/design.md).
+// so both paths return the same point up to rounding. Written per problem (Solve), or for a few
+// problems side by side in the lanes of one vector with the same arithmetic (SolveLanes),
+// everything lives in registers and L1; XLA's batched form streams the whole batch's state
+// through memory at every step, which made it memory-bound on CPU (docs/design.md).
 //
-// An XLA FFI handler: the batch is split into blocks that run on XLA's intra-op thread pool.
+// An XLA FFI handler: the batch is split into blocks that run on XLA's intra-op thread pool; and
+// two host entries through ctypes, a batch (CbfrlProjectBatch) and one problem (CbfrlProjectOne).
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <memory>
 #include <mutex>
+#include <thread>
+#include <utility>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -219,12 +224,298 @@ bool Solve(const Problem<T>& P, int64_t max_iter, T* C, T* e, T* out) {
   return infeasible;
 }
 
+// ----------------------------------------------------------------------------------------------
+// L problems side by side, one in each lane of a 32-byte vector (4 in float64, 8 in float32).
+//
+// The same method and the same arithmetic as Solve, operation for operation and in the same order
+// in every lane: branches become selects and a finished lane keeps its state, so each lane's
+// point is Solve's, bit for bit. One problem's iteration is a chain of short dependent steps (dot
+// products of d terms, a division, a comparison, a select); L problems in the lanes of one vector
+// share each step, and its latency. Compiled where the target has 32-byte vectors (AVX); with
+// 16-byte ones the lanes measured slower than Solve at (8, 20), so Solve runs alone there.
+// GCC's and Clang's vector extensions.
+#if defined(__AVX__)
+#define CBFRL_LANES 1
+
+template <typename T>
+struct Lanes;
+template <>
+struct Lanes<double> {
+  typedef double V __attribute__((vector_size(32)));
+};
+template <>
+struct Lanes<float> {
+  typedef float V __attribute__((vector_size(32)));
+};
+
+template <typename T>
+struct Lane {
+  using V = typename Lanes<T>::V;
+  using M = decltype(V{} < V{});  // a comparison's result: all bits set in a true lane
+  static constexpr int L = sizeof(V) / sizeof(T);
+
+  static V Splat(T x) {
+    V v;
+    for (int l = 0; l < L; ++l) v[l] = x;
+    return v;
+  }
+  static M Index(int64_t k) {
+    M v;
+    for (int l = 0; l < L; ++l) v[l] = k;
+    return v;
+  }
+  static V Select(M a, V x, V y) { return a ? x : y; }
+  static M Select(M a, M x, M y) { return a ? x : y; }
+  // a vector of L rows of the same entry, one row per lane: {p[0][q], p[1][q], …}
+  template <size_t... I>
+  static V Gather(const T* const* p, int q, std::index_sequence<I...>) {
+    return V{p[I][q]...};
+  }
+  static V Abs(V x) {  // the sign bit cleared, as std::abs
+    M xi;
+    std::memcpy(&xi, &x, sizeof x);
+    xi &= ~Index(std::numeric_limits<decltype(xi[0] + 0)>::min());
+    std::memcpy(&x, &xi, sizeof x);
+    return x;
+  }
+  static bool Any(M a) {
+    for (int l = 0; l < L; ++l)
+      if (a[l]) return true;
+    return false;
+  }
+};
+
+// Problems k0 … k0 + L − 1 of the batch; C (m·d) and e (m) are scratch.
+template <typename T, int D>
+void SolveLanes(int64_t k0, int m, int d_, bool boxed, Factors f, int64_t max_iter, const T* A, const T* b,
+                const T* u0, const T* lo, const T* hi, const T* tol, T* out, int32_t* infeasible_out,
+                typename Lane<T>::V* C, typename Lane<T>::V* e) {
+  using X = Lane<T>;
+  using V = typename X::V;
+  using M = typename X::M;
+  constexpr int L = X::L;
+  constexpr int K = D > 0 ? D : kMaxDim;
+  const int d = D > 0 ? D : d_;
+  const T eps = std::numeric_limits<T>::epsilon();
+  const T inf = std::numeric_limits<T>::infinity();
+  const V Inf = X::Splat(inf), Zero = X::Splat(0), One = X::Splat(1);
+  const T zz_min = std::sqrt(eps);
+  const M True = X::Index(-1);
+  // the lanes' rows side by side, then scaled to unit normals as in Solve
+  {
+    const T *rows[L], *rhs[L];
+    for (int l = 0; l < L; ++l) {
+      rows[l] = A + (k0 + l) * m * d;
+      rhs[l] = b + (k0 + l) * m;
+    }
+    for (int q = 0; q < m * d; ++q) C[q] = X::Gather(rows, q, std::make_index_sequence<L>());
+    for (int j = 0; j < m; ++j) e[j] = X::Gather(rhs, j, std::make_index_sequence<L>());
+  }
+  for (int j = 0; j < m; ++j) {
+    V* c = C + j * d;
+    V ss = c[0] * c[0];
+    for (int i = 1; i < d; ++i) ss += c[i] * c[i];
+    V norm;
+    for (int l = 0; l < L; ++l) norm[l] = std::sqrt(ss[l]);
+    const M zero = norm == Zero;
+    for (int i = 0; i < d; ++i) c[i] = X::Select(zero, Zero, c[i] / norm);
+    e[j] = X::Select(zero, X::Select(e[j] >= Zero, Inf, e[j]), e[j] / norm);
+  }
+  V u[K], N[K][K], ea[K], G[K][K], lam[K], lo_[K], hi_[K], floor;
+  M used[K];
+  for (int l = 0; l < L; ++l) {
+    for (int i = 0; i < d; ++i) {
+      u[i][l] = u0[(k0 + l) * d + i];
+      lo_[i][l] = lo[(k0 + l) * d + i];
+      hi_[i][l] = hi[(k0 + l) * d + i];
+    }
+    floor[l] = tol[k0 + l];
+  }
+  for (int k = 0; k < d; ++k) {
+    ea[k] = lam[k] = Zero;
+    used[k] = ~True;
+    for (int i = 0; i < d; ++i) N[k][i] = G[k][i] = Zero;
+  }
+  M p = X::Index(-1), live = True, infeasible = ~True;
+  V lam_p = Zero;
+  const T sqrt_d = std::sqrt(static_cast<T>(d));
+  M index[K];
+  for (int k = 0; k < d; ++k) index[k] = X::Index(k);
+  const M Minus1 = X::Index(-1), Zero_i = X::Index(0), One_i = X::Index(1);
+  const T ulps_eps = T(f.ulps) * eps, blocking_eps = T(f.blocking) * eps, sqrt_eps = std::sqrt(eps);
+  for (int64_t it = 0; it < max_iter && X::Any(live); ++it) {
+    V size = X::Abs(u[0]);
+    for (int i = 1; i < d; ++i) {
+      const V a = X::Abs(u[i]);
+      size = X::Select(size < a, a, size);  // std::max(size, a)
+    }
+    V tol_u = X::Splat(ulps_eps) * (One + X::Splat(sqrt_d) * size);
+    tol_u = X::Select(floor < tol_u, tol_u, floor);  // std::max(floor, tol_u)
+    // the most violated row (first on ties)
+    V best = Zero;
+    M arg = Zero_i, jv = Zero_i;
+    auto consider = [&](int j, V viol) {
+      if (j == 0) {
+        best = viol;
+      } else {
+        const M better = viol > best;
+        best = X::Select(better, viol, best);
+        arg = X::Select(better, jv, arg);
+      }
+      jv += One_i;
+    };
+    for (int j = 0; j < m; ++j) {
+      const V* c = C + j * d;
+      V viol = c[0] * u[0];
+      for (int i = 1; i < d; ++i) viol += c[i] * u[i];
+      consider(j, viol - e[j]);
+    }
+    if (boxed) {
+      for (int i = 0; i < d; ++i) consider(m + i, u[i] - hi_[i]);
+      for (int i = 0; i < d; ++i) consider(m + d + i, lo_[i] - u[i]);
+    }
+    const V worst = best;
+    const M fresh = live & (p < Zero_i);
+    const M converged = fresh & (worst <= tol_u);
+    live &= ~converged;
+    p = X::Select(fresh & ~converged, arg, p);
+    if (!X::Any(live)) break;
+    // normal and right-hand side of each live lane's row p
+    V n[K], e_p = Zero;
+    for (int i = 0; i < d; ++i) n[i] = Zero;
+    for (int l = 0; l < L; ++l) {
+      if (!live[l]) continue;
+      const int pl = static_cast<int>(p[l]);
+      if (pl < m) {
+        for (int i = 0; i < d; ++i) n[i][l] = C[pl * d + i][l];
+        e_p[l] = e[pl][l];
+      } else if (pl < m + d) {
+        n[pl - m][l] = 1;
+        e_p[l] = hi_[pl - m][l];
+      } else {
+        n[pl - m - d][l] = -1;
+        e_p[l] = -lo_[pl - m - d][l];
+      }
+    }
+    V v[K], r[K], z[K];
+    for (int k = 0; k < d; ++k) {
+      V s = N[k][0] * n[0];
+      for (int i = 1; i < d; ++i) s += N[k][i] * n[i];
+      v[k] = s;
+    }
+    V viol_p = n[0] * u[0];
+    for (int i = 1; i < d; ++i) viol_p += n[i] * u[i];
+    viol_p -= e_p;
+    for (int k = 0; k < d; ++k) {
+      V s = G[k][0] * v[0];
+      for (int j = 1; j < d; ++j) s += G[k][j] * v[j];
+      r[k] = s;
+    }
+    V zz = Zero;
+    for (int i = 0; i < d; ++i) {
+      V s = N[0][i] * r[0];
+      for (int k = 1; k < d; ++k) s += N[k][i] * r[k];
+      z[i] = n[i] - s;
+      zz = i == 0 ? z[i] * z[i] : zz + z[i] * z[i];
+    }
+    const M independent = zz > X::Splat(zz_min);
+    const V t_full = X::Select(independent, viol_p / zz, Inf);
+    V t_part = Inf;
+    M k_drop = X::Index(0), free_slot = X::Index(d - 1);
+    for (int k = d - 1; k >= 0; --k) {
+      const M blocking = used[k] & (r[k] > X::Splat(blocking_eps));
+      const V ratio = X::Select(blocking, lam[k] / r[k], Inf);
+      const M le = ratio <= t_part;
+      t_part = X::Select(le, ratio, t_part);
+      k_drop = X::Select(le, index[k], k_drop);
+      free_slot = X::Select(~used[k], index[k], free_slot);
+    }
+    const V t = X::Select(t_part < t_full, t_part, t_full);  // std::min(t_full, t_part)
+    const M stop = live & (X::Abs(t) == Inf);
+    if (X::Any(stop)) {
+      const V a = X::Splat(T(f.noise)) * tol_u, b2 = X::Splat(sqrt_eps) * tol_u / X::Splat(ulps_eps);
+      const V noise = X::Select(b2 < a, b2, a);  // std::min(a, b2)
+      infeasible |= stop & ~(worst <= noise);
+      live &= ~stop;
+    }
+    const M add = t_full <= t_part;
+    const M slot = X::Select(add, free_slot, k_drop);
+    V g[K], g_kk = Zero;
+    for (int i = 0; i < d; ++i) g[i] = Zero;
+    for (int l = 0; l < L; ++l) {
+      if (!live[l]) continue;
+      const int sl = static_cast<int>(slot[l]);
+      for (int i = 0; i < d; ++i) g[i][l] = G[sl][i][l];
+      g_kk[l] = G[sl][sl][l];
+    }
+    const V lam_p_new = lam_p + t;
+    V w[K];
+    for (int k = 0; k < d; ++k) w[k] = X::Select(add, r[k] - X::Select(slot == index[k], One, Zero), g[k]);
+    const V coef = One / X::Select(add, zz, -g_kk);
+    // G stays exactly symmetric (w_i w_j = w_j w_i): the upper triangle, mirrored
+    const M drop = live & ~add;
+    for (int i = 0; i < d; ++i) {
+      const M at_i = slot == index[i];
+      for (int j = i; j < d; ++j) {
+        const M cleared = drop & (at_i | (slot == index[j]));
+        G[i][j] = X::Select(cleared, Zero, X::Select(live, G[i][j] + w[i] * w[j] * coef, G[i][j]));
+        G[j][i] = G[i][j];
+      }
+    }
+    for (int i = 0; i < d; ++i) u[i] = X::Select(live, u[i] - t * z[i], u[i]);
+    V n_new[K];
+    for (int i = 0; i < d; ++i) n_new[i] = X::Select(add, n[i], Zero);
+    for (int k = 0; k < d; ++k) {
+      const M at = slot == index[k], here = live & at;
+      for (int i = 0; i < d; ++i) N[k][i] = X::Select(here, n_new[i], N[k][i]);
+      ea[k] = X::Select(here, X::Select(add, e_p, Zero), ea[k]);
+      lam[k] = X::Select(live, X::Select(at, X::Select(add, lam_p_new, Zero), lam[k] - t * r[k]), lam[k]);
+      used[k] = X::Select(here, add, used[k]);
+    }
+    lam_p = X::Select(live, X::Select(add, Zero, lam_p_new), lam_p);
+    p = X::Select(live & add, Minus1, p);
+  }
+  // refinement on the final active set: u ← u − Nᵀ G⁻¹ (N u − e)
+  V resid[K], y[K];
+  for (int k = 0; k < d; ++k) {
+    V s = N[k][0] * u[0];
+    for (int i = 1; i < d; ++i) s += N[k][i] * u[i];
+    resid[k] = X::Select(used[k], s - ea[k], Zero);
+  }
+  for (int k = 0; k < d; ++k) {
+    V s = G[k][0] * resid[0];
+    for (int j = 1; j < d; ++j) s += G[k][j] * resid[j];
+    y[k] = s;
+  }
+  for (int i = 0; i < d; ++i) {
+    V s = N[0][i] * y[0];
+    for (int k = 1; k < d; ++k) s += N[k][i] * y[k];
+    const V x = u[i] - s;
+    for (int l = 0; l < L; ++l) out[(k0 + l) * d + i] = x[l];
+  }
+  for (int l = 0; l < L; ++l) infeasible_out[k0 + l] = infeasible[l] != 0;
+}
+
+#endif  // __AVX__
+
+// Problems begin … end − 1: whole groups of L in the lanes where they are compiled and the
+// dimension is fixed, the rest one at a time.
 template <typename T, int D>
 void SolveRange(int64_t begin, int64_t end, int m, int d, bool boxed, Factors f, int64_t max_iter,
                 const T* A, const T* b, const T* u0, const T* lo, const T* hi, const T* tol, T* u,
                 int32_t* infeasible) {
+  int64_t k = begin;
+#ifdef CBFRL_LANES
+  if (D > 0 && end - begin >= Lane<T>::L) {
+    using V = typename Lane<T>::V;
+    constexpr int L = Lane<T>::L;
+    std::vector<V> C(static_cast<size_t>(m) * d + 1), e(static_cast<size_t>(m) + 1);
+    for (; k + L <= end; k += L)
+      SolveLanes<T, D>(k, m, d, boxed, f, max_iter, A, b, u0, lo, hi, tol, u, infeasible, C.data(), e.data());
+  }
+#endif
   std::vector<T> C(static_cast<size_t>(m) * d + 1), e(static_cast<size_t>(m) + 1);
-  for (int64_t k = begin; k < end; ++k) {
+  for (; k < end; ++k) {
     Problem<T> P{m, d, boxed, f, A + k * m * d, b + k * m, u0 + k * d, lo + k * d, hi + k * d, tol[k]};
     infeasible[k] = Solve<T, D>(P, max_iter, C.data(), e.data(), u + k * d);
   }
@@ -295,7 +586,9 @@ ffi::Error Project(ffi::ThreadPool pool, ffi::Buffer<DT> A, ffi::Buffer<DT> b, f
     }
   };
   const int64_t blocks = (B + kBlock - 1) / kBlock;
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), blocks - 1);
+  // the caller and num_threads − 1 helpers: one worker per pool thread (a helper more, on 2 cores,
+  // measured 5-30 % slower: three workers taking turns on two cores)
+  const int64_t helpers = std::min<int64_t>(pool.num_threads() - 1, blocks - 1);
   for (int64_t h = 0; h < helpers; ++h) {
     pool.Schedule([=]() {
       shared->active.fetch_add(1);
@@ -331,6 +624,74 @@ ffi::Error Project(ffi::ThreadPool pool, ffi::Buffer<DT> A, ffi::Buffer<DT> b, f
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CbfrlProjectF64, Project<ffi::F64>, CBFRL_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CbfrlProjectF32, Project<ffi::F32>, CBFRL_BIND(ffi::F32));
+
+// The record of cbfrl.projection._record for a solved problem: ‖u − u0‖, max(0, max_j a_j·u − b_j)
+// and each row's activity, |a_j·u − b_j| ≤ 10·tol(u)·(1 + ‖a_j‖), as 1 or 0.
+template <typename Flag>
+void Record(int m, int d, const double* A, const double* b, const double* u0, const double* u, double* correction,
+            double* violation, Flag* active) {
+  const double eps = std::numeric_limits<double>::epsilon();
+  double ss = 0, worst = 0, un = 0;
+  for (int i = 0; i < d; ++i) {
+    ss += (u[i] - u0[i]) * (u[i] - u0[i]);
+    if (std::isfinite(u[i])) un = std::max(un, std::abs(u[i]));
+  }
+  const double tol_u = 10 * 1e3 * eps * (1 + un);
+  for (int j = 0; j < m; ++j) {
+    double r = 0, nn = 0;
+    for (int i = 0; i < d; ++i) {
+      r += A[j * d + i] * u[i];
+      nn += A[j * d + i] * A[j * d + i];
+    }
+    r -= b[j];
+    worst = std::max(worst, r);
+    active[j] = std::abs(r) <= tol_u * (1 + std::sqrt(nn)) ? Flag(1) : Flag(0);
+  }
+  *correction = std::sqrt(ss);
+  *violation = worst;
+}
+
+// A float64 batch from the host, without XLA: the path of cbfrl.project on numpy arrays, where
+// copying the inputs into XLA's buffers cost more than the solve. Inputs checked by the caller
+// (finite u0 and A, b without NaN or −inf, lo ≤ hi); u0, lo, hi (B, d), b (B, m), A (B, m, d).
+// The solve of the batched handler (the same tolerance, iteration cap and points), on up to
+// `threads` threads, then each problem's record. infeasible[k] = 1 where the set is empty: the
+// caller computes those problems' least-violation points (and their records).
+extern "C" int CbfrlProjectBatch(const double* factors, int64_t B, int m, int d, int boxed, const double* u0,
+                                 const double* lo, const double* hi, const double* b, const double* A, int threads,
+                                 double* u, double* correction, double* violation, int8_t* active,
+                                 int32_t* infeasible) {
+  if (d < 1 || d > kMaxDim || m < 1 || B < 0) return 1;
+  const Factors f{factors[0], factors[1], factors[2]};
+  const double eps = std::numeric_limits<double>::epsilon();
+  const int64_t max_iter = 4 * ((boxed ? m + 2 * d : m) + d) + 8;
+  std::atomic<int64_t> next{0};
+  auto work = [&]() {
+    std::vector<double> tol(kBlock);
+    for (;;) {
+      const int64_t begin = next.fetch_add(kBlock);
+      if (begin >= B) break;
+      const int64_t end = std::min(B, begin + kBlock);
+      // cbfrl.projection._tolerance of û: 1000 ulps of its magnitude
+      for (int64_t k = begin; k < end; ++k) {
+        double umax = 0;
+        for (int i = 0; i < d; ++i) umax = std::max(umax, std::abs(u0[k * d + i]));
+        tol[k - begin] = 1e3 * eps * (1 + umax);
+      }
+      SolveAny<double>(0, end - begin, m, d, boxed != 0, f, max_iter, A + begin * m * d, b + begin * m,
+                       u0 + begin * d, lo + begin * d, hi + begin * d, tol.data(), u + begin * d, infeasible + begin);
+      for (int64_t k = begin; k < end; ++k)
+        Record(m, d, A + k * m * d, b + k * m, u0 + k * d, u + k * d, correction + k, violation + k,
+               active + k * m);
+    }
+  };
+  const int64_t blocks = (B + kBlock - 1) / kBlock;
+  std::vector<std::thread> helpers;
+  for (int64_t h = 1; h < std::min<int64_t>(threads, blocks); ++h) helpers.emplace_back(work);
+  work();
+  for (auto& t : helpers) t.join();
+  return 0;
+}
 
 // One problem from the host, without XLA: the path of a Gymnasium wrapper, where the call's
 // overhead is the whole cost. The same solve as the handler above, with the checks and the result
@@ -380,25 +741,7 @@ extern "C" int CbfrlProjectOne(const double* in, int m, int d, double* out) {
     SolveAny<double>(0, 1, m, d, boxed, f, max_iter, A, tight.data(), u0, lo, hi, &tol, u, &infeasible);
     if (infeasible) return 2;
   }
-  // the record of cbfrl.projection._record
-  double ss = 0, worst = 0, un = 0;
-  for (int i = 0; i < d; ++i) {
-    ss += (u[i] - u0[i]) * (u[i] - u0[i]);
-    if (std::isfinite(u[i])) un = std::max(un, std::abs(u[i]));
-  }
-  const double tol_u = 10 * 1e3 * eps * (1 + un);
-  for (int j = 0; j < m; ++j) {
-    double r = 0, nn = 0;
-    for (int i = 0; i < d; ++i) {
-      r += A[j * d + i] * u[i];
-      nn += A[j * d + i] * A[j * d + i];
-    }
-    r -= tight[j];
-    worst = std::max(worst, r);
-    out[d + 2 + j] = std::abs(r) <= tol_u * (1 + std::sqrt(nn)) ? 1.0 : 0.0;
-  }
-  out[d] = std::sqrt(ss);
-  out[d + 1] = worst;
+  Record(m, d, A, tight.data(), u0, u, out + d, out + d + 1, out + d + 2);
   // the filter's record of the executed action ũ
   double executed[kMaxDim], moved = 0, clipped = 0, viol = m ? -inf : 0;
   for (int i = 0; i < d; ++i) {
