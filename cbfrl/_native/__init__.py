@@ -125,7 +125,7 @@ def build() -> Path:
             pass
         if lib.exists():
             return lib
-        print("cbfrl: compiling the projection kernel (once per machine, about 10 s)", file=sys.stderr, flush=True)
+        print("cbfrl: compiling the projection kernel (once per machine, about 30 s)", file=sys.stderr, flush=True)
         tmp = cache / f".cbfrl_gi_{key}.{os.getpid()}.so"
         proc = subprocess.run(
             [cxx, *flags, f"-I{include}", str(SOURCE), "-o", str(tmp)], capture_output=True, text=True, timeout=600
