@@ -233,12 +233,13 @@ def _project_batch_host(u_hat, A, b, lo, hi, boxed: bool) -> Projection | None:
     core. Copying the inputs into XLA's buffers (numpy's memory is copied where it is not 64-byte
     aligned) cost more than the solve at (8, 20). The empty sets' least-violation points come from
     the jitted path. None to take the jitted path: no kernel, float32, float64 switched off in JAX
-    (that path then computes in float32), or d, m out of the kernel's range."""
+    (that path then computes in float32), and the shapes where it does not call the kernel (one
+    action dimension or one row: closed forms) or beyond the kernel's action dimensions (d > 16)."""
     entry = _native.batch()
     if entry is None or _result_dtype(u_hat, A, b) != np.float64 or not jax.config.read("jax_enable_x64"):
         return None
     d, m = u_hat.shape[-1], A.shape[-2]
-    if m == 0 or d > _NATIVE_MAX_DIM:
+    if d < 2 or m < 2 or d > _NATIVE_MAX_DIM:
         return None
     batch = np.broadcast_shapes(u_hat.shape[:-1], A.shape[:-2], b.shape[:-1], lo.shape[:-1], hi.shape[:-1])
     n = math.prod(batch)
