@@ -58,6 +58,11 @@ def one_thread_schedule() -> bool:
     return True
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def machine() -> str:
     """What the cache entries depend on besides JAX's key: the CPU's instruction set and the
     versions of JAX and its compiler."""

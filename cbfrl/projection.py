@@ -39,7 +39,6 @@ Shapes follow the broadcasting rule ``û: (..., d)``, ``A: (..., m, d)``, ``b: (
 from __future__ import annotations
 
 import math
-import os
 import threading
 from functools import partial, reduce
 from typing import Literal, NamedTuple
@@ -51,6 +50,7 @@ from jax import lax
 
 from cbfrl import _native
 from cbfrl._active_set import _NATIVE_MAX_DIM, TOLERANCES, solve
+from cbfrl.cache import usable_cpus
 
 Array = jax.Array
 
@@ -252,7 +252,7 @@ def _project_batch_host(u_hat, A, b, lo, hi, boxed: bool) -> Projection | None:
     active, infeasible = np.empty((n, m), np.int8), np.empty(n, np.int32)
     pointers = [x.ctypes.data for x in (u0, lo0, hi0, b0, A0)]
     outputs = [x.ctypes.data for x in (u, correction, violation, active, infeasible)]
-    if entry(_FACTORS.ctypes.data, n, m, d, int(boxed), *pointers, _cores(), *outputs):
+    if entry(_FACTORS.ctypes.data, n, m, d, int(boxed), *pointers, usable_cpus(), *outputs):
         return None
     empty = np.flatnonzero(infeasible)
     if empty.size:  # the least-violation points, and their records, from the jitted path
@@ -273,14 +273,6 @@ def _project_batch_host(u_hat, A, b, lo, hi, boxed: bool) -> Projection | None:
 
 
 _FACTORS = np.asarray(TOLERANCES, np.float64)
-
-
-def _cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 class _Buffers(threading.local):

@@ -27,6 +27,7 @@ from rich.progress import Progress
 
 from cbfrl import records, runs
 from cbfrl.algos import base
+from cbfrl.cache import usable_cpus
 from cbfrl.envs import locomotion
 
 Backend = Literal["process", "ray", "thread"]
@@ -79,7 +80,7 @@ def _engine_share(workers: int, ray: bool) -> str | None:
         return os.environ[locomotion.THREADS_ENV]
     if ray:
         return "1"
-    cpus = locomotion.usable_cpus()
+    cpus = usable_cpus()
     return str(max(1, cpus // workers)) if cpus // workers < 2 else None
 
 

@@ -470,10 +470,9 @@ def test_kernel_compiled_for_the_host_instruction_set(tmp_path, monkeypatch):
     multiply and an add."""
     if PATHS == ["jax"]:
         pytest.skip("no C++ compiler here")
-    import shutil
     import subprocess
 
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    cxx = _native.compiler()
     probe = subprocess.run(
         [cxx, "-march=native", "-dM", "-E", "-x", "c++", "-"], input="", capture_output=True, text=True
     )

@@ -100,7 +100,7 @@ def _load() -> bool:
 def build() -> Path:
     """The compiled library's path, compiling it first if the cache lacks it (atomically: a
     temporary file renamed into place, under a lock so parallel processes compile once)."""
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    cxx = compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set CXX)")
     include = jax.ffi.include_dir()
@@ -135,6 +135,11 @@ def build() -> Path:
             raise RuntimeError(f"{cxx} failed: {proc.stderr[-2000:]}")
         os.replace(tmp, lib)
     return lib
+
+
+def compiler() -> str | None:
+    """The C++ compiler: ``$CXX``, else the first of c++, g++, clang++ on the PATH."""
+    return os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
 
 
 def host_has_v3(cxx: str) -> bool:

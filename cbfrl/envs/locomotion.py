@@ -47,6 +47,8 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
+from cbfrl.cache import usable_cpus
+
 
 @dataclass(frozen=True)
 class Spec:
@@ -223,11 +225,6 @@ def _workers(n: int) -> ThreadPoolExecutor:
 
 THREADS_ENV = "CBFRL_MUJOCO_THREADS"
 """The environment variable that sets :func:`default_threads`."""
-
-
-def usable_cpus() -> int:
-    """The CPUs this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def default_threads() -> int:
