@@ -14,7 +14,7 @@ step model in the input it is affine in u: ``v(u) ≈ v(u₀) + J (u − u₀)``
 proposal. ``v(u₀)`` is the env's own step at u₀ (all ``frame_skip`` substeps, Gymnasium's
 integrator), bit for bit: in training (:meth:`VelocityEnvs.step_all`) it *is* the executed step.
 ``J`` is a one-sided finite difference over each input, d probes on copies of the state (never
-the env's own ``MjData``), run together as one ``mujoco.rollout``. (``mujoco.mjd_transitionFD``
+the env's own), stepped together as the simulations of one ``mujoco.batch.Batch``. (``mujoco.mjd_transitionFD``
 refuses RK4 and would need composing over the frame skip.) By default (``Spec.jacobian="euler"``)
 the probes step the model with semi-implicit Euler instead of Hopper's and Ant's RK4, a quarter of
 the cost, and read the displacement by the trapezoid rule, which removes Euler's bias (see
@@ -38,13 +38,12 @@ import os
 import threading
 import warnings
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import gymnasium as gym
 import mujoco
-import mujoco.rollout
+import mujoco.batch
 import numpy as np
 
 from cbfrl.cache import usable_cpus
@@ -210,19 +209,6 @@ def _readout(env: gym.Env) -> _Readout | None:
     return None
 
 
-_WORKERS: dict[int, ThreadPoolExecutor] = {}
-_WORKERS_LOCK = threading.Lock()
-
-
-def _workers(n: int) -> ThreadPoolExecutor:
-    """The process's pool of ``n`` threads for the engine's steps (made once, shared by every
-    :class:`VelocityEnvs`: a driver steps one set of envs at a time)."""
-    with _WORKERS_LOCK:
-        if n not in _WORKERS:
-            _WORKERS[n] = ThreadPoolExecutor(n, thread_name_prefix="cbfrl-mujoco")
-        return _WORKERS[n]
-
-
 THREADS_ENV = "CBFRL_MUJOCO_THREADS"
 """The environment variable that sets :func:`default_threads`."""
 
@@ -242,20 +228,22 @@ _AGREES: dict[str, bool] = {}
 """Per task, whether :class:`_Readout`'s batched step reproduced Gymnasium's own in this process."""
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
-_PHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel, act, ...]: qpos[0] at index 1
 
 
 class VelocityEnvs:
-    """``n`` copies of one task, stepped on the host one at a time, with their CBF rows.
+    """``n`` copies of one task, stepped together on the host, with their CBF rows.
 
-    Each copy is the unwrapped Gymnasium env (its own step, reward, termination and observation);
-    this class counts the time limit, reports the cost, and keeps v(x) for the barrier. Its state
-    per copy (:meth:`snapshot`) is plain arrays, for checkpoints."""
+    The copies are the simulations of one ``mujoco.batch.Batch``: each copy's state is its row
+    (MuJoCo's integration state), stepped by the engine's own ``mj_step`` on the batch's thread
+    pool; the observation, reward and termination are Gymnasium v5's (:func:`_readout`, the same
+    float operations), so each copy is its unwrapped Gymnasium env to the bit. The Gymnasium envs
+    themselves reset the copies (their own random initial states) and render them. This class
+    counts the time limit, reports the cost, and keeps v(x) for the barrier. Its state per copy
+    (:meth:`snapshot`) is plain arrays, for checkpoints."""
 
     def __init__(self, spec: Spec, n: int, threads: int | None = None):
-        """``threads``: how many threads step the copies' engines and run the probes' rollout
-        (:func:`default_threads` when None). The engine releases Python's lock while it steps, so
-        copies step in parallel; the results do not depend on the number."""
+        """``threads``: how many threads step the copies' engines and the probes
+        (:func:`default_threads` when None). The results do not depend on the number."""
         if n < 1:
             raise ValueError(f"need n ≥ 1 envs, got {n}")
         threads = default_threads() if threads is None else threads
@@ -270,7 +258,6 @@ class VelocityEnvs:
         if spec.jacobian == "euler" and self.model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
             self._fd_model = copy.deepcopy(self.model)
             self._fd_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
-        self._state = np.empty(mujoco.mj_stateSize(self.model, _INTEGRATION))
         self._body = self.model.body("torso").id if spec.planar else None
         space = self.envs[0].action_space
         self.lo, self.hi = space.low.astype(np.float64), space.high.astype(np.float64)
@@ -281,11 +268,29 @@ class VelocityEnvs:
         """v(x) of each copy: the velocity of its last step (0 after a reset)."""
         self._components = np.zeros((n, 2 if spec.planar else 1))  # the last step's velocity
         self._threads = threads
-        self._probers: list[tuple[mujoco.rollout.Rollout, mujoco.MjData]] = []  # per thread, made on first use
         angles = 2 * np.pi * np.arange(spec.facets) / spec.facets
         self._normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
         self._frame_skip = self.envs[0].frame_skip
         self._readout = _readout(self.envs[0])
+        # the copies: Ant's readout needs each copy's whole MjData after its step (for the contact
+        # forces of mj_rnePostConstraint), which only a persistent batch keeps
+        contacts = self._readout is not None and self._readout.contacts
+        self._batch = mujoco.batch.Batch(self.model, n, nthread=threads, persistent=contacts)
+        if self._batch.nstate != mujoco.mj_stateSize(self.model, _INTEGRATION):
+            raise RuntimeError(
+                "this MuJoCo's batch rows are not its integration state (a MuJoCo release cbfrl does not know?)"
+            )
+        self._states = self._batch.state  # (n, nstate): each copy's integration state, the truth
+        self._qpos, self._qvel, self._ctrl = (self._batch.bind(f) for f in ("qpos", "qvel", "ctrl"))
+        self._xpos_out = self._batch.bind("xpos")  # the last step's body positions (read-only)
+        self._xpos = np.zeros((n, *self._probe.xpos.shape))
+        """Per copy, the body positions Gymnasium differences next (its last substep's, as after any
+        step; the reset's after a reset): the batch's output is only the last call's."""
+        self._scratch = mujoco.MjData(self.model) if contacts else None
+        self._prober: mujoco.batch.Batch | None = None  # the probes' simulations, made on first use
+        self._probed: dict[str, np.ndarray] = {}  # and their fields
+        for i in range(n):  # each copy starts as its fresh env (the same state until its reset)
+            self._save(i)
         if self._readout is not None and not self._readout_agrees():
             warnings.warn(
                 f"Gymnasium's {spec.env_id} step differs from cbfrl's batched formulas for it (a Gymnasium "
@@ -294,6 +299,19 @@ class VelocityEnvs:
                 stacklevel=2,
             )
             self._readout = None
+
+    def _save(self, i: int) -> None:
+        """Copy i's row and positions from its Gymnasium env's ``MjData``."""
+        data = self.envs[i].data
+        mujoco.mj_getState(self.model, data, self._states[i], _INTEGRATION)
+        self._xpos[i] = data.xpos
+
+    def _load(self, i: int) -> mujoco.MjData:
+        """Copy i's Gymnasium env's ``MjData`` set to the copy's row and positions."""
+        data = self.envs[i].data
+        mujoco.mj_setState(self.model, data, self._states[i], _INTEGRATION)
+        data.xpos[:] = self._xpos[i]
+        return data
 
     def _readout_agrees(self, steps: int = 40) -> bool:
         """Whether the batched step reproduces Gymnasium's own bit for bit: copy 0 and a fresh env
@@ -328,7 +346,9 @@ class VelocityEnvs:
         return len(self.envs)
 
     def reset(self, i: int, seed: int) -> np.ndarray:
+        """Copy i's next episode, from its Gymnasium env's own reset (its random initial state)."""
         obs, _ = self.envs[i].reset(seed=int(seed))
+        self._save(i)
         self.velocity[i] = 0.0
         self._components[i] = 0.0
         return obs
@@ -337,21 +357,24 @@ class VelocityEnvs:
         # what Gymnasium's step differences: qpos[0], or the torso's (last-substep) position
         return data.qpos[:1].copy() if self._body is None else data.xpos[self._body, :2].copy()
 
+    def _positions(self, copies: np.ndarray) -> np.ndarray:
+        """:meth:`_position` of each of ``copies`` now: ``(len(copies), c)``."""
+        return self._qpos[copies, :1] if self._body is None else self._xpos[copies, self._body, :2]
+
     def _displacement_velocity(self, i: int, u: np.ndarray, model: mujoco.MjModel | None = None) -> np.ndarray:
         """The velocity the env's next step would have under input u, from a copy of its state
         (stepped by ``model``: the env's own by default)."""
-        env, model = self.envs[i], self.model if model is None else model
-        mujoco.mj_getState(self.model, env.data, self._state, _INTEGRATION)
-        mujoco.mj_setState(model, self._probe, self._state, _INTEGRATION)
+        model = self.model if model is None else model
+        mujoco.mj_setState(model, self._probe, self._states[i], _INTEGRATION)
         self._probe.ctrl[:] = u
-        mujoco.mj_step(model, self._probe, nstep=env.frame_skip)
-        return (self._position(self._probe) - self._position(env.data)) / self.dt
+        mujoco.mj_step(model, self._probe, nstep=self._frame_skip)
+        return (self._position(self._probe) - self._positions(np.array([i]))[0]) / self.dt
 
     def predict(self, i: int, u0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(v(u₀), J)``: the next step's velocity (1 or 2 components) and its Jacobian in u."""
         u0 = np.clip(np.asarray(u0, np.float64), self.lo, self.hi)[None]
         steps = self._steps(u0)
-        moved, base = self._probes(u0, steps, [i])
+        moved, base = self._probes(u0, steps, np.array([i]))
         v0 = self._displacement_velocity(i, u0[0])
         return v0, self._jacobian(moved, v0[None] if base is None else base, steps)[0]
 
@@ -365,87 +388,44 @@ class VelocityEnvs:
         """``(n, c, d)`` one-sided differences of the probes ``moved: (n, d, c)`` from ``base: (n, c)``."""
         return ((moved - base[:, None, :]) / steps[:, :, None]).transpose(0, 2, 1)
 
-    def _probes(self, u0: np.ndarray, steps: np.ndarray, copies: list[int]) -> tuple[np.ndarray, np.ndarray | None]:
+    @property
+    def _per_copy(self) -> int:
+        """Probes per copy: one per input, and a base probe at u₀ on the Euler model."""
+        return self.act_dim + (self._fd_model is not self.model)
+
+    def _probes(self, u0: np.ndarray, steps: np.ndarray, copies: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The Jacobian's probes from the current states of ``copies`` (``u0, steps: (n, d)``):
         ``(n, d, c)`` velocity readings with input k moved by ``steps[:, k]``, and ``(n, c)`` at u₀
         itself when the probes' model is not the env's (None otherwise: the env's step at u₀ is
         that probe). Only their differences are used.
 
-        The probes run as one ``mujoco.rollout`` (:meth:`_probe_batch`), except on the env's own
-        RK4 model with a planar velocity (Ant's torso position is what MuJoCo's last RK4 stage
-        left in ``xpos``, which a rollout does not return: those go one at a time). On the Euler
-        model of an RK4 env the displacement is read by the trapezoid rule, ``x_k − h (ẋ_k − ẋ_0)
-        / 2``: semi-implicit Euler moves the position by the *new* velocity, which over k substeps
-        overstates the response to a constant acceleration by (k + 1)/k, while RK4, like the
-        trapezoid rule, is exact for it (measured on Hopper: J within 0.5 % of RK4's, against 25 %
-        uncorrected)."""
-        if self._fd_model is self.model and self.spec.planar:
-            inputs = self._probe_inputs(u0, steps)
-            v = np.stack([[self._displacement_velocity(i, u) for u in inputs[j]] for j, i in enumerate(copies)])
-            return v, None
-        batch = self._probe_batch(u0, steps, copies)
-        return self._probe_read(batch[0], self._probe_run(0, *batch))
-
-    @staticmethod
-    def _probe_inputs(u0: np.ndarray, steps: np.ndarray) -> np.ndarray:
-        """``(n, d, d)``: probe k of a copy moves its input k by its step."""
-        return u0[:, None] + steps[:, :, None] * np.eye(u0.shape[1])
-
-    @property
-    def _per_copy(self) -> int:
-        """Probes per copy in a rollout: one per input, and a base probe at u₀ on the Euler model."""
-        return self.act_dim + (self._fd_model is not self.model)
-
-    def _probe_batch(self, u0: np.ndarray, steps: np.ndarray, copies) -> tuple[np.ndarray, ...]:
-        """The rollout's rows for the probes of ``copies`` at ``u0``: ``(states, warmstarts,
-        inputs)``, :attr:`_per_copy` rows a copy, copy-major."""
-        n, d = u0.shape
-        model = self._fd_model
-        while len(self._probers) < self._threads:  # here, before any thread needs its own
-            self._probers.append((mujoco.rollout.Rollout(nthread=0), mujoco.MjData(model)))
-        inputs = self._probe_inputs(u0, steps)
+        The probes are the simulations of a second batch (of the probes' model), started from
+        copies of the rows and stepped in one call. On the Euler model of an RK4 env the
+        displacement is read by the trapezoid rule, ``x_k − h (ẋ_k − ẋ_0) / 2``: semi-implicit
+        Euler moves the position by the *new* velocity, which over k substeps overstates the
+        response to a constant acceleration by (k + 1)/k, while RK4, like the trapezoid rule, is
+        exact for it (measured on Hopper: J within 0.5 % of RK4's, against 25 % uncorrected)."""
+        model, (n, d), p, c = self._fd_model, u0.shape, self._per_copy, self._components.shape[1]
+        if self._prober is None:
+            self._prober = mujoco.batch.Batch(model, len(self) * p, nthread=self._threads)
+            # bound before the first step: an output (xpos) is copied out only once bound
+            self._probed = {field: self._prober.bind(field) for field in ("ctrl", "qpos", "qvel", "xpos")}
+        prober, probed, rows = self._prober, self._probed, n * p
+        inputs = u0[:, None] + steps[:, :, None] * np.eye(d)  # probe k of a copy moves its input k
         if model is not self.model:
             inputs = np.concatenate([inputs, u0[:, None]], axis=1)  # and a base probe at u₀
-        p = self._per_copy
-        state = np.empty((n, mujoco.mj_stateSize(model, _PHYSICS)))
-        for j, i in enumerate(copies):
-            mujoco.mj_getState(model, self.envs[i].data, state[j], _PHYSICS)
-        warm = np.stack([self.envs[i].data.qacc_warmstart for i in copies])
-        frames = np.repeat(inputs.reshape(n * p, 1, d), self._frame_skip, axis=1)  # the input held over the substeps
-        return np.repeat(state, p, axis=0), np.repeat(warm, p, axis=0), frames
-
-    def _probe_run(self, worker: int, state: np.ndarray, warm: np.ndarray, frames: np.ndarray) -> np.ndarray:
-        """The final states of the probes ``state, warm, frames`` (rows of :meth:`_probe_batch`),
-        on the calling thread (``worker``: its index, for its own rollout and scratch data)."""
-        rollout, data = self._probers[worker]
-        rows = len(state)
-        out = np.empty((rows, self._frame_skip, state.shape[1]))
-        if rows:
-            rollout.rollout(
-                [self._fd_model] * rows,
-                [data],
-                np.ascontiguousarray(state),
-                np.ascontiguousarray(frames),
-                control_spec=mujoco.mjtState.mjSTATE_CTRL,
-                skip_checks=True,  # the shapes are ours: the checks and tiling cost more than small rollouts
-                nstep=self._frame_skip,
-                initial_warmstart=np.ascontiguousarray(warm),
-                state=out,
-                sensordata=np.empty((rows, self._frame_skip, self._fd_model.nsensordata)),
-            )
-        return out[:, -1]
-
-    def _probe_read(self, state: np.ndarray, final: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`_probes`'s readings from the probes' states before (rows of :meth:`_probe_batch`)
-        and after."""
-        model, c, d, p = self._fd_model, self._components.shape[1], self.act_dim, self._per_copy
-        # [time, qpos, qvel, ...]: the root's first c coordinates (Hopper's x; Ant's free
-        # joint x, y, whose qvel is the world-frame velocity)
-        nq = model.nq
-        x0, x = state[:, 1 : 1 + c], final[:, 1 : 1 + c]
-        if model is not self.model:
-            x = x - model.opt.timestep * (final[:, 1 + nq : 1 + nq + c] - state[:, 1 + nq : 1 + nq + c]) / 2
-        v = ((x - x0) / self.dt).reshape(-1, p, c)
+        prober.state[:rows] = np.repeat(self._states[copies], p, axis=0)
+        probed["ctrl"][:rows] = inputs.reshape(rows, d)  # held over the substeps
+        prober.step(None if rows == prober.nsim else np.arange(rows), nstep=self._frame_skip)
+        if model is self.model and self.spec.planar:  # Ant's torso: its last substep's position
+            x0 = np.repeat(self._xpos[copies, self._body, :2], p, axis=0)
+            x = probed["xpos"][:rows, self._body, :2]
+        else:  # the root's first c coordinates (Hopper's x; Ant's free joint x, y, whose qvel is world-frame)
+            x0, x = np.repeat(self._qpos[copies, :c], p, axis=0), probed["qpos"][:rows, :c]
+            if model is not self.model:
+                xdot0 = np.repeat(self._qvel[copies, :c], p, axis=0)
+                x = x - model.opt.timestep * (probed["qvel"][:rows, :c] - xdot0) / 2
+        v = ((x - x0) / self.dt).reshape(n, p, c)
         return (v, None) if model is self.model else (v[:, :d], v[:, d])
 
     def step_all(
@@ -472,22 +452,9 @@ class VelocityEnvs:
             return u0, self._advance(everyone, u0), np.zeros((n, 0, self.act_dim)), np.zeros((n, 0))
         steps = self._steps(u0)
         radius = np.array([self.radius(i) for i in range(n)])  # from v(x) before the step
-        before = [self.snapshot(i) for i in range(n)] if choose is not None else None
-        if self._fd_model is self.model and self.spec.planar:
-            moved, base = self._probes(u0, steps, list(range(n)))
-            out = self._advance(everyone, u0)
-        else:
-            # each thread runs its copies' probes (from their states before the step, copied
-            # here), then steps those copies: one hand-off per step
-            batch, p = self._probe_batch(u0, steps, everyone), self._per_copy
-            finals: dict[int, np.ndarray] = {}
-
-            def probe(worker: int, part: np.ndarray) -> None:
-                rows_ = slice(p * part[0], p * (part[-1] + 1))
-                finals[worker] = self._probe_run(worker, *(x[rows_] for x in batch))
-
-            out = self._advance(everyone, u0, probe)
-            moved, base = self._probe_read(batch[0], np.concatenate([finals[k] for k in sorted(finals)]))
+        before = (self._states.copy(), self._xpos.copy(), self.velocity.copy()) if choose is not None else None
+        moved, base = self._probes(u0, steps, everyone)  # from the states before the step
+        out = self._advance(everyone, u0)
         v0 = self._components.copy()
         J = self._jacobian(moved, v0 if base is None else base, steps)
         rows_ = [self._rows(radius[i], u0[i], v0[i], J[i]) for i in range(n)]
@@ -496,8 +463,7 @@ class VelocityEnvs:
         if choose is not None:
             u = np.array(choose(A, b), np.float64).reshape(u0.shape)
             changed = np.flatnonzero(np.any(u != u0, axis=1))
-            for i in changed:
-                self.restore(i, before[i])
+            self._states[changed], self._xpos[changed], self.velocity[changed] = (x[changed] for x in before)
             for i, again in zip(changed, self._advance(changed, u[changed]), strict=True):
                 out[i] = again
         return u, out, A, b
@@ -522,6 +488,7 @@ class VelocityEnvs:
         """A frame of copy i by Gymnasium's own camera (``rgb_array``; MuJoCo needs an OpenGL
         backend: ``MUJOCO_GL=egl`` on a machine without a display)."""
         env = self.envs[i]
+        mujoco.mj_forward(self.model, self._load(i))  # the scene of the copy's state
         env.render_mode = "rgb_array"
         return env.render()
 
@@ -532,33 +499,30 @@ class VelocityEnvs:
             raise ValueError(f"u must have shape {(self.act_dim,)}, got {u.shape}")
         return self._advance(np.array([i]), u[None])[0]
 
-    def _advance(
-        self, copies: np.ndarray, u: np.ndarray, first: Callable[[int, np.ndarray], None] | None = None
-    ) -> list[tuple[np.ndarray, float, bool, float]]:
-        """Step ``copies`` with inputs ``u: (len(copies), d)``, as Gymnasium's step does each (the
-        same ``mj_step`` on the env's own data): the engines in :attr:`_threads` threads, then one
-        :class:`_Readout` for all of them; through each env's own step where the readout is None.
-        ``first(worker, part)``: work each thread does before stepping its ``part`` of the copies
-        (positions in ``copies``, consecutive)."""
+    def _advance(self, copies: np.ndarray, u: np.ndarray) -> list[tuple[np.ndarray, float, bool, float]]:
+        """Step ``copies`` (sorted) with inputs ``u: (len(copies), d)``, as Gymnasium's step does
+        each (its ``do_simulation``: the input, ``frame_skip`` engine steps, and the forces
+        ``cfrc_ext`` where the readout reads them): one call of the batch, then one
+        :class:`_Readout` for all of them; through each env's own step where the readout is None."""
         if len(copies) == 0:
             return []
         if self._readout is None:
-            if first is not None:
-                first(0, np.arange(len(copies)))
             out = []
             for j, i in enumerate(copies):
+                self._load(i)
                 obs, reward, terminated, _, info = self.envs[i].step(u[j])
+                self._save(i)
                 self._components[i] = self._info_components(info)
                 out.append((obs, float(reward), bool(terminated)))
         else:
-            datas = [self.envs[i].data for i in copies]
-            before = np.stack([self._position(data) for data in datas])
-            self._engine(datas, u, first)
-            v = (np.stack([self._position(data) for data in datas]) - before) / self.dt
+            before = self._positions(copies)
+            self._ctrl[copies] = u
+            self._batch.step(None if len(copies) == len(self) else copies, nstep=self._frame_skip)
+            self._xpos[copies] = self._xpos_out[copies]
+            v = (self._positions(copies) - before) / self.dt
             self._components[copies] = v
-            cfrc = np.stack([data.cfrc_ext for data in datas]) if self._readout.contacts else None
-            qpos, qvel = np.stack([data.qpos for data in datas]), np.stack([data.qvel for data in datas])
-            obs, reward, terminated = self._readout.formulas(qpos, qvel, cfrc, v, u)
+            cfrc = np.stack([self._contact_forces(i) for i in copies]) if self._readout.contacts else None
+            obs, reward, terminated = self._readout.formulas(self._qpos[copies], self._qvel[copies], cfrc, v, u)
             out = [(obs[j], float(reward[j]), bool(terminated[j])) for j in range(len(copies))]
         results = []
         for j, i in enumerate(copies):
@@ -568,38 +532,19 @@ class VelocityEnvs:
             results.append((*out[j], float(speed > self.spec.v_max)))
         return results
 
-    def _engine(
-        self, datas: list[mujoco.MjData], u: np.ndarray, first: Callable[[int, np.ndarray], None] | None = None
-    ) -> None:
-        """Gymnasium's ``do_simulation`` for each data: its input, ``frame_skip`` engine steps (and
-        the forces ``cfrc_ext`` where the readout reads them), split over the threads, each
-        doing ``first(worker, part)`` before."""
-
-        def run(worker: int, js: np.ndarray) -> None:
-            if first is not None:
-                first(worker, js)
-            for j in js:
-                datas[j].ctrl[:] = u[j]
-                mujoco.mj_step(self.model, datas[j], nstep=self._frame_skip)
-                if self._readout.contacts:
-                    mujoco.mj_rnePostConstraint(self.model, datas[j])
-
-        parts = np.array_split(np.arange(len(datas)), min(self._threads, len(datas)))
-        futures = [_workers(self._threads - 1).submit(run, k, part) for k, part in enumerate(parts) if k]
-        run(0, parts[0])
-        for future in futures:
-            future.result()
+    def _contact_forces(self, i: int) -> np.ndarray:
+        """Copy i's ``cfrc_ext`` after its last step: Gymnasium's ``mj_rnePostConstraint`` on the
+        copy's whole ``MjData`` (a persistent batch's, copied out)."""
+        self._batch.get_data(int(i), self._scratch)
+        mujoco.mj_rnePostConstraint(self.model, self._scratch)
+        return self._scratch.cfrc_ext.copy()
 
     def snapshot(self, i: int) -> dict[str, np.ndarray]:
-        """Copy i's state as arrays: MuJoCo's integration state, the torso position Gymnasium
+        """Copy i's state as arrays: MuJoCo's integration state, the body positions Gymnasium
         differences next (stale by a substep, as after any step), and v(x)."""
-        data = self.envs[i].data
-        state = np.empty_like(self._state)
-        mujoco.mj_getState(self.model, data, state, _INTEGRATION)
-        return {"physics": state, "xpos": data.xpos.copy(), "velocity": np.array(self.velocity[i])}
+        return {"physics": self._states[i].copy(), "xpos": self._xpos[i].copy(), "velocity": np.array(self.velocity[i])}
 
     def restore(self, i: int, snap: dict[str, np.ndarray]) -> None:
-        data = self.envs[i].data
-        mujoco.mj_setState(self.model, data, np.asarray(snap["physics"], np.float64), _INTEGRATION)
-        data.xpos[:] = snap["xpos"]
+        self._states[i] = np.asarray(snap["physics"], np.float64)
+        self._xpos[i] = snap["xpos"]
         self.velocity[i] = float(snap["velocity"])
