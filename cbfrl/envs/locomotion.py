@@ -14,11 +14,12 @@ step model in the input it is affine in u: ``v(u) ≈ v(u₀) + J (u − u₀)``
 proposal. ``v(u₀)`` is the env's own step at u₀ (all ``frame_skip`` substeps, Gymnasium's
 integrator), bit for bit: in training (:meth:`VelocityEnvs.step_all`) it *is* the executed step.
 ``J`` is a one-sided finite difference over each input, d probes on copies of the state (never
-the env's own), stepped together as the simulations of one ``mujoco.batch.Batch``. (``mujoco.mjd_transitionFD``
-refuses RK4 and would need composing over the frame skip.) By default (``Spec.jacobian="euler"``)
-the probes step the model with semi-implicit Euler instead of Hopper's and Ant's RK4, a quarter of
-the cost, and read the displacement by the trapezoid rule, which removes Euler's bias (see
-:meth:`VelocityEnvs._probes`); ``"step"`` differences the env's own step.
+the env's own), stepped together as the simulations of one ``mujoco.batch.Batch``.
+(``mujoco.mjd_transitionFD`` refuses RK4 and would need composing over the frame skip.) By
+default (``Spec.jacobian="euler"``) the probes step the model with semi-implicit Euler instead of
+Hopper's and Ant's RK4, a quarter of the cost, and read the displacement by the trapezoid rule,
+which removes Euler's bias (see :meth:`VelocityEnvs._probes`); ``"step"`` differences the env's
+own step.
 
 The discrete-time condition ``h(x') ≥ (1 − κ) max(h(x), 0)`` (``h(x') ≥ 0`` again once h < 0),
 tightened by a margin for the model's error, is then
