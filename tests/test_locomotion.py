@@ -152,6 +152,26 @@ def test_step_all_has_the_rows_of_each_copy_and_re_steps_what_the_filter_changed
         envs.step(0, 0.5)  # Gymnasium's step refuses a scalar input too
 
 
+@pytest.mark.parametrize("task", TASKS)
+def test_batched_probes_are_the_engines_step_from_each_copys_state(task):
+    """The probes, a second batch of simulations started from copies of the rows, read what one
+    ``mj_step`` of the env's model from that copy's state gives, bit for bit (the ``"step"``
+    Jacobian's model: Ant's torso position included), and leave the copies as they were."""
+    envs = _scattered(replace(locomotion.SPECS[task], jacobian="step"), 3)
+    rng = np.random.default_rng(6)
+    u0 = rng.uniform(envs.lo, envs.hi, size=(3, envs.act_dim))
+    steps = envs._steps(u0)
+    before = [envs.snapshot(i) for i in range(3)]
+    moved, base = envs._probes(u0, steps, np.arange(3))
+    assert base is None and moved.shape == (3, envs.act_dim, 2 if envs.spec.planar else 1)
+    for i in range(3):
+        for name, value in envs.snapshot(i).items():
+            np.testing.assert_array_equal(value, before[i][name])
+        for k in range(envs.act_dim):
+            u = u0[i] + steps[i, k] * np.eye(envs.act_dim)[k]
+            np.testing.assert_array_equal(moved[i, k], envs._displacement_velocity(i, u))
+
+
 @pytest.mark.parametrize("task", ["Hopper-v5", "HalfCheetah-v5"])
 def test_step_all_in_two_threads_gives_the_same_rows_and_steps(task):
     """Each thread probes and steps its share of the copies; nothing depends on the split."""
