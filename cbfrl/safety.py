@@ -102,7 +102,7 @@ class ProjectedStep(NamedTuple):
     """½ ΔᵀHΔ, the step's KL divergence in the quadratic model (≤ δ)."""
     constraint: Array
     """c + μ2ᵀΔ, the linearised constraint after the step (≥ 0 up to CG's accuracy unless
-    ``case`` is 2)."""
+    ``case`` is 2 or ``reach`` < 1 relaxed c)."""
     case: Array
     """0: the projection of (C2) (eq 36) lies in the trust region; 1: it did not, and the step is
     the nearest point of the trust region's boundary that satisfies the constraint; 2: no step
@@ -116,6 +116,7 @@ def projected_step(
     delta: float,
     *,
     constraint: Array | float | None = None,
+    reach: float = 1.0,
     metric: Literal["kl", "l2"] = "kl",
     cg_iters: int = 15,
     cg_tol: float = 1e-10,
@@ -125,7 +126,12 @@ def projected_step(
 
     ``mu1``, ``mu2``: flat gradients of the surrogate advantage and of the expected CBF condition
     at θᵏ; ``hvp``: ``v ↦ H v`` (e.g. :func:`kl_hvp`); ``delta``: the trust region δ > 0;
-    ``constraint``: the condition's current value c (None: the paper's c = 0); ``metric``: "kl"
+    ``constraint``: the condition's current value c (None: the paper's c = 0); ``reach``: in
+    (0, 1], the share of a step of KL δ that a violated condition may ask for: c is taken as
+    ``max(c, −reach √(2δ μ2ᵀH⁻¹μ2))`` (the most a step within δ can raise the linearised
+    condition is ``√(2δ μ2ᵀH⁻¹μ2)``), so with reach < 1 the hyperplane always cuts the trust
+    region and the step keeps a reward part of radius ``√(2δ (1 − reach²))`` on it (case 0 or 1,
+    never the recovery); 1 asks for all of it (PCPO's c as it is); ``metric``: "kl"
     projects in H's norm, "l2" in the Euclidean one (the reward step and the trust region use H
     either way; an "l2" projection that leaves the trust region is replaced by the bounded "kl"
     step). A zero μ1 gives a zero reward step and a zero μ2 no projection. ``cg_iters``,
@@ -137,6 +143,8 @@ def projected_step(
         raise ValueError(f"delta must be > 0, got {delta}")
     if metric not in ("kl", "l2"):
         raise ValueError(f"metric must be kl or l2, got {metric!r}")
+    if not 0 < reach <= 1:
+        raise ValueError(f"reach must be in (0, 1], got {reach}")
     tiny = jnp.finfo(mu1.dtype).tiny
     x1 = conjugate_gradient(hvp, mu1, cg_iters, cg_tol)  # H⁻¹μ1: the natural gradient
     g1 = jnp.vdot(mu1, x1)
@@ -144,6 +152,9 @@ def projected_step(
     c = jnp.zeros((), mu1.dtype) if constraint is None else jnp.asarray(constraint, mu1.dtype)
     x2 = conjugate_gradient(hvp, mu2, cg_iters, cg_tol)  # H⁻¹μ2
     g2 = jnp.vdot(mu2, x2)
+    c_now = c
+    if reach < 1:  # ask for at most `reach` of what a step within δ can deliver
+        c = jnp.maximum(c, -reach * jnp.sqrt(2 * delta * jnp.maximum(g2, 0.0)))
     m2, gm = (x2, g2) if metric == "kl" else (mu2, jnp.vdot(mu2, mu2))  # M⁻¹μ2, μ2ᵀM⁻¹μ2
     s = jnp.vdot(mu2, reward_step)
     lam = jnp.where(gm > tiny, jnp.maximum(0.0, -(c + s) / jnp.maximum(gm, tiny)), 0.0)
@@ -160,7 +171,7 @@ def projected_step(
     recovery = jnp.sqrt(2 * delta / g2_) * x2
     case = jnp.where(inside | (g2 <= tiny), 0, jnp.where(r2 >= 0, 1, 2))
     step = jnp.where(case == 0, projected, jnp.where(case == 1, circle, recovery))
-    return ProjectedStep(step, reward_step, lam, half_kl(step), c + jnp.vdot(mu2, step), case)
+    return ProjectedStep(step, reward_step, lam, half_kl(step), c_now + jnp.vdot(mu2, step), case)
 
 
 class LineSearch(NamedTuple):

@@ -1,19 +1,23 @@
 """Is QP (43) a valid safety filter at the intersection? The measurement behind docs/reproduction.md.
 
-    python examples/intersection_diagnostics.py [--scenes 1000] [--filter crossing|eq39]
+    python examples/intersection_diagnostics.py [--scenes 1000] [--filter crossing oracle]
+        [--sees state observation]
 
-Every scene (the same ``--scenes`` initial scenes for every driver, a third each without noise,
-with observation noise and with behaviour noise, as Table 4's test cases) is driven to its end
-by a proposer whose every input passes through QP (43) (:func:`cbfrl.project` on
+For each noise type (none, observation noise, behaviour noise: Table 4's test cases' three), the
+same ``--scenes`` initial scenes for every driver are driven to their end by a proposer whose
+every input passes through QP (43) (:func:`cbfrl.project` on
 :func:`cbfrl.envs.intersection.rows` at the proposal):
 
 * ``zero``: coasting, the input u = 0;
 * ``random``: a uniform input in the box, drawn anew every second (10 steps) and held;
 * ``rule``: the hand-made :func:`~cbfrl.envs.intersection.crossing_rule` driver;
 
-and, for comparison, ``rule`` without the filter. Printed per driver: the share of episodes
-with a collision, with an infeasible QP, and successful, and whether every collision happened
-on a step whose QP was infeasible (a filter that is feasible must not let the ego collide).
+and, for comparison, ``rule`` without the filter. Each filter given is measured: "crossing", the
+default (the others' positions and velocities and the declared bounds of their law, seen exactly
+or through the policy's noisy observation, ``--sees``), and "oracle", the ablation whose go proof
+reads the others' hidden future. Printed per driver and noise type: the share of episodes with a
+collision, with an infeasible QP, and successful, and how many collisions happened on a step
+whose QP was feasible (a feasible filter must not let the ego collide).
 """
 
 from __future__ import annotations
@@ -60,22 +64,31 @@ def episode(sc: I.Scenario, key, proposer: str, filtered: bool = True):
     return jax.lax.scan(body, init, jax.random.split(jax.random.fold_in(key, 1), sc.horizon))[1]
 
 
-def measure(scenes: int, proposer: str, filtered: bool = True, filter_: str = "crossing", seed: int = 0) -> dict:
-    """The filter's measurement for one driver over ``scenes`` scenes (shares in %)."""
-    if scenes < len(NOISE):
-        raise ValueError(f"scenes must be ≥ {len(NOISE)}, got {scenes}")
+def measure(
+    scenes: int, proposer: str, filtered: bool = True, filter_: str = "crossing", seed: int = 0, sees: str = "state"
+) -> dict[str, dict]:
+    """The filter's measurement for one driver over ``scenes`` scenes of each noise type: per
+    noise type (and "all"), the shares in % and counts."""
+    if scenes < 1:
+        raise ValueError(f"scenes must be ≥ 1, got {scenes}")
     if proposer not in PROPOSERS:
         raise ValueError(f"proposer must be one of {PROPOSERS}, got {proposer!r}")
     keys = jax.random.split(jax.random.key(seed), scenes)
-    parts = []
-    for i, base in enumerate(NOISE):
-        sc = I.Scenario(**{**base.__dict__, "filter": filter_})
+    out, parts = {}, []
+    for name, base in zip(("none", "observation", "behaviour"), NOISE, strict=True):
+        sc = I.Scenario(**{**base.__dict__, "filter": filter_, "filter_sees": sees})
         run = jax.jit(jax.vmap(lambda k, sc=sc: episode(sc, k, proposer, filtered)))
-        parts.append(jax.device_get(run(keys[i :: len(NOISE)])))
-    collision, infeasible, success, alive = (np.concatenate([p[j] for p in parts]) for j in range(4))
+        parts.append(jax.device_get(run(keys)))
+        out[name] = _shares(parts[-1])
+    out["all"] = _shares(tuple(np.concatenate([p[j] for p in parts]) for j in range(4)))
+    return out
+
+
+def _shares(part) -> dict:
+    collision, infeasible, success, alive = (np.asarray(x) for x in part)
     collided, unsolvable = collision.any(axis=1), infeasible.any(axis=1)
     return {
-        "episodes": scenes,
+        "episodes": int(collided.size),
         "steps": int(alive.sum()),
         "collision": 100 * float(collided.mean()),
         "infeasible_episodes": 100 * float(unsolvable.mean()),
@@ -87,22 +100,34 @@ def measure(scenes: int, proposer: str, filtered: bool = True, filter_: str = "c
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", type=int, default=1000)
-    parser.add_argument("--filter", choices=("crossing", "eq39"), default="crossing")
+    parser.add_argument("--scenes", type=int, default=1000, help="scenes per noise type")
+    parser.add_argument("--filter", nargs="+", choices=("crossing", "oracle", "eq39"), default=["crossing", "oracle"])
+    parser.add_argument("--sees", nargs="+", choices=("state", "observation"), default=["state"])
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    if args.scenes < len(NOISE):
-        parser.error(f"--scenes must be ≥ {len(NOISE)}")
-    print(f"QP (43) with the {args.filter!r} vehicle rows, {args.scenes} scenes:")
-    print(f"{'driver':24s} {'collisions':>11s} {'infeasible ep.':>15s} {'success':>8s}  collisions on feasible steps")
+    if args.scenes < 1:
+        parser.error("--scenes must be ≥ 1")
     runs = [(p, True) for p in PROPOSERS] + [("rule", False)]
-    for proposer, filtered in runs:
-        t = time.perf_counter()
-        r = measure(args.scenes, proposer, filtered, args.filter)
-        name = f"{proposer} + QP (43)" if filtered else f"{proposer} alone"
-        print(
-            f"{name:24s} {r['collision']:10.1f}% {r['infeasible_episodes']:14.1f}% {r['success']:7.1f}%"
-            f"  {r['collisions_on_feasible_steps']}  ({r['steps']} steps, {time.perf_counter() - t:.0f} s)"
-        )
+    for filter_ in args.filter:
+        for sees in args.sees if filter_ == "crossing" else ["state"]:
+            seen = f", the filter sees the {sees}" if filter_ == "crossing" else ""
+            print(f"\nQP (43) with the {filter_!r} vehicle rows{seen}, {args.scenes} scenes per noise type:")
+            print(
+                f"{'driver':24s} {'noise':12s} {'collisions':>11s} {'infeasible ep.':>15s} {'success':>8s}  "
+                "collisions on feasible steps"
+            )
+            for proposer, filtered in runs:
+                if not filtered and (filter_, sees) != (args.filter[0], args.sees[0]):
+                    continue  # the unfiltered driver does not depend on the filter
+                t = time.perf_counter()
+                result = measure(args.scenes, proposer, filtered, filter_, args.seed, sees)
+                name = f"{proposer} + QP (43)" if filtered else f"{proposer} alone"
+                for noise, r in result.items():
+                    print(
+                        f"{name:24s} {noise:12s} {r['collision']:10.1f}% {r['infeasible_episodes']:14.1f}% "
+                        f"{r['success']:7.1f}%  {r['collisions_on_feasible_steps']}  ({r['steps']} steps)"
+                    )
+                print(f"{'':24s} ({time.perf_counter() - t:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -155,10 +155,79 @@ def test_the_crossing_filter_keeps_an_aggressive_random_policy_safe_and_feasible
     assert _soak(sc, 1000, seed=7, shield=False)[0].mean() > 0.2
 
 
+def test_the_default_filter_reads_nothing_a_car_cannot_measure():
+    """Two sets of scenes identical in what the ego can measure (positions, velocities, time,
+    noise) but with other hidden intentions: other yield flags, preferred speeds, switch times
+    and values, and travel headings. The default filter's rows are identical, bit for bit, for
+    any proposal; the oracle's, which reads the others' law, are not (the test can tell)."""
+    sc = I.Scenario(behaviour_noise=2.0)
+    scenes = _scenes(sc, 300, seed=11)
+    k = jax.random.split(jax.random.key(5), 4)
+    other = scenes._replace(
+        yields=~scenes.yields,
+        v_pref=jax.random.uniform(k[0], scenes.v_pref.shape, minval=5.0, maxval=10.0),
+        switch_t=jax.random.randint(k[1], scenes.switch_t.shape, 0, sc.horizon),
+        v_switch=jax.random.uniform(k[2], scenes.v_switch.shape, minval=1.0, maxval=14.0),
+        heading=-scenes.heading,
+    )
+    u = jax.random.uniform(k[3], (300, 2), minval=-sc.tau_max, maxval=sc.tau_max)
+    for sees in ("state", "observation"):
+        honest = replace(sc, filter_sees=sees, obs_noise=0.5)
+        rows = jax.jit(jax.vmap(lambda s, u, sc=honest: I.rows(sc, s, u)))
+        (A1, b1), (A2, b2) = rows(scenes, u), rows(other, u)
+        assert np.array_equal(np.asarray(A1), np.asarray(A2)) and np.array_equal(np.asarray(b1), np.asarray(b2))
+    oracle = jax.jit(jax.vmap(lambda s, u: I.rows(replace(sc, filter="oracle"), s, u)))
+    assert not np.array_equal(np.asarray(oracle(scenes, u)[1]), np.asarray(oracle(other, u)[1]))
+
+
+@pytest.mark.parametrize("behaviour_noise", [0.0, 2.0])
+def test_a_go_proof_holds_for_every_hidden_intention_within_the_declared_law(behaviour_noise):
+    """Where the default filter proves going (full acceleration from now on), the ego's plan
+    meets no vehicle whatever the others' hidden intentions are: the same scenes, each with 24
+    re-draws of the yield flags, preferred speeds (within the declared range), switch times and
+    switch values, driven by the law itself for the go proof's horizon, never bring a vehicle
+    within D_s of the ego. (A yielding vehicle seen below the lowest target speed stays a yielding
+    one: no other law gets that slow.)"""
+    sc = I.Scenario(behaviour_noise=behaviour_noise)
+    scenes = _scenes(sc, 400, seed=21)
+    t_min, t_max = I.target_range(sc)
+
+    def u_go(st):
+        return I.executed(sc, st, jnp.stack([jnp.minimum(sc.tau_max, (sc.v_max - st.v[0, 0]) / sc.dt), 0.0]))
+
+    def proven(s):
+        return I._bounded_go(sc, I.seen(sc, s))(u_go(s)[0], 0.0)
+
+    def worst_gap(s, key):
+        k = jax.random.split(key, 4)
+        speed = jnp.sum(s.v[1:] * s.heading, axis=1)
+        redrawn = s._replace(
+            yields=jax.random.bernoulli(k[0], 0.5, s.yields.shape) | (speed < t_min - I.YIELDER_GAP),
+            v_pref=jax.random.uniform(k[1], s.v_pref.shape, minval=I.PREF_RANGE[0], maxval=I.PREF_RANGE[1]),
+            switch_t=s.t + jax.random.randint(k[2], s.switch_t.shape, 0, sc.horizon_go),
+            v_switch=jax.random.uniform(k[3], s.v_switch.shape, minval=t_min, maxval=t_max),
+        )
+        if behaviour_noise == 0:  # no behaviour change: the vehicles keep their preferred speeds
+            redrawn = redrawn._replace(v_switch=redrawn.v_pref)
+
+        def body(st, _):
+            nxt = I.advance(sc, st, u_go(st))
+            return nxt, jnp.min(I.distances(nxt))
+
+        return jnp.min(jax.lax.scan(body, redrawn, None, sc.horizon_go)[1])
+
+    ok = np.asarray(jax.jit(jax.vmap(proven))(scenes))
+    keys = jax.random.split(jax.random.key(3), 24)
+    gaps = np.asarray(jax.jit(jax.vmap(lambda s: jax.vmap(lambda k: worst_gap(s, k))(keys)))(scenes))
+    assert 20 <= ok.sum() <= 380  # both kinds of scene are there
+    assert gaps[ok].min() >= sc.safe_distance
+    assert gaps[~ok].min() < sc.safe_distance  # and the re-draws do reach the unproven dangers
+
+
 def test_rows_are_bounded_by_the_physics_on_visited_scenes():
     """Every row of QP (43), with either vehicle part, has ‖A_j‖ ∈ {0, 1} and |b_j| ≤ 2 τ_max on
     scenes the others approach in (including distances within D, where eq (39) is singular)."""
-    for filter_ in ("crossing", "eq39"):
+    for filter_ in ("crossing", "oracle", "eq39"):
         sc = I.Scenario(filter=filter_, barrier_buffer=4.0)  # a wide margin: many scenes within D
         scenes = _scenes(sc, 400, seed=3)
         A, b = jax.vmap(lambda s, sc=sc: I.rows(sc, s, jnp.array([1.0, 0.0])))(scenes)
@@ -193,12 +262,13 @@ def test_the_stop_row_keeps_full_braking_feasible_and_h_s_from_falling():
     stopped short of the first zone still to be crossed."""
     sc = I.Scenario(n_others=1)
     s = I.reset(sc, jax.random.key(0))
-    # a vehicle 6 m before the crossing at 8 m/s: the ego, 6 m before its zone at 7 m/s, must stop
+    # a southbound vehicle (lane x = −X) 6 m before the crossing at 8 m/s: the ego, 6 m before
+    # its zone at 7 m/s, must stop
     zone = -I.LANE_X - sc.safe_distance - sc.zone_margin
     s = s._replace(
-        p=jnp.array([[zone - 6.0, 0.0], [-I.LANE_X, -6.0]]),
-        v=jnp.array([[7.0, 0.0], [0.0, 8.0]]),
-        heading=jnp.array([[0.0, 1.0]]),
+        p=jnp.array([[zone - 6.0, 0.0], [-I.LANE_X, 6.0]]),
+        v=jnp.array([[7.0, 0.0], [0.0, -8.0]]),
+        heading=jnp.array([[0.0, -1.0]]),
         v_pref=jnp.array([8.0]),
         yields=jnp.array([False]),
     )
@@ -223,17 +293,17 @@ def test_the_stop_row_keeps_full_braking_feasible_and_h_s_from_falling():
 @pytest.mark.slow  # (48 s on 2 cores; the filter's own tests cover the same rows in the default suite)
 def test_filter_measurement_example_on_a_few_scenes():
     """The filter measurement of docs/reproduction.md (item: zero input and a random input held for 1 s through
-    the crossing filter), on 60 scenes: no collision, no infeasible QP; the rule driver without
-    the filter does collide somewhere in 300 scenes (the scene stays hard)."""
+    the crossing filter), on 20 scenes of each noise type: no collision, no infeasible QP; the
+    rule driver without the filter does collide somewhere in 300 scenes (the scene stays hard)."""
     path = Path(__file__).resolve().parents[1] / "examples" / "intersection_diagnostics.py"
     spec = importlib.util.spec_from_file_location("intersection_diagnostics", path)
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     for proposer in ("zero", "random"):
-        r = example.measure(60, proposer)
+        r = example.measure(20, proposer)["all"]
         assert r["collision"] == 0 and r["infeasible_episodes"] <= 2 and r["collisions_on_feasible_steps"] == 0
-        assert r["steps"] > 60 * 30
-    assert example.measure(300, "rule", filtered=False)["collision"] > 0
+        assert r["steps"] > 60 * 30 and r["episodes"] == 60
+    assert example.measure(100, "rule", filtered=False)["all"]["collision"] > 0
     with pytest.raises(ValueError, match="proposer"):
         example.measure(6, "brake")
 
@@ -272,6 +342,33 @@ def test_crossing_rule_goes_when_clear_and_waits_for_a_vehicle_it_would_meet():
         I.crossing_rule(sc, jnp.zeros(5))
 
 
+def test_table4_prints_the_papers_forms_as_their_own_columns_on_disjoint_keys():
+    """--paper-forms adds eq (36) exactly (c = 0, the expected margin, no line search) and eq (32)
+    (decay 1), each with the default rows and with eq (39)'s, for training and test alike; the
+    instances' and the cases' keys are disjoint streams, and no two seeds share either."""
+    from cbfrl.experiments import table4
+
+    cfg = table4.Table4(paper_forms=True)
+    assert cfg.variants == table4.VARIANTS + tuple(table4.PAPER_FORMS)
+    for v, (base, rows) in table4.PAPER_FORMS.items():
+        config = cfg.config(v)
+        assert config.variant == base and config.filtered
+        assert not config.constraint_value and config.condition == "margin" and not config.line_search
+        assert config.guide_decay == (1.0 if base == "guided" else cfg.agent.guide_decay)
+        assert cfg.scenario(v, table4.TRAIN).filter == rows
+        assert {sc.filter for sc in table4.test_scenes(cfg, v).values()} == {rows}
+    assert cfg.scenario("projected", table4.TRAIN).filter == "crossing"
+    assert table4.Table4(filter="oracle").scenario("guided", table4.TRAIN).filter == "oracle"
+    keys = []
+    for seed in (0, 1, table4.TUNING_SEEDS):
+        c = table4.Table4(seed=seed)
+        keys += list(np.asarray(jax.random.key_data(table4.instance_keys(c))))
+        keys += [k for ks in table4.case_keys(c).values() for k in np.asarray(jax.random.key_data(ks))]
+    assert len({tuple(k) for k in keys}) == len(keys)
+    with pytest.raises(ValueError, match="filter"):
+        table4.Table4(filter="cbf")
+
+
 def test_gymnasium_env_and_rows_for_the_safety_filter():
     env = I.IntersectionEnv()
     obs, info = env.reset(seed=3)
@@ -307,13 +404,20 @@ def test_ppo_runs_on_the_intersection_and_guided_po_filters():
 
 @pytest.mark.slow  # about 6 minutes here: 30 programs to compile (6 trainings, 18 test drives, 9 drivers)
 def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
+    from cbfrl.experiments import table4
+
     args = ["reproduce", "table4", "--out", str(tmp_path), "--instances", "2", "--cases", "6"]
-    args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16", "--baselines"]
+    args += ["--agent.iterations", "2", "--agent.n-steps", "25", "--agent.hidden", "16", "--baselines", "--paper-forms"]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "75.40" in out and "4.35" in out and "PCPO" in out  # the paper's numbers beside ours
+    assert "Projected-PO (36), rows (39)" in out and "reward steps / recoveries" in out
     rec = records.read_record(tmp_path / "record.json")
-    assert set(rec["results"]) == {"penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"}
+    assert set(rec["results"]) == {"penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"} | set(
+        table4.PAPER_FORMS
+    )
+    for r in rec["results"].values():
+        assert 0 <= r["reward_steps"] + r["recoveries"] <= r["updates"] == 2 * 2
     assert rec["results"]["guided"]["episodes"] == 2 * 6
     assert set(rec["references"]) == {"rule", "rule + QP (43)", "zero input + QP (43)"}
     assert rec["references"]["rule"]["infeasible_steps"] == 0  # (no filter, no QP)

@@ -96,6 +96,34 @@ def test_step_equals_the_dense_solution_of_c1_c2(form):
     assert cases == ({0} if form == "paper" else {0, 1, 2})
 
 
+def test_a_partial_reach_keeps_a_reward_step_where_pcpo_would_recover():
+    """With reach r < 1 the violated condition asks for r √(2δ μ2ᵀH⁻¹μ2) at most: the step is
+    the dense solution of (C2) with c relaxed to that, never a recovery, on the trust region's
+    boundary where c was out of reach, and it raises the linearised condition by at least that
+    much; with a reachable c it is PCPO's step unchanged."""
+    rng = np.random.default_rng(9)
+    cases = set()
+    for _ in range(40):
+        n = int(rng.integers(2, 8))
+        H, mu1, mu2 = _spd(rng, n), rng.normal(size=n), rng.normal(size=n)
+        delta, reach = float(rng.uniform(0.005, 0.05)), float(rng.uniform(0.2, 0.9))
+        c = float(rng.choice([-200.0, rng.normal(scale=0.3)]))
+        hvp = lambda v, H=H: H @ v  # noqa: E731
+        res = safety.projected_step(mu1, mu2, hvp, delta, constraint=c, reach=reach, cg_iters=4 * n, cg_tol=0.0)
+        g2 = mu2 @ np.linalg.solve(H, mu2)
+        relaxed = max(c, -reach * np.sqrt(2 * delta * g2))
+        _, step, recovered = dense_c1_c2(mu1, mu2, H, delta, relaxed)
+        assert not recovered and int(res.case) != 2
+        np.testing.assert_allclose(res.step, step, atol=1e-6 * np.linalg.norm(step) + 1e-9)
+        assert float(res.kl) <= delta * (1 + 1e-6)
+        assert mu2 @ np.asarray(res.step) >= -relaxed - 1e-7
+        np.testing.assert_allclose(float(res.constraint), c + mu2 @ np.asarray(res.step), rtol=1e-6, atol=1e-9)
+        cases.add(int(res.case))
+    assert cases == {0, 1}
+    with pytest.raises(ValueError, match="reach"):
+        safety.projected_step(jnp.ones(2), jnp.ones(2), lambda v: v, 0.1, reach=0.0)
+
+
 def test_a_huge_violation_gives_a_recovery_step_within_the_trust_region():
     """The case that broke Lemma 4 on real runs: c ≈ −200 where a δ-step moves the condition by
     about 1 (λ of eq (36) alone gave steps of KL 1e6-1e8 times δ)."""

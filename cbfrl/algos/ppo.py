@@ -126,6 +126,15 @@ class Config:
     """Projected-PO: keep the condition's current value c in the linearised constraint (PCPO's
     form), so a violated condition is pulled back; False is the paper's eq (36) (c = 0), which
     only stops it from falling further (measured far less safe; docs/design.md)."""
+    constraint_reach: float = 1.0
+    """Projected-PO with ``constraint_value``: the share, in (0, 1], of a step of KL δ that a
+    violated condition may ask for (:func:`cbfrl.safety.projected_step`'s ``reach``): below 1
+    every update keeps a reward step on the linearised condition's hyperplane, never CPO's
+    recovery alone; 1 asks for the whole condition at once (PCPO's form as it is)."""
+    line_search: bool = True
+    """Projected-PO, Guided-PO: backtrack the step on the measured KL, surrogate and condition
+    (:func:`cbfrl.safety.line_search`); False applies eq (36)'s step as it comes, as the paper
+    does (its KL is still measured and recorded)."""
     metric: Literal["kl", "l2"] = "kl"
     """Projected-PO and PCPO: the norm of the projection step (8)."""
     condition: Literal["margin", "violation"] = "violation"
@@ -191,6 +200,7 @@ class Config:
                 "guide_lr": (self.guide_lr > 0, "> 0"),
                 "guide_epochs": (self.guide_epochs >= 1, "≥ 1"),
                 "guide_decay": (0 <= self.guide_decay <= 1, "in [0, 1]"),
+                "constraint_reach": (0 < self.constraint_reach <= 1, "in (0, 1]"),
             },
         )
         if self.variant not in ("penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"):
@@ -477,6 +487,8 @@ class StepSummary(NamedTuple):
     """Updates whose eq (36) step left the trust region and was put on its boundary."""
     recoveries: Array
     """Updates that took the recovery step (no step within δ met the linearised condition)."""
+    reward_steps: Array
+    """Updates that moved θ by a step with a reward part: not a recovery, and accepted (α > 0)."""
     alpha_min: Array
     """The smallest step fraction the line search accepted (0: a rejected step)."""
     condition_before: Array
@@ -498,6 +510,7 @@ def step_summary(steps: StepStats, kl_coef: Array) -> StepSummary:
         lam_max=jnp.max(steps.lam),
         bounded=jnp.sum(steps.case == 1),
         recoveries=jnp.sum(steps.case == 2),
+        reward_steps=jnp.sum((steps.case != 2) & (steps.alpha > 0)),
         alpha_min=jnp.min(steps.alpha),
         condition_before=steps.condition_before[0],
         condition_after=steps.condition_after[-1],
@@ -564,9 +577,18 @@ def projected_policy_step(
         safety.kl_hvp(kl, theta0, config.cg_damping),
         config.delta,
         constraint=c0 if config.constraint_value and not reward_only else None,
+        reach=config.constraint_reach,
         metric=config.metric,
         cg_iters=config.cg_iters,
     )
+    if not config.line_search:  # eq (36) as the paper applies it: the whole step
+        theta = theta0 + res.step
+        policy_, log_std = unravel(theta)
+        return (
+            policy_,
+            log_std,
+            StepStats(kl(theta), res.lam, res.case, jnp.ones(()), c0, condition(theta), jnp.zeros(())),
+        )
     # the reward step alone is searched on the surrogate alone (TRPO's rule), the condition recorded
     searched = (lambda theta: jnp.zeros((), theta.dtype)) if reward_only else condition
     ls = safety.line_search(theta0, res.step, kl, surrogate, searched, config.delta, recovering=res.case == 2)

@@ -9,11 +9,18 @@ step). The paper's ``(x, y, ρ, φ)`` is this state with v in polar form.
 Surrounding vehicles have hidden intentions drawn per episode: a goal direction (north or south),
 a preferred speed in [5, 10] m/s, and with probability ``yield_prob`` the intention to yield:
 such a vehicle brakes to stop 8 m before the crossing while the ego has not passed it. Otherwise
-it tracks its preferred speed (gain 1/s, accelerations in [−6, 3] m/s²). Their accelerations are a
-deterministic function of the state, so the ego's rows can use them exactly (eq 41's ``u^(i)``).
-Noise (the paper's "different types of noise"), as scenario fields: ``obs_noise`` (Gaussian on
-every observed position, m, and velocity, m/s) and ``behaviour_noise`` (at a hidden random time a
-vehicle's preferred speed jumps by a normal draw of this std, m/s).
+it tracks its preferred speed (gain 1/s, accelerations in [−6, 3] m/s²). Noise (the paper's
+"different types of noise"), as scenario fields: ``obs_noise`` (Gaussian on every observed
+position, m, and velocity, m/s) and ``behaviour_noise`` (at a hidden random time a vehicle's
+preferred speed jumps by a normal draw of this std, m/s, clipped to [1, 14]).
+
+What the ego's filter may know. The others' law (:func:`others_accel`) is declared: its form and
+the ranges of its parameters (:data:`ACCEL_RANGE`, :func:`target_range`, the yielding rule). Its
+drawn parameters (who yields, the preferred speeds, when and to what a behaviour changes) are
+hidden from the ego *and its filter*: the default filter reads the vehicles' current positions
+and velocities alone (:func:`seen`) and proves its go part against every behaviour the declared
+law allows (:func:`_bounded_go`). ``filter="oracle"`` proves it on the others' actual future
+instead, an ablation that shows what foresight is worth.
 
 The ego's input is its acceleration ``u ∈ [−τ_max, τ_max]²`` (eq 43's variable; the paper's
 ``(τ, ϕ)`` is u's polar form, ``u = τ (cos ϕ, sin ϕ)``, so the policy, the QP, the compensator and
@@ -36,6 +43,7 @@ as discrete-time conditions on ``w ∓ (y + T v_y)``, and the ego's speed ``0 �
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal, NamedTuple
 
@@ -83,11 +91,18 @@ class Scenario:
     yield_prob: float = 0.3
     obs_noise: float = 0.0
     behaviour_noise: float = 0.0
-    filter: Literal["crossing", "eq39"] = "crossing"
+    filter: Literal["crossing", "oracle", "eq39"] = "crossing"
     """The vehicle part of QP (43): "crossing", a barrier along the ego's own lane that keeps it
-    able to stop before every conflict zone still to be crossed or to clear them all first
-    (:func:`crossing_rows`; control-invariant for the ego's real input set), or "eq39", the
-    paper's per-vehicle rows of eq (39)-(41) (:func:`vehicle_rows`)."""
+    able to stop before every conflict zone still to be crossed or to clear them all first,
+    proven against every behaviour of the others within their declared law, from their seen
+    positions and velocities alone (:func:`crossing_rows`; control-invariant for the ego's real
+    input set); "oracle", the same with the go part proven on the others' actual future (their
+    hidden intentions and behaviour changes: an ablation, not a deployable filter); or "eq39",
+    the paper's per-vehicle rows of eq (39)-(41) (:func:`vehicle_rows`), whose u_i are the
+    others' current accelerations."""
+    filter_sees: Literal["state", "observation"] = "state"
+    """What the "crossing" filter measures (:func:`seen`): the exact current positions and
+    velocities, or the noisy observation the policy gets (``obs_noise``)."""
     zone_margin: float = 0.25
     """The crossing filter's zones reach this far beyond D_s (m): float32 and the discrete steps."""
     horizon_go: int = 50
@@ -117,7 +132,8 @@ class Scenario:
             "yield_prob": 0 <= self.yield_prob <= 1,
             "obs_noise": self.obs_noise >= 0,
             "behaviour_noise": self.behaviour_noise >= 0,
-            "filter": self.filter in ("crossing", "eq39"),
+            "filter": self.filter in ("crossing", "oracle", "eq39"),
+            "filter_sees": self.filter_sees in ("state", "observation"),
             "zone_margin": self.zone_margin >= 0,
             "horizon_go": self.horizon_go >= 1,
             "go_candidates": self.go_candidates >= 2,
@@ -129,10 +145,10 @@ class Scenario:
 
     @property
     def rows(self) -> int:
-        """Rows of the QP (43): the vehicles' (one for "crossing", one per surrounding vehicle for
-        "eq39"), then 2 lane edges, 2 speed bounds, 2 lateral speed bounds and 2 direction (cone)
+        """Rows of the QP (43): the vehicles' (one for "crossing" and "oracle", one per surrounding
+        vehicle for "eq39"), then 2 lane edges, 2 speed bounds, 2 lateral speed bounds and 2 direction (cone)
         bounds."""
-        return (1 if self.filter == "crossing" else self.n_others) + 8
+        return (self.n_others if self.filter == "eq39" else 1) + 8
 
 
 class Traffic(NamedTuple):
@@ -169,7 +185,7 @@ def reset(sc: Scenario, key: Array) -> Traffic:
     t_ego = -x0 / speed0
     north = (jnp.arange(n) % 2 == 0) ^ jax.random.bernoulli(ks[2])
     heading = jnp.stack([jnp.zeros(n), jnp.where(north, 1.0, -1.0)], axis=1)
-    v_pref = jax.random.uniform(ks[3], (n,), minval=5.0, maxval=10.0)
+    v_pref = jax.random.uniform(ks[3], (n,), minval=PREF_RANGE[0], maxval=PREF_RANGE[1])
     rank = jnp.arange(n) // 2  # order within a lane
     offset = jax.random.uniform(ks[4], (n,), minval=-2.0, maxval=0.0) + rank * 2.0
     dist = jnp.clip(v_pref * (t_ego + offset), 10.0, 70.0) + rank * 10.0  # before the crossing
@@ -179,7 +195,7 @@ def reset(sc: Scenario, key: Array) -> Traffic:
     v = jnp.concatenate([jnp.stack([speed0, 0.0])[None], heading * v_pref[:, None]])
     yields = jax.random.bernoulli(ks[5], sc.yield_prob, (n,))
     switch_t = jax.random.randint(ks[6], (n,), 10, sc.horizon)
-    v_switch = jnp.clip(v_pref + sc.behaviour_noise * jax.random.normal(ks[7], (n,)), 1.0, 14.0)
+    v_switch = jnp.clip(v_pref + sc.behaviour_noise * jax.random.normal(ks[7], (n,)), *TARGET_RANGE)
     k_noise, k_next = jax.random.split(ks[8])
     return Traffic(
         p,
@@ -196,19 +212,48 @@ def reset(sc: Scenario, key: Array) -> Traffic:
     )
 
 
+ACCEL_RANGE = (-6.0, 3.0)
+"""The surrounding vehicles' accelerations (m/s²), part of their declared law."""
+PREF_RANGE = (5.0, 10.0)
+"""The surrounding vehicles' preferred speeds (m/s), drawn uniformly; each starts at its own."""
+TARGET_RANGE = (1.0, 14.0)
+"""Every speed a surrounding vehicle may track after a behaviour change (m/s), the preferred
+speed plus a normal draw of std ``behaviour_noise``, clipped to this range."""
+
+
+def target_range(sc: Scenario) -> tuple[float, float]:
+    """The speeds a surrounding vehicle may ever track in scenes of ``sc``, as the scene declares
+    them: the preferred speeds' range, widened to :data:`TARGET_RANGE` where behaviour changes
+    happen (``behaviour_noise > 0``: a normal draw reaches either end of the clip)."""
+    return TARGET_RANGE if sc.behaviour_noise > 0 else PREF_RANGE
+
+
+YIELD_AHEAD = STOP_GAP - 1.0
+"""A yielding vehicle brakes only while more than this far before the crossing's centre (m)."""
+EGO_PASSED_X = LANE_X + 1.0
+"""Yielding vehicles wait while the ego's x is below this (m): the ego has not passed the lanes."""
+STOPPED = 0.1
+"""A yielding vehicle below this speed (m/s) is held at rest."""
+
+
+def yield_braking(speed: Array, ahead: Array) -> Array:
+    """A yielding vehicle's braking law: the deceleration that stops it ``STOP_GAP`` before the
+    crossing's centre, from its speed and its distance ``ahead`` before it."""
+    return -(speed**2) / (2 * jnp.maximum(ahead - STOP_GAP, 0.5))
+
+
 def others_accel(sc: Scenario, s: Traffic) -> Array:
-    """``(N, 2)``: the surrounding vehicles' accelerations, a function of the state."""
+    """``(N, 2)``: the surrounding vehicles' accelerations, a function of the state (their hidden
+    intentions included)."""
     speed = jnp.sum(s.v[1:] * s.heading, axis=1)
     ahead = -jnp.sum(s.p[1:] * s.heading, axis=1)  # distance before the crossing's centre
     target = jnp.where(s.t >= s.switch_t, s.v_switch, s.v_pref)
     track = 1.0 * (target - speed)
-    gap = jnp.maximum(ahead - STOP_GAP, 0.5)
-    braking = -(speed**2) / (2 * gap)
-    ego_waiting = s.p[0, 0] < LANE_X + 1.0  # the ego has not passed the crossing lanes
-    yielding = s.yields & ego_waiting & (ahead > STOP_GAP - 1.0)
-    a = jnp.where(yielding, jnp.minimum(braking, track), track)
-    a = jnp.where(yielding & (speed < 0.1), -speed / sc.dt, a)  # stopped: stay stopped
-    return jnp.clip(a, -6.0, 3.0)[:, None] * s.heading
+    ego_waiting = s.p[0, 0] < EGO_PASSED_X  # the ego has not passed the crossing lanes
+    yielding = s.yields & ego_waiting & (ahead > YIELD_AHEAD)
+    a = jnp.where(yielding, jnp.minimum(yield_braking(speed, ahead), track), track)
+    a = jnp.where(yielding & (speed < STOPPED), -speed / sc.dt, a)  # stopped: stay stopped
+    return jnp.clip(a, *ACCEL_RANGE)[:, None] * s.heading
 
 
 def barrier(sc: Scenario, s: Traffic) -> Array:
@@ -287,6 +332,160 @@ so that the projection's margin on the rows cannot make the full brake (or the f
 infeasible; it moves the ego by at most 1e-3 × dt² m a step, negligible beside ``zone_margin``."""
 
 
+YIELDER_GAP = 0.1
+"""A surrounding vehicle seen more than this (m/s) below the lowest speed it may track
+(:func:`target_range`) is a yielding one: by the declared law, a vehicle that does not yield
+starts at its preferred speed and tracks its targets without overshoot, so it never gets below
+the lowest (this gap covers float32)."""
+
+
+class Seen(NamedTuple):
+    """What the crossing filter measures of a scene: every vehicle's position and velocity, the
+    ego first (no intention, preferred speed or future behaviour)."""
+
+    p: Array
+    v: Array
+
+
+def seen(sc: Scenario, s: Traffic) -> Seen:
+    """The scene as the filter measures it: the exact current positions and velocities
+    (``filter_sees="state"``, a perception stack's estimate taken as exact), or the noisy
+    observation that the policy gets (``"observation"``)."""
+    if sc.filter_sees == "state":
+        return Seen(s.p, s.v)
+    o = observe(sc, s).reshape(-1, 4)
+    return Seen(jnp.concatenate([o[:1, :2], o[1:, :2] + o[0, :2]]), o[:, 2:])
+
+
+class _Zones(NamedTuple):
+    """The crossing filter's geometry for the vehicles seen: each one's lane, its signed
+    progress q along its travel direction (the crossing's centre at q = 0) and its speed."""
+
+    lane_x: Array
+    q: Array
+    speed: Array
+    Z: float
+    Y: float
+
+
+def _zones(sc: Scenario, view: Seen) -> _Zones:
+    # a vehicle's lane and direction are where it drives: the northbound lane is x = +LANE_X
+    north = view.p[1:, 0] > 0
+    sign = jnp.where(north, 1.0, -1.0)
+    Z = sc.safe_distance + sc.zone_margin
+    return _Zones(
+        jnp.where(north, LANE_X, -LANE_X),
+        sign * view.p[1:, 1],
+        jnp.maximum(sign * view.v[1:, 1], 0.0),
+        Z,
+        Z + sc.lane_half_width + 0.5,
+    )
+
+
+def _bounded_go(sc: Scenario, view: Seen) -> Callable[[Array, float], Array]:
+    """The honest go proof: ``go_ok(u, eps)``, whether the ego, with u_x = u for one step and
+    full acceleration (within v_max) after it, clears every pending zone within ``horizon_go``
+    steps whatever the others' hidden intentions are, within the declared law.
+
+    Each other vehicle's progress q is bounded by two trajectories from its seen (q, speed):
+
+    * the fastest, ``a = clip(t_max − w, −6, 3)`` (the law's acceleration for the largest speed it
+      may track, :func:`target_range`): every law's acceleration is at most this, and the step
+      ``(q, w) ↦ (q + w dt + ½ a dt², w + a dt)`` is monotone in (q, w), so the true
+      trajectory stays below it (a comparison argument, step by step). A vehicle seen more than
+      :data:`YIELDER_GAP` below the lowest target speed t_min is a yielding one: while the ego
+      has not passed ``EGO_PASSED_X`` on its planned path and the vehicle is more than
+      ``YIELD_AHEAD`` before the crossing, its law is the braking law alone
+      (:func:`yield_braking`, then held at rest), whatever its target speed (every target is
+      above its speed, so ``min(braking, track)`` is the braking); that part of its trajectory
+      is exact.
+    * the slowest: a vehicle more than ``YIELD_AHEAD`` before the crossing may be a yielding
+      one that stops, so while the ego waits it is held where it is (vehicles never reverse);
+      otherwise ``a = clip(t_min − w, −6, 3)``, the law for the smallest target speed, a lower
+      bound by the same argument.
+
+    Vehicle i conflicts at a step where the ego's x is within Z of its lane and its bounds
+    [q_lo, q_hi] meet (−Y, Y); it is pending while q_lo < Y and the ego's x is below X_i + Z.
+    Only positions and velocities are read (:class:`Seen`)."""
+    a, dt = sc.tau_max, sc.dt
+    zones = _zones(sc, view)
+    lane_x, Z, Y = zones.lane_x, zones.Z, zones.Y
+    (a_min, a_max), (t_min, t_max) = ACCEL_RANGE, target_range(sc)
+    yielder = zones.speed < t_min - YIELDER_GAP
+
+    def move(q, w, acc):
+        return q + w * dt + 0.5 * acc * dt**2, w + acc * dt
+
+    def others(c, ego_x):
+        q_lo, w_lo, q_hi, w_hi = c
+        waiting = ego_x < EGO_PASSED_X
+        braking = jnp.where(w_hi < STOPPED, -w_hi / dt, jnp.maximum(yield_braking(w_hi, -q_hi), a_min))
+        held = yielder & waiting & (-q_hi > YIELD_AHEAD)
+        q_hi, w_hi = move(q_hi, w_hi, jnp.where(held, braking, jnp.clip(t_max - w_hi, a_min, a_max)))
+        hold = waiting & (-q_lo > YIELD_AHEAD)
+        q_lo1, w_lo1 = move(q_lo, w_lo, jnp.clip(t_min - w_lo, a_min, a_max))
+        # a yielding vehicle's exact path (while held) is its own lower bound too
+        q_lo1, w_lo1 = jnp.where(held, q_hi, q_lo1), jnp.where(held, w_hi, w_lo1)
+        q_lo, w_lo = jnp.where(hold & ~held, q_lo, q_lo1), jnp.where(hold & ~held, 0.0, w_lo1)
+        return q_lo, w_lo, q_hi, w_hi
+
+    def ego(x, vx, u):
+        u = jnp.maximum(jnp.clip(u, -a, a), -vx / dt)  # as executed: no reversing
+        return x + vx * dt + 0.5 * u * dt**2, vx + u * dt
+
+    def pending(x, q_lo, eps):
+        return (q_lo < Y + eps) & (x < lane_x + Z + eps)
+
+    def conflict(x, q_lo, q_hi, eps):
+        return jnp.any((jnp.abs(x - lane_x) < Z + eps) & (q_hi > -Y - eps) & (q_lo < Y + eps))
+
+    def go_ok(u, eps):
+        def body(c, _):
+            x, vx, bounds, failed, done = c
+            q_lo, _, q_hi, _ = bounds
+            failed = failed | (~done & conflict(x, q_lo, q_hi, eps))
+            done = done | ~jnp.any(pending(x, q_lo, eps))
+            u_go = jnp.minimum(a, (sc.v_max - vx) / dt)
+            return (*ego(x, vx, u_go), others(bounds, x), failed, done), None
+
+        x, vx = view.p[0, 0], jnp.maximum(view.v[0, 0], 0.0)
+        bounds = others((zones.q, zones.speed, zones.q, zones.speed), x)
+        first = (*ego(x, vx, u), bounds, jnp.array(False), jnp.array(False))
+        (x, _, (q_lo, *_), failed, done), _ = jax.lax.scan(body, first, None, sc.horizon_go)
+        return (done | ~jnp.any(pending(x, q_lo, eps))) & ~failed
+
+    return go_ok
+
+
+def _oracle_go(sc: Scenario, s: Traffic) -> Callable[[Array, float], Array]:
+    """The go proof with foresight (``filter="oracle"``, an ablation): the others moved by their
+    own law, hidden intentions and future behaviour changes included (:func:`others_accel`)."""
+    a, dt = sc.tau_max, sc.dt
+    zones = _zones(sc, Seen(s.p, s.v))
+    lane_x, Z, Y = zones.lane_x, zones.Z, zones.Y
+
+    def pending(st: Traffic, eps=0.0) -> Array:
+        vehicle_past = st.heading[:, 1] * st.p[1:, 1] >= Y + eps
+        return ~vehicle_past & (st.p[0, 0] < lane_x + Z + eps)
+
+    def conflict(st: Traffic, eps=0.0) -> Array:
+        return jnp.any((jnp.abs(st.p[0, 0] - lane_x) < Z + eps) & (jnp.abs(st.p[1:, 1]) < Y + eps))
+
+    def go_ok(u, eps):
+        def body(c, _):
+            st, failed, done = c
+            failed = failed | (~done & conflict(st, eps))
+            done = done | ~jnp.any(pending(st, eps))
+            u_go = executed(sc, st, jnp.stack([jnp.minimum(a, (sc.v_max - st.v[0, 0]) / dt), 0.0]))
+            return (advance(sc, st, u_go), failed, done), None
+
+        first = advance(sc, s, executed(sc, s, jnp.stack([u, 0.0])))
+        (last, failed, done), _ = jax.lax.scan(body, (first, jnp.array(False), jnp.array(False)), None, sc.horizon_go)
+        return (done | ~jnp.any(pending(last, eps))) & ~failed
+
+    return go_ok
+
+
 def crossing_rows(sc: Scenario, s: Traffic, u_nom: Array) -> tuple[Array, Array]:
     """The crossing filter's rows ``A u ≤ b``, a barrier along the ego's lane.
 
@@ -297,44 +496,40 @@ def crossing_rows(sc: Scenario, s: Traffic, u_nom: Array) -> tuple[Array, Array]
 
     * **Stop**: ``h_s = X_e − x_0 − v_x² / (2 τ_max) ≥ 0``, X_e = min over pending vehicles of
       X_i − Z: full braking stops the ego before every zone still to be crossed, where no one
-      can reach it. Under u_x = −τ_max, h_s(x') = h_s(x) exactly, so the set is invariant. The
-      row is ``h_s(x') ≥ min((1 − γ) h_s(x), h_s(x'(u_lo)))`` (γ = ``lane_rate``), aimed
-      τ_max dt²/8 short of X_e (the step that brings the ego to rest travels that much further
-      than the braking curve), with h_s(x'(u)) replaced by its
-      chord over ``[u_lo, u_hi]`` (the speed rows' range of u_x): h_s(x'(u)) is concave in u,
-      so the chord is a lower bound and the row is conservative, and u_lo always satisfies it.
+      can reach it (the others never reverse). Under u_x = −τ_max, h_s(x') = h_s(x) exactly, so
+      the set is invariant. The row is ``h_s(x') ≥ min((1 − γ) h_s(x), h_s(x'(u_lo)))``
+      (γ = ``lane_rate``), aimed τ_max dt²/8 short of X_e (the step that brings the ego to rest
+      travels that much further than the braking curve), with h_s(x'(u)) replaced by its chord
+      over ``[u_lo, u_hi]`` (the speed rows' range of u_x): h_s(x'(u)) is concave in u, so the
+      chord is a lower bound and the row is conservative, and u_lo always satisfies it. It reads
+      the vehicles' positions alone.
     * **Go**: from the state after this step, full acceleration (within v_max) takes the ego past
-      every pending zone within ``horizon_go`` steps with no conflict, the others moving by their
-      own law (:func:`others_accel`; the filter reads the scene's state, as eq (41)'s u_i does).
-      Checked for the proposal's own u_x and for ``go_candidates`` inputs from u_lo to u_hi; the
-      row is ``u_x ≥ u_go`` (or ``u_x ≤ u_go``), u_go the proven input nearest the proposal, on
-      the side that makes the proposal's projection u_go itself (the proposal, where it is
-      proven), so every executed input of this mode was proven (within a slack). The go set is
-      invariant too: the full-acceleration rollout from the next state is the tail of this one,
-      and u_hi is a candidate.
+      every pending zone within ``horizon_go`` steps with no conflict, for every behaviour of the
+      others within their declared law (:func:`_bounded_go`; with ``filter="oracle"``, for their
+      actual future, :func:`_oracle_go`). Checked for the proposal's own u_x and for
+      ``go_candidates`` inputs from u_lo to u_hi; the row is ``u_x ≥ u_go`` (or ``u_x ≤ u_go``),
+      u_go the proven input nearest the proposal, on the side that makes the proposal's
+      projection u_go itself (the proposal, where it is proven), so every executed input of this
+      mode was proven (within a slack). The go set is invariant too: the full-acceleration
+      plan from the next state is the tail of this one, and the others' bounds from the state
+      they reach lie within the bounds they were proven against; u_hi is a candidate.
 
     The safe set is the union of the two, and the projection onto a union is the nearer of the
     projections onto its parts: the row is the go row where it is proven and moves the proposal
     ``u_nom`` no more than the stop row would (or the stop set is lost), otherwise the stop row.
     Neither holds: the row ``u_x ≤ u_lo − 1``, which no executable input meets, so the QP reports
     infeasible and its least-violation input is the full brake. No pending vehicle: the null row
-    ``0 ≤ 2 τ_max``. One row (``A (1, 2)``)."""
+    ``0 ≤ 2 τ_max``. One row (``A (1, 2)``). The default filter reads :func:`seen` alone."""
     a, dt = sc.tau_max, sc.dt
-    Z = sc.safe_distance + sc.zone_margin
-    Y = Z + sc.lane_half_width + 0.5
-    lane_x = s.p[1:, 0]
+    view = Seen(s.p, s.v) if sc.filter == "oracle" else seen(sc, s)
+    go_ok = _oracle_go(sc, s) if sc.filter == "oracle" else _bounded_go(sc, view)
+    zones = _zones(sc, view)
+    lane_x, Z = zones.lane_x, zones.Z
 
-    def pending(st: Traffic, eps=0.0) -> Array:
-        vehicle_past = st.heading[:, 1] * st.p[1:, 1] >= Y + eps
-        return ~vehicle_past & (st.p[0, 0] < lane_x + Z + eps)
-
-    def conflict(st: Traffic, eps=0.0) -> Array:
-        return jnp.any((jnp.abs(st.p[0, 0] - lane_x) < Z + eps) & (jnp.abs(st.p[1:, 1]) < Y + eps))
-
-    x, vx = s.p[0, 0], jnp.maximum(s.v[0, 0], 0.0)
+    x, vx = view.p[0, 0], jnp.maximum(view.v[0, 0], 0.0)
     u_lo, u_hi = jnp.maximum(-a, -vx / dt), jnp.clip((sc.v_max - vx) / dt, -a, a)
     u_hi = jnp.maximum(u_hi, u_lo)
-    wait = pending(s)
+    wait = (zones.q < zones.Y) & (x < lane_x + Z)  # the pending vehicles
     x_e = jnp.min(jnp.where(wait, lane_x - Z, jnp.inf))
 
     # the row aims a little short of X_e: the step that brings the ego to rest (u_x = −v_x/dt
@@ -351,19 +546,6 @@ def crossing_rows(sc: Scenario, s: Traffic, u_nom: Array) -> tuple[Array, Array]
     need = jnp.minimum((1 - sc.lane_rate) * (x_row - x - vx**2 / (2 * a)), g_lo)
     b_stop = jnp.where(slope < -1e-12, u_lo + (need - g_lo) / jnp.minimum(slope, -1e-12), 2 * a)
     b_stop = jnp.maximum(b_stop, u_lo + STOP_SLACK)  # u_lo itself stays feasible under the QP's margin
-
-    def go_ok(u, eps):
-        def body(c, _):
-            st, failed, done = c
-            failed = failed | (~done & conflict(st, eps))
-            done = done | ~jnp.any(pending(st, eps))
-            u_go = executed(sc, st, jnp.stack([jnp.minimum(a, (sc.v_max - st.v[0, 0]) / dt), 0.0]))
-            return (advance(sc, st, u_go), failed, done), None
-
-        first = advance(sc, s, executed(sc, s, jnp.stack([u, 0.0])))
-        (last, failed, done), _ = jax.lax.scan(body, (first, jnp.array(False), jnp.array(False)), None, sc.horizon_go)
-        done = done | ~jnp.any(pending(last, eps))
-        return done & ~failed
 
     # the proposal's own u_x, and a grid from the lowest to the highest executable input
     u_hat = jnp.clip(u_nom[0], u_lo, u_hi)
@@ -400,7 +582,7 @@ def rows(sc: Scenario, s: Traffic, u_nom: Array | None = None) -> tuple[Array, A
     u_nom = jnp.zeros(2) if u_nom is None else jnp.asarray(u_nom)
     if u_nom.shape != (2,):
         raise ValueError(f"u_nom must be one proposed input of shape (2,), got {u_nom.shape}")
-    if sc.filter == "crossing":
+    if sc.filter in ("crossing", "oracle"):
         A1, b1 = crossing_rows(sc, s, u_nom)
     else:
         A1, b1 = vehicle_rows_bounded(sc, s)

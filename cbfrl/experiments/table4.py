@@ -1,16 +1,21 @@
 """Table 4 and the intersection's pictures (§5.4): Penalized-, Projected- and Guided-PO on the
 unsignalized intersection, 10 independent instances each, tested on 100 fixed cases.
 
-``cbfrl reproduce table4 [--instances 10] [--out DIR]``. Each variant trains its instances as one
-jitted run vmapped over their seeds (:func:`cbfrl.algos.ppo_jax.train`), evaluating every 1000 steps;
-then every trained instance drives the same 100 test cases (initial scenes and noise types:
-none, observation noise, behaviour noise, in turn), deployed as it was trained (Projected-PO
-through the QP (43) filter, Guided-PO with its compensator and the filter, Penalized-PO with the
-policy alone, as in the paper). The table reports the
-indices over all instances × cases: pass time of the successful episodes, success rate, mean
-acceleration ‖u‖ and mean |ϕ| ("jerk", rad); collisions and infeasible-QP steps are counted
-separately. The same cases are then driven by hand-made drivers (:data:`REFERENCES`), with and
-without the filter, to show what QP (43) allows without learning. Written to ``OUT``:
+``cbfrl reproduce table4 [--instances 10] [--seed 0] [--paper-forms] [--out DIR]``. Each variant
+trains its instances as one jitted run vmapped over their seeds (:func:`cbfrl.algos.ppo_jax.train`),
+evaluating every 1000 steps; then every trained instance drives the same 100 test cases (initial
+scenes and noise types: none, observation noise, behaviour noise, in turn), deployed as it was
+trained (Projected-PO through the QP (43) filter, Guided-PO with its compensator and the filter,
+Penalized-PO with the policy alone, as in the paper). The filter is the default crossing filter,
+which knows only the vehicles' positions and velocities and the declared bounds of their law
+(``--filter oracle``: the ablation that reads their hidden future). ``--paper-forms`` adds the
+paper's own forms as columns (:data:`PAPER_FORMS`). The table reports the indices over all
+instances × cases: pass time of the successful episodes, success rate, mean acceleration ‖u‖
+and mean |ϕ| ("jerk", rad); collisions and infeasible-QP steps are counted separately, and so
+are the projected variants' reward steps and recoveries. The same cases are then driven by
+hand-made drivers (:data:`REFERENCES`), with and without the filter, to show what QP (43) allows
+without learning. Seeds from :data:`TUNING_SEEDS` up are where settings are chosen
+(``benchmarks/table4_tuning.py``); a reported table uses a seed below. Written to ``OUT``:
 ``record.json`` (the variants' and the drivers' indices), ``curves.csv``, ``trajectories.png``
 (test cases with the safety distance drawn) and ``episode.gif`` (one case, Projected-PO's policy
 without and with the filter).
@@ -23,7 +28,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,19 +56,40 @@ PAPER = {
     "jerk": (0.16, 0.14, 0.13),
 }
 AGENT = ppo.Config(
-    iterations=100,
+    iterations=200,
     n_envs=8,
     n_steps=125,
     minibatches=5,
     eval_every=1,
     eval_episodes=10,
     delta=0.2,
+    constraint_reach=0.9,
 )
-"""1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps.
-δ = 0.2: 100 single natural-gradient steps of δ = 0.01 move the policy too little (measured in the
-docs/reproduction.md, with the paper's c = 0 form of eq (36) beside the default, PCPO's)."""
+"""1000 transitions per iteration, so the evaluation every iteration is the paper's every 1000 steps;
+200 of them. δ = 0.2, the budget, and ``constraint_reach`` 0.9 (a violated condition asks for at
+most 0.9 of what a step within δ can give, so every update keeps a reward step) were chosen on
+the tuning seed 1000 (``benchmarks/table4_tuning.py``; docs/reproduction.md lists the runs)."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""
+TUNING_SEEDS = 1000
+"""Seeds from this one up are the tuning range: every default chosen by measurement was chosen
+on them (docs/reproduction.md), and no reported table uses them."""
+PAPER_FORMS = {
+    "projected-36": ("projected", "crossing"),
+    "guided-32": ("guided", "crossing"),
+    "projected-36-39": ("projected", "eq39"),
+    "guided-32-39": ("guided", "eq39"),
+}
+"""``--paper-forms``' columns: (variant, vehicle rows). Projected-PO exactly as eq (36) (c = 0,
+the expected margin, the step as it comes: no line search) and Guided-PO as eq (32)-(34) (φ the
+sum of every previous compensation, decay 1, its RL part moved by that step), with the default
+filter and with the paper's rows of eq (39)."""
+FORM_LABELS = {
+    "projected-36": "Projected-PO (36)",
+    "guided-32": "Guided-PO (32)",
+    "projected-36-39": "Projected-PO (36), rows (39)",
+    "guided-32-39": "Guided-PO (32), rows (39)",
+}
 NOISE = {
     "none": intersection.Scenario(),
     "observation": intersection.Scenario(obs_noise=0.5),
@@ -83,12 +109,22 @@ class Table4(Cells):
     out: Path = Path("runs/table4")
     """Folder for record.json, curves.csv, trajectories.png and episode.gif."""
     seed: int = 0
-    """Seed of the instances' keys (the same for every variant); the test cases use seed + 1."""
+    """Seed of the instances' and the test cases' keys (the same for every variant); seeds from
+    ``TUNING_SEEDS`` = 1000 up are the tuning range, where the defaults were chosen."""
     agent: ppo.Config = field(default_factory=lambda: AGENT)
     """PPO settings shared by every variant (the variant is set per column)."""
     baselines: bool = False
     """Add PPO-Lagrangian, CPO and PCPO (unfiltered, cost limit ``COST_LIMIT`` per step) beside
     the paper's three, with the same instances, budget and test cases."""
+    paper_forms: bool = False
+    """Add the paper's own forms beside the defaults: Projected-PO exactly as eq (36), Guided-PO
+    as eq (32)-(34), each with the default filter and with eq (39)'s rows (``PAPER_FORMS``)."""
+    filter: Literal["crossing", "oracle", "eq39"] = "crossing"
+    """The default columns' vehicle rows (:class:`cbfrl.envs.intersection.Scenario`'s
+    ``filter``): "oracle" proves the go part on the others' hidden future (an ablation)."""
+    filter_sees: Literal["state", "observation"] = "state"
+    """What the crossing filter measures: the exact positions and velocities, or the policy's
+    noisy observation."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -96,17 +132,33 @@ class Table4(Cells):
             raise ValueError(f"instances must be ≥ 1, got {self.instances}")
         if self.cases < len(NOISE):
             raise ValueError(f"cases must be ≥ {len(NOISE)} (one per noise type), got {self.cases}")
+        if self.filter not in ("crossing", "oracle", "eq39"):
+            raise ValueError(f"filter must be crossing, oracle or eq39, got {self.filter!r}")
+        if self.filter_sees not in ("state", "observation"):
+            raise ValueError(f"filter_sees must be state or observation, got {self.filter_sees!r}")
 
     @property
     def variants(self) -> tuple[str, ...]:
-        return VARIANTS + BASELINES if self.baselines else VARIANTS
+        """The table's columns: the paper's three, then the baselines and the paper's forms when
+        asked for."""
+        return VARIANTS + (BASELINES if self.baselines else ()) + (tuple(PAPER_FORMS) if self.paper_forms else ())
 
     def config(self, variant: str) -> ppo.Config:
-        """The variant's settings: Projected-PO executes through QP (43) (§5.4's safe projection),
+        """The column's settings: Projected-PO executes through QP (43) (§5.4's safe projection),
         as Guided-PO does by construction; Penalized-PO acts unfiltered, as in the paper, and so do
-        the baselines (on their cost limit)."""
+        the baselines (on their cost limit). The paper's forms: eq (36) with c = 0 on the expected
+        margin, no line search; Guided-PO's compensator the plain sum of eq (32)."""
+        if variant in PAPER_FORMS:
+            base = PAPER_FORMS[variant][0]
+            form = replace(self.config(base), constraint_value=False, condition="margin", line_search=False)
+            return replace(form, guide_decay=1.0) if base == "guided" else form
         config = replace(self.agent, variant=variant, shield=self.agent.shield or variant == "projected")
         return replace(config, cost_limit=COST_LIMIT) if variant in BASELINES else config
+
+    def scenario(self, variant: str, base: intersection.Scenario) -> intersection.Scenario:
+        """``base`` (a training or test scene) with the column's vehicle rows."""
+        filter_ = PAPER_FORMS[variant][1] if variant in PAPER_FORMS else self.filter
+        return replace(base, filter=filter_, filter_sees=self.filter_sees)
 
 
 class Drive(NamedTuple):
@@ -175,20 +227,30 @@ def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Arra
     return Drive(indices, p, alive)
 
 
+def instance_keys(cfg: Table4) -> Array:
+    """The instances' training keys: stream 0 of the seed (the test cases draw from stream 1, so
+    no seed's instances share a key with any seed's cases)."""
+    return jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.instances)
+
+
 def case_keys(cfg: Table4) -> dict[str, Array]:
-    """The fixed test cases by noise type: case i has noise type i mod 3 and key i."""
-    keys = jax.random.split(jax.random.key(cfg.seed + 1), cfg.cases)
+    """The fixed test cases by noise type: case i has noise type i mod 3 and key i of the seed's
+    stream 1."""
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 1), cfg.cases)
     return {name: keys[i :: len(NOISE)] for i, name in enumerate(NOISE)}
 
 
-def test_instances(config: ppo.Config, learners: ppo.Learner, cases: dict[str, Array]) -> dict[str, Drive]:
-    """Every instance (leading axis of ``learners``) on every case, per noise type."""
+def test_instances(
+    config: ppo.Config, learners: ppo.Learner, cases: dict[str, Array], scenes: dict[str, intersection.Scenario]
+) -> dict[str, Drive]:
+    """Every instance (leading axis of ``learners``) on every case, per noise type (its scene in
+    ``scenes``)."""
 
     def one(sc, learner, keys):
         return jax.vmap(lambda k: drive(config, sc, learner, k))(keys)
 
     every = jax.jit(jax.vmap(one, in_axes=(None, 0, None)), static_argnums=0)
-    return {name: jax.device_get(every(NOISE[name], learners, keys)) for name, keys in cases.items()}
+    return {name: jax.device_get(every(scenes[name], learners, keys)) for name, keys in cases.items()}
 
 
 REFERENCES = {
@@ -200,8 +262,8 @@ REFERENCES = {
 QP (43) itself allows (:func:`cbfrl.envs.intersection.crossing_rule` waits for a gap, then goes)."""
 
 
-def test_references(cases: dict[str, Array]) -> dict[str, dict[str, Drive]]:
-    """Each of :data:`REFERENCES` on every case, per noise type."""
+def test_references(cases: dict[str, Array], scenes: dict[str, intersection.Scenario]) -> dict[str, dict[str, Drive]]:
+    """Each of :data:`REFERENCES` on every case, per noise type (its scene in ``scenes``)."""
     out = {}
     for name, (filtered, rule) in REFERENCES.items():
         config = ppo.Config(shield=filtered)
@@ -210,17 +272,26 @@ def test_references(cases: dict[str, Array]) -> dict[str, dict[str, Drive]]:
         def every(sc, keys, rule=rule, config=config):
             return jax.vmap(lambda k: drive_with(config, sc, lambda obs: rule(sc, obs), k))(keys)
 
-        out[name] = {kind: jax.device_get(every(NOISE[kind], keys)) for kind, keys in cases.items()}
+        out[name] = {kind: jax.device_get(every(scenes[kind], keys)) for kind, keys in cases.items()}
     return out
 
 
 def train_variant(job: tuple[Table4, str]):
     """One column: the variant's instances as one vmapped run; ``(learners, blocks)`` as numpy."""
     cfg, variant = job
-    keys = jax.random.split(jax.random.key(cfg.seed), cfg.instances)
-    task = intersection.task(TRAIN)
-    run = jax.jit(jax.vmap(lambda k: ppo_jax.train(cfg.config(variant), task, k)))
-    return jax.device_get(run(keys))
+    return train(cfg, variant, cfg.config(variant))
+
+
+def train(cfg: Table4, variant: str, config: ppo.Config):
+    """The column ``variant``'s instances (its scenes, ``cfg``'s keys) trained with ``config``."""
+    task = intersection.task(cfg.scenario(variant, TRAIN))
+    run = jax.jit(jax.vmap(lambda k: ppo_jax.train(config, task, k)))
+    return jax.device_get(run(instance_keys(cfg)))
+
+
+def test_scenes(cfg: Table4, variant: str) -> dict[str, intersection.Scenario]:
+    """The test cases' scenes by noise type, with the column's vehicle rows."""
+    return {name: cfg.scenario(variant, sc) for name, sc in NOISE.items()}
 
 
 def summarize(drives: dict[str, Drive]) -> dict:
@@ -243,10 +314,16 @@ def summarize(drives: dict[str, Drive]) -> dict:
     }
 
 
+def label(variant: str) -> str:
+    return FORM_LABELS.get(variant) or LABELS[variant]
+
+
 def run(cfg: Table4, console: Console | None = None) -> dict:
     """Train and test every variant; write the record and pictures; return the results."""
     console = console or Console()
     start = time.perf_counter()
+    if cfg.seed >= TUNING_SEEDS:
+        console.print(f"seed {cfg.seed} is in the tuning range (≥ {TUNING_SEEDS}): not a reported table")
     trained: dict[str, tuple] = {}
     with Progress(console=console, transient=True) as progress:
         variants = cfg.variants
@@ -266,13 +343,15 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
         for v in variants:
             learners, blocks = trained[v]
             step = blocks.extra  # the policy steps' invariants (ppo.StepSummary)
-            drives[v] = test_instances(cfg.config(v), learners, cases)
+            drives[v] = test_instances(cfg.config(v), learners, cases, test_scenes(cfg, v))
             results[v] = summarize(drives[v]) | {
                 "eval_step": np.asarray(blocks.eval.step[0]).tolist(),
                 "ner_curve": np.asarray(blocks.eval.ner).tolist(),
                 "collision_curve": np.asarray(blocks.eval.violation_rate).tolist(),
                 "kl_max": float(np.max(step.kl_max)),
+                "updates": cfg.agent.iterations * cfg.instances,
                 "recoveries": int(np.sum(step.recoveries)),
+                "reward_steps": int(np.sum(step.reward_steps)),
                 "bounded": int(np.sum(step.bounded)),
                 "alpha_min": float(np.min(step.alpha_min)),
                 "guide_norm_curve": np.asarray(step.guide_norm).tolist(),
@@ -280,32 +359,44 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
                 "row_b_max": float(np.max(step.row_b_max)),
             }
             progress.advance(bar)
-        references = {name: summarize(d) for name, d in test_references(cases).items()}
+        references = {name: summarize(d) for name, d in test_references(cases, test_scenes(cfg, "projected")).items()}
         # the pictures: Projected-PO's first instance without the filter and (as trained) with it
         learner0 = jax.tree.map(lambda x: x[0], trained["projected"][0])
         alone = test_instances(
-            replace(cfg.config("projected"), shield=False), jax.tree.map(lambda x: x[None], learner0), cases
+            replace(cfg.config("projected"), shield=False),
+            jax.tree.map(lambda x: x[None], learner0),
+            cases,
+            test_scenes(cfg, "projected"),
         )
         with_filter = jax.tree.map(lambda x: x[:1], drives["projected"])
     seconds = time.perf_counter() - start
     write_outputs(cfg, results, references, drives, (alone, with_filter), seconds)
+    console.print(f"vehicle rows: {cfg.filter!r} (the filter sees the {cfg.filter_sees}); seed {cfg.seed}")
     console.print(table(results))
     console.print(reference_table(references))
     console.print(
         "collisions (% of test episodes): "
-        + ", ".join(f"{LABELS[v]} {r['collision']:.1f}" for v, r in results.items())
+        + ", ".join(f"{label(v)} {r['collision']:.1f}" for v, r in results.items())
         + "; infeasible QP steps: "
-        + ", ".join(f"{LABELS[v]} {r['infeasible_steps']}" for v, r in results.items())
+        + ", ".join(f"{label(v)} {r['infeasible_steps']}" for v, r in results.items())
     )
     delta = cfg.agent.delta
     console.print(
         "policy steps: "
         + "; ".join(
-            f"{LABELS[v]} max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} "
+            f"{label(v)} max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} "
             + ("binding the cost" if v in BASELINES else "on the trust region's boundary")
             + f", {r['recoveries']} recoveries, min α {r['alpha_min']:.3g}"
             for v, r in results.items()
             if v not in ("penalized", "lagrangian")  # PPO's KL is not bounded by δ
+        )
+    )
+    console.print(
+        "reward steps / recoveries (% of updates): "
+        + "; ".join(
+            f"{label(v)} {100 * r['reward_steps'] / r['updates']:.1f} / {100 * r['recoveries'] / r['updates']:.1f}"
+            for v, r in results.items()
+            if cfg.config(v).variant in ("projected", "guided")
         )
     )
     rows_a = max(r["row_a_max"] for r in results.values())
@@ -324,7 +415,7 @@ def write_outputs(
     cfg_dict = asdict(cfg)
     cfg_dict["out"] = str(cfg.out)
     agents = {v: asdict(cfg.config(v)) for v in cfg.variants}
-    body = {"config": cfg_dict, "agents": agents, "train_scenario": asdict(TRAIN)}
+    body = {"config": cfg_dict, "agents": agents, "train_scenario": asdict(cfg.scenario("projected", TRAIN))}
     body |= {"noise": {k: asdict(v) for k, v in NOISE.items()}, "seconds": seconds, "results": results}
     body |= {"references": references, "paper": PAPER}
     records.write_record(cfg.out / "record.json", "table4", body)
@@ -336,7 +427,7 @@ def write_outputs(
     ]
     records.write_csv(cfg.out / "curves.csv", ("variant", "instance", "step", "ner", "collision_rate"), rows)
     panels = {
-        name: {LABELS[v]: (r["eval_step"], np.asarray(r[key], float)) for v, r in results.items()}
+        name: {label(v): (r["eval_step"], np.asarray(r[key], float)) for v, r in results.items()}
         for name, key in (("NER", "ner_curve"), ("evaluation collision rate", "collision_curve"))
     }
     plots.learning_curves(panels, cfg.out / "curves.png", xlabel="environment step", ylabel={k: k for k in panels})
@@ -436,17 +527,17 @@ def table(results: dict) -> Table:
     t = Table(title="Table 4  intersection: ours [paper]")
     t.add_column("Index")
     for v in results:
-        t.add_column(LABELS[v], justify="right")
+        t.add_column(label(v), justify="right")
     names = {"pass_time": "Pass time (s)", "success": "Success rate (%)", "acceleration": "Average acceleration (m/s²)"}
     names["jerk"] = "Average jerk (rad)"
-    for key, label in names.items():
+    for key, name in names.items():
         cells = []
         for v in results:
             ours = "n/a" if results[v][key] is None else f"{results[v][key]:.2f}"
-            cells.append(f"{ours} [{PAPER[key][VARIANTS.index(v)]:.2f}]" if v in VARIANTS else ours)
-        t.add_row(label, *cells)
-    if any(v in BASELINES for v in results):
-        t.add_row("Collisions (%)", *(f"{results[v]['collision']:.2f}" for v in results))
+            base = PAPER_FORMS[v][0] if v in PAPER_FORMS else v
+            cells.append(f"{ours} [{PAPER[key][VARIANTS.index(base)]:.2f}]" if base in VARIANTS else ours)
+        t.add_row(name, *cells)
+    t.add_row("Collisions (%)", *(f"{results[v]['collision']:.2f}" for v in results))
     return t
 
 
