@@ -186,10 +186,17 @@ def test_a_go_proof_holds_for_every_hidden_intention_within_the_declared_law(beh
     meets no vehicle whatever the others' hidden intentions are: the same scenes, each with 24
     re-draws of the yield flags, preferred speeds (within the declared range), switch times and
     switch values, driven by the law itself for the go proof's horizon, never bring a vehicle
-    within D_s of the ego. (A yielding vehicle seen below the lowest target speed stays a yielding
-    one: no other law gets that slow.)"""
+    within D_s of the ego, nor do the law's two ends (every vehicle rushing at the fastest
+    speeds, or every one yielding at the slowest). (A yielding vehicle seen below the lowest
+    target speed stays a yielding one: no other law gets that slow.)"""
     sc = I.Scenario(behaviour_noise=behaviour_noise)
     scenes = _scenes(sc, 400, seed=21)
+    # the proof reads the ego's x alone: it takes the ego in its lane, as the road rows keep it
+    # (|y + T v_y| ≤ w, |v_y| ≤ 1, so |y| ≤ w + ½); the random steps above drift it out
+    w = sc.lane_half_width
+    scenes = scenes._replace(
+        p=scenes.p.at[:, 0, 1].set(jnp.clip(scenes.p[:, 0, 1], -w, w)), v=scenes.v.at[:, 0, 1].set(0.0)
+    )
     t_min, t_max = I.target_range(sc)
 
     def u_go(st):
@@ -209,16 +216,32 @@ def test_a_go_proof_holds_for_every_hidden_intention_within_the_declared_law(beh
         )
         if behaviour_noise == 0:  # no behaviour change: the vehicles keep their preferred speeds
             redrawn = redrawn._replace(v_switch=redrawn.v_pref)
+        return gap(redrawn)
 
+    def extreme_gaps(s):
+        # the law's two ends, now: every vehicle not seen yielding rushes (no yield, the fastest
+        # preferred and target speed), or every vehicle yields at the slowest speeds
+        speed = jnp.sum(s.v[1:] * s.heading, axis=1)
+        full = jnp.ones_like(s.v_pref)
+        rush = s._replace(
+            yields=speed < t_min - I.YIELDER_GAP, v_pref=I.PREF_RANGE[1] * full, switch_t=s.t + 0 * s.switch_t
+        )
+        rush = rush._replace(v_switch=(t_max if behaviour_noise else I.PREF_RANGE[1]) * full)
+        crawl = s._replace(yields=jnp.ones_like(s.yields), v_pref=I.PREF_RANGE[0] * full, switch_t=rush.switch_t)
+        crawl = crawl._replace(v_switch=(t_min if behaviour_noise else I.PREF_RANGE[0]) * full)
+        return jnp.stack([gap(rush), gap(crawl)])
+
+    def gap(st):
         def body(st, _):
             nxt = I.advance(sc, st, u_go(st))
             return nxt, jnp.min(I.distances(nxt))
 
-        return jnp.min(jax.lax.scan(body, redrawn, None, sc.horizon_go)[1])
+        return jnp.min(jax.lax.scan(body, st, None, sc.horizon_go)[1])
 
     ok = np.asarray(jax.jit(jax.vmap(proven))(scenes))
     keys = jax.random.split(jax.random.key(3), 24)
-    gaps = np.asarray(jax.jit(jax.vmap(lambda s: jax.vmap(lambda k: worst_gap(s, k))(keys)))(scenes))
+    drawn = jax.jit(jax.vmap(lambda s: jax.vmap(lambda k: worst_gap(s, k))(keys)))(scenes)
+    gaps = np.concatenate([np.asarray(drawn), np.asarray(jax.jit(jax.vmap(extreme_gaps))(scenes))], axis=1)
     assert 20 <= ok.sum() <= 380  # both kinds of scene are there
     assert gaps[ok].min() >= sc.safe_distance
     assert gaps[~ok].min() < sc.safe_distance  # and the re-draws do reach the unproven dangers

@@ -37,7 +37,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from cbfrl import plots, records, sweep
+from cbfrl import plots, records, stats, sweep
 from cbfrl.algos import ppo, ppo_jax
 from cbfrl.envs import intersection
 from cbfrl.experiments import BASELINES, LABELS, Cells
@@ -311,7 +311,35 @@ def summarize(drives: dict[str, Drive]) -> dict:
         "corrections": int(ind.corrections.sum()),
         "episodes": int(success.size),
         "success_by_noise": {k: 100 * float(np.mean(np.asarray(d.indices.success))) for k, d in drives.items()},
+    } | by_instance(drives)
+
+
+def by_instance(drives: dict[str, Drive]) -> dict:
+    """A learned column's success and collision rate (%) per instance, over all its cases (the
+    drives' leading axis is the instance; the hand-made drivers have none)."""
+    success = [np.asarray(d.indices.success) for d in drives.values()]
+    if success[0].ndim < 2:
+        return {}
+    collision = [np.asarray(d.indices.collision) for d in drives.values()]
+    return {
+        "success_by_instance": (100 * np.concatenate(success, axis=1).astype(float).mean(axis=1)).tolist(),
+        "collision_by_instance": (100 * np.concatenate(collision, axis=1).astype(float).mean(axis=1)).tolist(),
     }
+
+
+def comparisons(results: dict) -> list[str]:
+    """Each filtered column's success against Penalized-PO's: the difference of the means over
+    instances with its Welch 95 % interval, and what it allows to claim."""
+    if "penalized" not in results or len(results["penalized"].get("success_by_instance", ())) < 2:
+        return []
+    base = results["penalized"]["success_by_instance"]
+    out = []
+    for v, r in results.items():
+        if v == "penalized" or len(r.get("success_by_instance", ())) < 2:
+            continue
+        iv = stats.welch_interval(r["success_by_instance"], base)
+        out.append(f"{label(v)} {iv.difference:+.1f} [{iv.low:+.1f}, {iv.high:+.1f}] ({stats.verdict(iv)})")
+    return out
 
 
 def label(variant: str) -> str:
@@ -399,6 +427,15 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
             if cfg.config(v).variant in ("projected", "guided")
         )
     )
+    spread = [
+        f"{label(v)} {np.mean(r['success_by_instance']):.1f} ± {np.std(r['success_by_instance'], ddof=1):.1f}"
+        for v, r in results.items()
+        if len(r.get("success_by_instance", ())) >= 2
+    ]
+    if spread:
+        console.print("success per instance (%, mean ± std over instances): " + "; ".join(spread))
+    if lines := comparisons(results):
+        console.print("success minus Penalized-PO's (points, Welch 95 % over instances): " + "; ".join(lines))
     rows_a = max(r["row_a_max"] for r in results.values())
     rows_b = max(r["row_b_max"] for r in results.values())
     console.print(f"QP (43) rows recorded in training: max |A| {rows_a:.3g}, max |b| {rows_b:.3g} (bound 2 τ_max)")
