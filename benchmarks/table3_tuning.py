@@ -8,7 +8,8 @@ Each COLUMN is ``task:variant[:kappa=K][,margin=M]``, a Table 3 cell (``Hopper-v
 (its agent, its per-task budget unless ``--steps``). Each column runs seeds ``--seed`` … ``--seed + seeds − 1`` as
 ordinary, resumable run directories under ``--out``, two at a time. Printed per column: NER mean ±
 std over seeds and per seed, SPI (the safe variants are held to ≥ 95), the evaluation cost per
-1000-step episode, the largest measured KL per δ and the share of updates that were recoveries.
+1000-step episode, the largest measured KL per δ and the shares of updates that took the reward step and that were
+recoveries.
 
 The changed task is this module's function of that name (``table3_tuning:Hopper_v5__k1p0__m0p05``,
 built on demand by the module's ``__getattr__``), so a run directory records how to rebuild it.
@@ -119,7 +120,10 @@ def main() -> None:
         on_done=lambda i, _: print(f"  done {todo[i].dir}", flush=True),
     )
     data = {r.run.dir: r for r in report.load_runs([args.out])}
-    print(f"{'column':44s} {'NER':>15s} {'per seed':>22s} {'SPI':>6s} {'cost':>6s} {'KL/δ':>5s} {'recov.':>7s}")
+    print(
+        f"{'column':44s} {'NER':>15s} {'per seed':>22s} {'SPI':>6s} {'cost':>6s} {'KL/δ':>5s}"
+        f" {'reward':>7s} {'recov.':>7s}"
+    )
     for text, cs in cells.items():
         rs = [data[c.dir] for c in cs]
         finals = [report.final(r, cfg.last_evals) for r in rs]
@@ -130,10 +134,11 @@ def main() -> None:
         kl = max(x.get("safety/kl_max", 0.0) for r in rs for x in r.rows) / delta
         updates = sum(len(r.rows) * cs[0].config.eval_every for r in rs)
         recoveries = sum(int(x.get("safety/recoveries", 0)) for r in rs for x in r.rows)
+        reward_steps = sum(int(x.get("safety/reward_steps", 0)) for r in rs for x in r.rows)
         per_seed = " / ".join(f"{x:.3f}" for x in ner)
         print(
             f"{text:44s} {ner.mean():.3f} ± {ner.std(ddof=1) if len(ner) > 1 else 0.0:.3f} {per_seed:>22s} "
-            f"{spi:6.1f} {cost:6.1f} {kl:5.2f} {100 * recoveries / updates:6.1f}%",
+            f"{spi:6.1f} {cost:6.1f} {kl:5.2f} {100 * reward_steps / updates:6.1f}% {100 * recoveries / updates:6.1f}%",
             flush=True,
         )
 

@@ -9,7 +9,9 @@ one of ``table4.PAPER_FORMS``) with :class:`cbfrl.algos.ppo.Config` fields chang
 its instances at ``--seed``'s keys and drives the same test cases (Table 4's protocol, its
 instance and case streams of that seed). Printed per column: success and collisions (% of test
 episodes), pass time, the shares of reward steps and recoveries among the updates, and the
-largest measured KL per δ. docs/reproduction.md lists the runs behind each default.
+largest measured KL per δ, the success per instance; then each column's success against the first
+column's, a Welch 95 % interval over instances. docs/reproduction.md lists the runs behind each
+default.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import argparse
 import time
 from dataclasses import fields, replace
 
+from cbfrl import stats
 from cbfrl.experiments import table4
 
 
@@ -68,6 +71,7 @@ def main() -> None:
     cfg = table4.Table4(seed=args.seed, instances=args.instances, cases=args.cases)
     print(f"seed {args.seed}, {args.instances} instances, {args.cases} cases")
     print(f"{'column':48s} {'success':>8s} {'coll.':>6s} {'time':>6s} {'reward':>7s} {'recov.':>7s} {'KL/δ':>5s}")
+    measured = []
     for text, variant, changes in columns:
         t = time.perf_counter()
         r = measure(cfg, variant, changes)
@@ -78,11 +82,19 @@ def main() -> None:
             if trust_region
             else f"{'n/a':>7s} {'n/a':>7s} {'n/a':>5s}"  # PPO's epochs: no trust-region step
         )
+        per_instance = " / ".join(f"{x:.0f}" for x in r["success_by_instance"])
         print(
             f"{text:48s} {r['success']:7.1f}% {r['collision']:5.1f}% {pass_time:6.2f} {steps}"
-            f"  ({time.perf_counter() - t:.0f} s)",
+            f"  ({time.perf_counter() - t:.0f} s; success per instance {per_instance})",
             flush=True,
         )
+        measured.append((text, r["success_by_instance"]))
+    if len(measured) > 1 and args.instances > 1:
+        first, base = measured[0]
+        print(f"success minus {first}'s (points, Welch 95 % over instances):")
+        for text, success in measured[1:]:
+            iv = stats.welch_interval(success, base)
+            print(f"  {text:46s} {iv.difference:+6.1f} [{iv.low:+.1f}, {iv.high:+.1f}] ({stats.verdict(iv)})")
 
 
 if __name__ == "__main__":
