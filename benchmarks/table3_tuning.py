@@ -27,10 +27,8 @@ import numpy as np
 
 from cbfrl import report, runs, sweep
 from cbfrl.envs import locomotion
-from cbfrl.experiments import table3
+from cbfrl.experiments import TUNING_SEEDS, table3
 
-TUNING_SEEDS = 1000
-"""The first seed of the tuning range; the reported tables use seeds below it."""
 _NAME = re.compile(r"(?P<task>\w+?_v\d+)__k(?P<kappa>\d+p\d+)__m(?P<margin>\d+p\d+)")
 
 

@@ -14,6 +14,9 @@ PO_VARIANTS = ("penalized", "projected", "guided")
 """The paper's policy-optimization columns (Tables 3 and 4)."""
 BASELINES = ("lagrangian", "cpo", "pcpo")
 """The standard safe-RL baselines that ``--baselines`` adds beside them (same budgets and seeds)."""
+TUNING_SEEDS = 1000
+"""Seeds from this one up are the tuning range of every table: each default chosen by measurement
+was chosen on them (docs/reproduction.md), and no reported table uses them."""
 LABELS = {"penalized": "Penalized-PO", "projected": "Projected-PO", "guided": "Guided-PO"}
 LABELS |= {"lagrangian": "PPO-Lag", "cpo": "CPO", "pcpo": "PCPO"}
 """Each PO variant's column header."""

@@ -40,7 +40,7 @@ from rich.table import Table
 from cbfrl import plots, records, stats, sweep
 from cbfrl.algos import ppo, ppo_jax
 from cbfrl.envs import intersection
-from cbfrl.experiments import BASELINES, LABELS, Cells
+from cbfrl.experiments import BASELINES, LABELS, TUNING_SEEDS, Cells
 from cbfrl.experiments import PO_VARIANTS as VARIANTS
 
 Array = jax.Array
@@ -71,9 +71,6 @@ most 0.9 of what a step within δ can give, so every update keeps a reward step)
 the tuning seed 1000 (``benchmarks/table4_tuning.py``; docs/reproduction.md lists the runs)."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""
-TUNING_SEEDS = 1000
-"""Seeds from this one up are the tuning range: every default chosen by measurement was chosen
-on them (docs/reproduction.md), and no reported table uses them."""
 PAPER_FORMS = {
     "projected-36": ("projected", "crossing"),
     "guided-32": ("guided", "crossing"),
@@ -328,8 +325,8 @@ def by_instance(drives: dict[str, Drive]) -> dict:
 
 
 def comparisons(results: dict) -> list[str]:
-    """Each filtered column's success against Penalized-PO's: the difference of the means over
-    instances with its Welch 95 % interval, and what it allows to claim."""
+    """Every other learned column's success against Penalized-PO's: the difference of the means
+    over instances with its Welch 95 % interval, and what it allows to claim."""
     if "penalized" not in results or len(results["penalized"].get("success_by_instance", ())) < 2:
         return []
     base = results["penalized"]["success_by_instance"]
