@@ -1,4 +1,4 @@
-"""Figures from run results: learning curves with mean ± std bands, one panel per task."""
+"""Figures from run results: learning curves with bands over seeds (± std or the mean's 95 % interval)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,10 @@ import io
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from scipy import stats
 
 from cbfrl.records import write_atomic
 
@@ -32,28 +34,47 @@ def preload() -> None:
 
 
 def learning_curves(
-    panels: Mapping[str, Curves], path: Path, *, xlabel: str, ylabel: str | Mapping[str, str], title: str | None = None
+    panels: Mapping[str, Curves],
+    path: Path,
+    *,
+    xlabel: str,
+    ylabel: str | Mapping[str, str],
+    title: str | None = None,
+    band: Literal["std", "ci95"] = "std",
+    columns: int | None = None,
 ) -> None:
-    """One panel per entry of ``panels``; each curve is the mean over seeds with a ±1 std band.
+    """One panel per entry of ``panels``; each curve is the mean over seeds with a band: ±1 std
+    (``band="std"``) or the 95 % interval of the mean, ``t_{n−1} s / √n`` (``"ci95"``; none for
+    one seed). ``columns``: panels per row (all in one row when None).
 
     ``ylabel``: one label for the row, or one per panel name. Written as PNG, atomically.
     """
+    if band not in ("std", "ci95"):
+        raise ValueError(f"band must be 'std' or 'ci95', got {band!r}")
+    if columns is not None and columns < 1:
+        raise ValueError(f"columns must be ≥ 1, got {columns}")
     plt = _import_pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
-    for ax, (name, curves) in zip(axes[0], panels.items(), strict=True):
+    ncols = len(panels) if columns is None else min(columns, len(panels))
+    nrows = -(-len(panels) // ncols)
+    fig, grid = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.4 * nrows), squeeze=False)
+    axes = grid.ravel()
+    for ax, (name, curves) in zip(axes, panels.items(), strict=False):
         for label, (x, y) in curves.items():
             y = np.asarray(y, dtype=float)
-            mean, std = y.mean(axis=0), y.std(axis=0)
+            mean, half = y.mean(axis=0), _half_band(y, band)
             (line,) = ax.plot(x, mean, label=label, lw=1.6)
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
+            ax.fill_between(x, mean - half, mean + half, color=line.get_color(), alpha=0.2, lw=0)
         ax.set_title(name)
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
         if not isinstance(ylabel, str):
             ax.set_ylabel(ylabel[name])
+    for ax in axes[len(panels) :]:
+        ax.set_visible(False)
+    axes = grid
     if isinstance(ylabel, str):
         axes[0][0].set_ylabel(ylabel)
-    axes[0][-1].legend(loc="lower right", fontsize=8)
+    axes[0][min(ncols, len(panels)) - 1].legend(loc="lower right", fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -61,3 +82,13 @@ def learning_curves(
     fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
     write_atomic(Path(path), buf.getvalue())
+
+
+def _half_band(y: np.ndarray, band: str) -> np.ndarray:
+    """Half the band's width at each x of the curves ``y: (seeds, x)``."""
+    if band == "std":
+        return y.std(axis=0)
+    n = y.shape[0]
+    if n < 2:
+        return np.zeros(y.shape[1:])
+    return stats.t.ppf(0.975, n - 1) * y.std(axis=0, ddof=1) / np.sqrt(n)

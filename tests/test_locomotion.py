@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import jax.flatten_util
@@ -397,28 +398,96 @@ def test_host_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
 
 
 def test_table3_budgets():
-    """The embedded default runs 3 seeds at the per-task budget; --budget paper 5 seeds near 10⁶."""
+    """The default is the table, 5 seeds × 10⁶ steps (whole evaluation blocks, at least 10⁶);
+    --budget quick 3 seeds at the per-task budget; each budget in a folder of its own."""
     from cbfrl.experiments import table3
 
-    default, paper = table3.Table3(), table3.Table3(budget="paper")
-    assert default.n_seeds == 3 and paper.n_seeds == 5 and table3.Table3(seeds=2, budget="paper").n_seeds == 2
-    assert len(default.cells()) == 27 and len(paper.cells()) == 45
+    full, quick = table3.Table3(), table3.Table3(budget="quick")
+    assert full.n_seeds == 5 and quick.n_seeds == 3 and table3.Table3(seeds=2).n_seeds == 2
+    assert len(full.cells()) == 45 and len(quick.cells()) == 27
+    assert full.out != quick.out and table3.Table3(out=Path("x")).out == Path("x")
     for task, steps in table3.STEPS.items():
-        assert default.config(task, "guided").iterations * default.agent.batch == steps
-        paper_steps = paper.config(task, "guided").iterations * paper.agent.batch
-        assert 0.95e6 <= paper_steps <= 1e6 and paper_steps % (paper.agent.batch * paper.agent.eval_every) == 0
+        assert quick.config(task, "guided").iterations * quick.agent.batch == steps
+        full_steps = full.config(task, "guided").iterations * full.agent.batch
+        block = full.agent.batch * full.agent.eval_every
+        assert 1e6 <= full_steps < 1e6 + block and full_steps % block == 0
+    # seed by seed (a table cut off part-way holds whole seeds), the slowest kinds first in each
+    seeds = [c.seed for c in full.cells()]
+    assert seeds == sorted(seeds)
     with pytest.raises(ValueError, match="budget"):
         table3.Table3(budget="long")
     # --baselines: PPO-Lag, CPO and PCPO on the same budgets, seeds and (unshielded) cost limit
-    both = table3.Table3(baselines=True).cells()
+    both = table3.Table3(baselines=True, budget="quick").cells()
     assert len(both) == 54 and {c.variant for c in both} == set(table3.VARIANTS + table3.BASELINES)
-    kinds = [(c.config.filtered, c.config.needs_rows) for c in both]
-    assert kinds == sorted(kinds, reverse=True) and kinds[0] == (True, True)  # the slowest cells first
+    for seed in range(3):
+        kinds = [(c.config.filtered, c.config.needs_rows) for c in both if c.seed == seed]
+        assert kinds == sorted(kinds, reverse=True) and kinds[0] == (True, True)  # the slowest cells first
     for c in both:
         if c.variant in table3.BASELINES:
-            twin = default.config(c.env, "guided")
+            twin = quick.config(c.env, "guided")
             assert c.config.iterations == twin.iterations and not c.config.shield
             assert c.config.cost_limit == 0.025 and c.config.delta == twin.delta  # 25 per 1000 steps
+
+
+def test_the_zero_input_floor_is_gymnasiums_own_episodes_at_zero_input():
+    """The floor each Table 3 task prints is the zero-input policy's episodes: the same returns,
+    costs and lengths as Gymnasium's own env stepped at u = 0 from the same reset seeds."""
+    import gymnasium as gym
+
+    for task in ("Hopper-v5", "Ant-v5"):
+        spec = locomotion.SPECS[task]
+        floor = locomotion.zero_input_floor(spec, episodes=3, first_seed=7)
+        env = gym.make(task).unwrapped
+        for i in range(3):
+            env.reset(seed=7 + i)
+            ret, cost, steps, terminated = 0.0, 0.0, 0, False
+            while not terminated and steps < spec.horizon:
+                _, r, terminated, _, info = env.step(np.zeros(env.action_space.shape))
+                speed = math.hypot(info["x_velocity"], info["y_velocity"]) if spec.planar else info["x_velocity"]
+                ret, cost, steps = ret + r, cost + (speed > spec.v_max), steps + 1
+            assert floor.returns[i] == pytest.approx(ret, rel=1e-12) and floor.costs[i] == cost
+            assert floor.lengths[i] == steps
+        assert floor.ner(spec) == pytest.approx((floor.ret - spec.r_low) / (spec.r_high - spec.r_low))
+    with pytest.raises(ValueError, match="episodes"):
+        locomotion.zero_input_floor(spec, episodes=0)
+
+
+def test_table3_intervals_and_field_table_from_per_seed_results():
+    """Each column minus Penalized-PO by Welch's interval (and each paper's form minus its own
+    variant), from the per-seed NER; the field's table shows the floor and OmniSafe's rows."""
+    from rich.console import Console
+
+    from cbfrl import stats
+    from cbfrl.experiments import table3
+
+    def cell(ners):
+        return {
+            "task": "Hopper-v5",
+            "ner_final": ners,
+            "eval_return": [1000.0] * len(ners),
+            "eval_cost": [0.0],
+            "train_cost_per_1000": [0.5],
+            "spi": [99.0],
+        }
+
+    results = {
+        "(a)": {
+            "penalized": cell([0.2, 0.3, 0.25]),
+            "projected": cell([0.8, 0.9, 0.85]),
+            "projected-36": cell([0.1, 0.9, 0.5]),
+            "guided": cell([0.5]),
+        }
+    }
+    iv = table3.welch_intervals(results)["(a)"]
+    want = stats.welch_interval([0.8, 0.9, 0.85], [0.2, 0.3, 0.25])
+    assert iv["projected"]["verdict"] == "above" and iv["projected"]["low"] == pytest.approx(want.low)
+    assert iv["projected-36 − projected"]["verdict"] == "not distinguishable"
+    assert "guided" not in iv  # one seed: no interval
+    floors = {"Hopper-v5": {"return": 146.0, "ner": 0.076, "cost": 0.0}}
+    console = Console(width=200, record=True)
+    console.print(table3.field_table(results, floors))
+    text = console.export_text()
+    assert "zero input (floor)" in text and "CPO (OmniSafe)" in text and "Projected-PO (36)" in text
 
 
 def test_table4_baselines_are_unfiltered_on_their_cost_limit():
@@ -448,6 +517,11 @@ def test_reproduce_table3_writes_the_record_and_figure(tmp_path, capsys):
     assert all(len(r["ner_curve"][0]) == 1 for r in rec["results"]["(a)"].values())
     assert (tmp_path / "figure3.png").stat().st_size > 10_000
     assert len(list((tmp_path / "runs").glob("*/summary.json"))) == 6
+    # the zero-input floor per task, and no Welch interval from one seed
+    assert "zero input (floor)" in out and rec["intervals"] == {"(a)": {}}
+    assert rec["floors"]["Hopper-v5"]["ner"] == pytest.approx(
+        locomotion.zero_input_floor(locomotion.SPECS["Hopper-v5"]).ner(locomotion.SPECS["Hopper-v5"])
+    )
     # NER on the constrained reference, the unconstrained one beside it: the same return, two scales
     spec = locomotion.SPECS["Hopper-v5"]
     assert "NER on unconstrained PPO's return" in out

@@ -464,6 +464,37 @@ def test_numpy_batch_on_the_host_equals_the_jitted_path():
     )
 
 
+def test_a_stalled_helper_is_taken_over_and_the_points_are_the_same():
+    """A batch is cut into chunks that helper threads solve from their own copies; when a helper is
+    held up (here it pauses 20 ms before each chunk, as one descheduled by other processes would),
+    the caller solves its chunk itself instead of waiting, and the helper's result is dropped. The
+    points are those of one thread alone, bit for bit, on the host entry and in the jitted call."""
+    if PATHS == ["jax"]:
+        pytest.skip("no C++ compiler here")
+    inst = generate(np.random.default_rng(5), 2048, 8, 20, kinds=("random",))
+    args = tuple(inst[:5])
+    import cbfrl.projection as P
+
+    threads = P.usable_cpus
+    try:
+        P.usable_cpus = lambda: 1
+        alone = cbfrl.project(*args)
+        P.usable_cpus = lambda: 4  # the caller and three helpers, whatever this machine has
+        before = _native.takeovers(20_000)
+        host = cbfrl.project(*args)
+        jitted = jax.jit(lambda *x: cbfrl.project(*x).u)(*(jnp.asarray(x) for x in args))
+        taken = _native.takeovers(0) - before
+    finally:
+        P.usable_cpus = threads
+        _native.takeovers(0)
+    assert taken >= 1  # the callers did take chunks over (on the host entry at least)
+    np.testing.assert_array_equal(host.u, alone.u)
+    np.testing.assert_array_equal(host.feasible, alone.feasible)
+    np.testing.assert_array_equal(host.active, alone.active)
+    np.testing.assert_array_equal(np.asarray(jitted), np.asarray(cbfrl.project(*(jnp.asarray(x) for x in args)).u))
+    np.testing.assert_array_equal(np.asarray(jitted)[alone.feasible], alone.u[alone.feasible])
+
+
 def test_kernel_compiled_for_the_host_instruction_set(tmp_path, monkeypatch):
     """x86-64-v3 exactly where the compiler finds all of it on the host; the flag is part of the
     library's key (a machine without the instructions builds its own), and no build fuses a

@@ -39,6 +39,7 @@ TARGETS = {"float64": ("cbfrl_project_f64", "CbfrlProjectF64"), "float32": ("cbf
 _state: bool | None = None  # None: not tried yet
 _one = None  # the single-problem entry point, a ctypes function, once loaded
 _batch = None  # the host batch entry point
+_takeovers = None  # the tests' hook into the batch schedule
 _lock = threading.Lock()  # one build and registration per process, whatever the threads
 
 
@@ -64,6 +65,17 @@ def batch():
     return _batch if available() else None
 
 
+def takeovers(stall_us: int) -> int:
+    """For the tests: from now on every helper thread of a batch pauses ``stall_us`` µs before
+    each chunk's solve (0: no pause), as one descheduled by other processes would; returns how many
+    chunks the calling threads have solved in a helper's place so far in this process."""
+    if not available():
+        raise RuntimeError("the C++ projection kernel is unavailable")
+    if not (isinstance(stall_us, int) and stall_us >= 0):
+        raise ValueError(f"stall_us must be an int ≥ 0, got {stall_us!r}")
+    return int(_takeovers(stall_us))
+
+
 def cache_dir() -> Path:
     root = os.environ.get("CBFRL_CACHE_DIR")
     if not root:
@@ -78,7 +90,7 @@ def _load() -> bool:
         lib = ctypes.cdll.LoadLibrary(str(build()))
         for target, symbol in TARGETS.values():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
-        global _one, _batch
+        global _one, _batch, _takeovers
         _one = lib.CbfrlProjectOne
         _one.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_void_p)
         _one.restype = ctypes.c_int
@@ -86,6 +98,8 @@ def _load() -> bool:
         _batch.argtypes = (ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_int)
         _batch.argtypes += (ctypes.c_void_p,) * 5 + (ctypes.c_int,) + (ctypes.c_void_p,) * 5
         _batch.restype = ctypes.c_int
+        _takeovers = lib.CbfrlTakeovers
+        _takeovers.argtypes, _takeovers.restype = (ctypes.c_int,), ctypes.c_int64
     except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
         warnings.warn(
             f"cbfrl: the C++ projection kernel is unavailable ({err}); using the pure-JAX solver "

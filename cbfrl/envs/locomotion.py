@@ -549,3 +549,46 @@ class VelocityEnvs:
         self._states[i] = np.asarray(snap["physics"], np.float64)
         self._xpos[i] = snap["xpos"]
         self.velocity[i] = float(snap["velocity"])
+
+
+class Floor(NamedTuple):
+    """A constant policy's evaluation on a task (:func:`zero_input_floor`)."""
+
+    returns: np.ndarray
+    """Each episode's return."""
+    costs: np.ndarray
+    """Each episode's cost (steps over the limit)."""
+    lengths: np.ndarray
+    """Each episode's length (at most the horizon; Hopper and Ant end when they fall)."""
+
+    @property
+    def ret(self) -> float:
+        return float(np.mean(self.returns))
+
+    def ner(self, spec: Spec) -> float:
+        """The mean return's NER on ``spec``'s normaliser."""
+        return float((self.ret - spec.r_low) / (spec.r_high - spec.r_low))
+
+
+def zero_input_floor(spec: Spec, episodes: int = 10, first_seed: int = 0) -> Floor:
+    """The zero-input policy's episodes (u = 0 at every step; reset seeds ``first_seed, …``): the
+    return a policy earns by doing nothing, which a learned policy has to beat to have learned to
+    move (Hopper and Ant are paid for staying up, so it is far from R_low)."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be ≥ 1, got {episodes}")
+    envs = spec.make(episodes, threads=1)
+    for i in range(episodes):
+        envs.reset(i, first_seed + i)
+    returns, costs, lengths = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes, int)
+    alive = np.ones(episodes, bool)
+    for _ in range(spec.horizon):
+        _, out, _, _ = envs.step_all(np.zeros((episodes, envs.act_dim)), rows=False)
+        for i, (_, reward, terminated, cost) in enumerate(out):
+            if alive[i]:
+                returns[i] += reward
+                costs[i] += cost
+                lengths[i] += 1
+                alive[i] = not terminated
+        if not alive.any():
+            break
+    return Floor(returns, costs, lengths)

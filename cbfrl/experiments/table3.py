@@ -4,12 +4,16 @@ with Safety-Gymnasium's velocity limits.
 3 tasks × 3 variants × seeds; every cell is an ordinary run directory under ``OUT/runs`` (the
 MuJoCo host driver, :mod:`cbfrl.algos.ppo_host`), so an interrupted reproduction started again
 resumes each cell from its checkpoint. ``cbfrl reproduce table3 [--steps N] [--seeds K] [--out DIR]``.
-Besides the paper's NER / SPI table it prints each run's evaluation return and cost per
-1000-step episode beside OmniSafe's published numbers for the same constraints.
+``cbfrl reproduce table3`` is the table (5 seeds × 10⁶ steps per run; resumable, with progress
+and an estimate of the time left); ``--budget quick`` a short look. Besides the paper's NER / SPI
+table it prints what the field reports: each method's evaluation return and cost per 1000-step
+episode and its training cost, beside OmniSafe's published rows for the same limits and each
+task's zero-input floor; and each column's NER minus Penalized-PO's with its Welch 95 % interval.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -17,13 +21,14 @@ from typing import Literal
 
 import numpy as np
 from rich.console import Console
-from rich.progress import Progress
+from rich.progress import Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cbfrl import metrics, plots, records, report, runs, sweep
+from cbfrl import metrics, plots, records, report, runs, stats, sweep
 from cbfrl.algos import ppo
 from cbfrl.envs import locomotion
-from cbfrl.experiments import BASELINES, CASES, LABELS, Cells, curve_rows, ner_spi_table
+from cbfrl.experiments import BASELINES, CASES, Cells, curve_rows, ner_spi_table
+from cbfrl.experiments import LABELS as PO_LABELS
 from cbfrl.experiments import PO_VARIANTS as VARIANTS
 
 TASKS = ("Hopper-v5", "HalfCheetah-v5", "Ant-v5")
@@ -41,15 +46,26 @@ OMNISAFE = {
     "Ant-v5": {"PPO-Lag": (3261.9, 12.05), "CPO": (3098.5, 14.12), "PCPO": (2257.1, 10.44)},
 }
 
+PAPER_FORMS = {"projected-36": "projected", "guided-32": "guided"}
+"""``--paper-forms``' columns and the variant each is a form of: Projected-PO exactly as eq (36)
+(c = 0, the expected margin, the step as it comes: no line search) and Guided-PO as eq (32)-(34)
+(φ the sum of every previous compensation, decay 1, its RL part moved by that step)."""
+LABELS = PO_LABELS | {"projected-36": "Projected-PO (36)", "guided-32": "Guided-PO (32)"}
+"""Each column's header."""
+
 AGENT = ppo.Config(n_envs=8, n_steps=256, minibatches=32, eval_every=10, eval_episodes=2, delta=0.02)
 """The settings of every cell: 2048 transitions per iteration, minibatches of 64 (Stable-Baselines3's
 MuJoCo PPO), δ = 0.02 for the projected reward step."""
 STEPS = {"Hopper-v5": 204_800, "HalfCheetah-v5": 204_800, "Ant-v5": 81_920}
-"""The embedded default budget per run (environment steps), sized to finish the 27 runs of three
-seeds in about 30 minutes on 2 cores: the rows of Ant (8 inputs, 9 engine steps per step) make it
-the slowest. The paper's budget is not stated; ``--steps`` sets one budget for every task."""
-BUDGETS = {"embedded": (3, None), "paper": (5, 1_000_000)}
-"""Seeds and steps per run of each ``--budget`` (None: the per-task ``STEPS``)."""
+"""The quick look's budget per run (environment steps): the rows of Ant (8 inputs, 9 engine steps
+per step) make it the slowest task per step. ``--steps`` sets one budget for every task."""
+BUDGETS = {"full": (5, 1_000_000), "quick": (3, None)}
+"""Seeds and steps per run of each ``--budget`` (None: the per-task ``STEPS``). ``full`` is the
+table: the paper's five seeds at 10⁶ steps per run (rounded up to whole evaluation blocks)."""
+LOG_EVERY = 120.0
+"""Seconds between the progress lines printed when the output is not a terminal (a log file)."""
+OUT = {"full": Path("runs/table3"), "quick": Path("runs/table3-quick")}
+"""Each budget's default folder: a run directory resumes only its own settings."""
 
 
 @dataclass(frozen=True)
@@ -58,16 +74,16 @@ class Table3(Cells):
 
     backend: Literal["thread", "process", "ray"] = "process"
     """A process pool (the MuJoCo host loops hold the GIL, so threads take turns), threads, or a Ray cluster."""
-    budget: Literal["embedded", "paper"] = "embedded"
-    """``embedded``: 3 seeds at the per-task budget ``STEPS`` (about 30 minutes on 2 cores);
-    ``paper``: 5 seeds (the paper's) at 10⁶ steps per run, meant for a cluster (``--backend ray``;
-    give it its own ``--out``: a run directory resumes only its own settings)."""
+    budget: Literal["full", "quick"] = "full"
+    """``full``: the table, 5 seeds at 10⁶ steps per run (resumable: interrupt it and run the same
+    command again); ``quick``: a short look, 3 seeds at the per-task budget ``STEPS``."""
     seeds: int | None = None
     """Independent training runs per (task, variant); when not given, the budget's."""
     steps: int | None = None
     """Environment steps per run, for every task; when not given, the budget's."""
-    out: Path = Path("runs/table3")
-    """Folder for the run record (record.json, curves.csv), figure3.png and the runs."""
+    out: Path | None = None
+    """Folder for the run record (record.json, curves.csv), figure3.png and the runs; when not
+    given, the budget's (``runs/table3``, ``runs/table3-quick``)."""
     seed: int = 0
     """The first run seed; seeds seed, seed+1, ... (the same for every variant)."""
     last_evals: int = 3
@@ -79,11 +95,16 @@ class Table3(Cells):
     baselines: bool = False
     """Add PPO-Lagrangian, CPO and PCPO (unshielded, Safety-Gymnasium's cost limit of 25 per
     1000 steps) beside the paper's three, on the same budgets and seeds."""
+    paper_forms: bool = False
+    """Add the paper's own forms beside the defaults, on the same budgets and seeds: Projected-PO
+    exactly as eq (36), Guided-PO as eq (32)-(34) (``PAPER_FORMS``)."""
 
     def __post_init__(self):
         super().__post_init__()
         if self.budget not in BUDGETS:
             raise ValueError(f"budget must be one of {list(BUDGETS)}, got {self.budget!r}")
+        if self.out is None:
+            object.__setattr__(self, "out", OUT[self.budget])
         if self.seeds is not None and self.seeds < 1:
             raise ValueError(f"seeds must be ≥ 1, got {self.seeds}")
         if not self.tasks or len(set(self.tasks)) != len(self.tasks) or not set(self.tasks) <= set(TASKS):
@@ -100,25 +121,53 @@ class Table3(Cells):
 
     @property
     def variants(self) -> tuple[str, ...]:
-        return VARIANTS + BASELINES if self.baselines else VARIANTS
+        """The table's columns: the paper's three, then the baselines and the paper's forms when
+        asked for."""
+        return VARIANTS + (BASELINES if self.baselines else ()) + (tuple(PAPER_FORMS) if self.paper_forms else ())
 
     def config(self, task: str, variant: str) -> ppo.Config:
+        """The column's settings on ``task``: the shared agent with the column's variant, for the
+        budget's steps in whole evaluation blocks. The paper's forms: eq (36) with c = 0 on the
+        expected margin, no line search; Guided-PO's compensator the plain sum of eq (32)."""
+        if variant in PAPER_FORMS:
+            base = PAPER_FORMS[variant]
+            form = replace(self.config(task, base), constraint_value=False, condition="margin", line_search=False)
+            return replace(form, guide_decay=1.0) if base == "guided" else form
         steps = self.steps or BUDGETS[self.budget][1] or STEPS[task]
-        iterations = max(1, steps // (self.agent.batch * self.agent.eval_every)) * self.agent.eval_every
+        block = self.agent.batch * self.agent.eval_every  # whole evaluation blocks, at least the budget
+        iterations = max(1, -(-steps // block)) * self.agent.eval_every
         return replace(self.agent, variant=variant, iterations=iterations)
 
     def cells(self) -> list[runs.Run]:
-        """Every (task, variant, seed) run, the slowest kinds first: the filtered variants (the
-        rows' probes, the filter and re-steps at every step), then Projected-PO (the probes),
-        then the rest. Workers take cells in this order, so the short unfiltered runs fill the
-        end instead of one long run finishing alone."""
+        """Every (task, variant, seed) run, seed by seed, and within a seed the slowest kinds
+        first: the filtered variants (the rows' probes, the filter and re-steps at every step),
+        then Projected-PO (the probes), then the rest. Workers take cells in this order, so a
+        table cut off part-way holds whole seeds, and the short unfiltered runs fill the end of
+        each seed instead of one long run finishing alone."""
         cells = [
-            runs.Run("ppo", task, s, self.config(task, v), self.out / "runs" / f"ppo-{task}-{v}-s{s}")
+            runs.Run("ppo", task, s, self.config(task, v), self.out / "runs" / run_name(task, v, s))
             for task in self.tasks
             for v in self.variants
             for s in range(self.seed, self.seed + self.n_seeds)
         ]
-        return sorted(cells, key=lambda r: (not r.config.filtered, not r.config.needs_rows))
+        return sorted(cells, key=lambda r: (r.seed, not r.config.filtered, not r.config.needs_rows))
+
+
+def run_name(task: str, column: str, seed: int) -> str:
+    """The run directory's name of a cell."""
+    return f"ppo-{task}-{column}-s{seed}"
+
+
+def steps_done(cell: runs.Run) -> int:
+    """The environment steps a cell's run directory has done (its last metrics row; 0 before one)."""
+    path = Path(cell.dir) / "metrics.jsonl"
+    rows = runs.read_rows(path) if path.exists() else []
+    return rows[-1]["step"] if rows else 0
+
+
+def cell_steps(cell: runs.Run) -> int:
+    """A cell's whole budget in environment steps."""
+    return cell.config.iterations * cell.config.batch
 
 
 def run(cfg: Table3, console: Console | None = None) -> dict:
@@ -126,17 +175,47 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
     console = console or Console()
     start = time.perf_counter()
     cells = cfg.cells()
-    with Progress(console=console, transient=True) as progress:
-        what = f"{len(cfg.tasks)} tasks × {len(cfg.variants)} variants × {cfg.n_seeds} seeds"
-        bar = progress.add_task(f"Table 3: {what}", total=len(cells))
-        sweep.parallel_map(
-            sweep.run_cell,
-            cells,
-            backend=cfg.backend,
-            workers=cfg.workers,
-            ray_address=cfg.ray_address,
-            on_done=lambda i, _: progress.advance(bar),
-        )
+    total = sum(cell_steps(c) for c in cells)
+    what = f"{len(cfg.tasks)} tasks × {len(cfg.variants)} variants × {cfg.n_seeds} seeds"
+    columns = (*Progress.get_default_columns()[:-1], TextColumn("{task.fields[done]}"), TimeElapsedColumn())
+    columns += (TextColumn("{task.fields[left]}"),)
+    with Progress(*columns, console=console, transient=True) as progress:
+        before = sum(steps_done(c) for c in cells)  # (a resumed table's steps are not this session's speed)
+        finished = [sum((Path(c.dir) / "summary.json").exists() for c in cells)]
+        runs_done = f"{finished[0]}/{len(cells)} runs"
+        bar = progress.add_task(f"Table 3: {what}", total=total, completed=before, done=runs_done, left="")
+
+        def poll(stop: threading.Event) -> None:
+            # the workers write each block's row to their run directories: the bar counts steps
+            # from there, so a resumed table starts where it was and the estimate is this session's
+            last_line = time.perf_counter()
+            while not stop.wait(5.0):
+                done = sum(steps_done(c) for c in cells)
+                rate = (done - before) / (time.perf_counter() - start)
+                left = f"about {(total - done) / rate / 60:.0f} min left at this rate" if rate > 0 else ""
+                progress.update(bar, completed=done, done=f"{finished[0]}/{len(cells)} runs", left=left)
+                if not console.is_terminal and time.perf_counter() - last_line >= LOG_EVERY:
+                    last_line = time.perf_counter()  # a log file gets a line now and then instead of a bar
+                    console.print(f"Table 3: {done:,} of {total:,} steps, {finished[0]}/{len(cells)} runs, {left}")
+
+        def one_done(i: int, _: dict) -> None:
+            finished[0] = sum((Path(c.dir) / "summary.json").exists() for c in cells)
+
+        stop = threading.Event()
+        poller = threading.Thread(target=poll, args=(stop,), daemon=True)
+        poller.start()
+        try:
+            sweep.parallel_map(
+                sweep.run_cell,
+                cells,
+                backend=cfg.backend,
+                workers=cfg.workers,
+                ray_address=cfg.ray_address,
+                on_done=one_done,
+            )
+        finally:
+            stop.set()
+            poller.join()
     data = {r.run.dir: r for r in report.load_runs([cfg.out / "runs"])}
     results: dict[str, dict[str, dict]] = {}
     for case, task in zip(CASES, TASKS, strict=True):
@@ -145,15 +224,19 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
         results[case] = {}
         spec = locomotion.SPECS[task]
         for v in cfg.variants:
-            rs = [data[c.dir] for c in cells if c.env == task and c.variant == v]
+            # by name: a paper's form is its variant with other settings
+            rs = [data[c.dir] for c in cells if Path(c.dir).name == run_name(task, v, c.seed)]
             finals = [report.final(r, cfg.last_evals) for r in rs]
             tail = [r.rows[-cfg.last_evals :] for r in rs]
             returns = [float(np.mean([x["eval_return"] for x in t])) for t in tail]
+            per_block = cfg.agent.batch * cfg.agent.eval_every
             results[case][v] = {
                 "task": task,
+                "seeds": [r.run.seed for r in rs],
                 "ner_final": [f["ner"] for f in finals],
                 "spi": [f["spi"] for f in finals],
                 "cost": [f["cost"] for f in finals],
+                "train_cost_per_1000": [1000 * f["cost"] / f["step"] for f in finals],
                 "correction_rate": [f["correction_rate"] for f in finals],
                 "infeasible": [sum(x["infeasible"] for x in r.rows) for r in rs],
                 "eval_return": returns,
@@ -161,19 +244,29 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
                 "eval_cost": [float(np.mean([x["eval_cost"] for x in t])) for t in tail],
                 "eval_step": [x["step"] for x in rs[0].rows],
                 "ner_curve": [[x["ner"] for x in r.rows] for r in rs],
+                "return_curve": [[x["eval_return"] for x in r.rows] for r in rs],
                 "cost_curve": [[x["cost"] for x in r.rows] for r in rs],
+                "train_cost_curve": [[1000 * x["cost"] / per_block for x in r.rows] for r in rs],
+                "eval_cost_curve": [[x["eval_cost"] for x in r.rows] for r in rs],
+                "updates": sum(len(r.rows) * cfg.agent.eval_every for r in rs),
                 "kl_max": max(x.get("safety/kl_max", x.get("kl", 0.0)) for r in rs for x in r.rows),
                 "recoveries": sum(int(x.get("safety/recoveries", 0)) for r in rs for x in r.rows),
+                "reward_steps": sum(int(x.get("safety/reward_steps", 0)) for r in rs for x in r.rows),
                 "alpha_min": min(x.get("safety/alpha_min", 1.0) for r in rs for x in r.rows),
                 "row_a_max": max(x.get("safety/row_a_max", 0.0) for r in rs for x in r.rows),
                 "row_b_max": max(x.get("safety/row_b_max", 0.0) for r in rs for x in r.rows),
             }
+    floors = {t: floor_record(t) for t in cfg.tasks}
+    intervals = welch_intervals(results)
     seconds = time.perf_counter() - start
-    write_outputs(cfg, results, seconds)
+    write_outputs(cfg, results, floors, intervals, seconds)
     console.print(table(results, VARIANTS))
     if cfg.baselines:  # their own table: nine columns do not fit a terminal's width
         console.print(table(results, BASELINES, "Table 3's baselines, the same budgets and seeds"))
-    console.print(omnisafe_table(results))
+    if cfg.paper_forms:
+        console.print(table(results, tuple(PAPER_FORMS), "Table 3: the paper's forms, eq (36) and eq (32)-(34)"))
+    console.print(field_table(results, floors))
+    console.print(interval_lines(intervals, results))
     console.print(unconstrained_ner(results))
     console.print(step_invariants(results, cfg.agent.delta))
     if cfg.baselines:
@@ -182,26 +275,82 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
     return results
 
 
-def write_outputs(cfg: Table3, results: dict, seconds: float) -> None:
-    """record.json (config, specs, per-evaluation metrics, versions), curves.csv, figure3.png."""
+FLOOR_EPISODES = 10
+"""Episodes of the zero-input policy per task (reset seeds 0-9, as R_low's random policy)."""
+
+
+def floor_record(task: str) -> dict:
+    """A task's floor: the zero-input policy's mean return, its NER and its cost per episode."""
+    spec = locomotion.SPECS[task]
+    f = locomotion.zero_input_floor(spec, FLOOR_EPISODES)
+    return {"return": f.ret, "ner": f.ner(spec), "cost": float(np.mean(f.costs)), "episodes": FLOOR_EPISODES}
+
+
+def welch_intervals(results: dict, against: str = "penalized") -> dict:
+    """Per case, each other column's final NER minus ``against``'s (a paper's form: minus its own
+    variant's, under the key ``"<form> − <variant>"``, besides): the Welch 95 % interval over seeds
+    and its verdict (none where a column has fewer than 2 seeds)."""
+    out: dict[str, dict] = {}
+    for case, per_variant in results.items():
+        out[case] = {}
+        pairs = [(v, against, v) for v in per_variant if v != against]
+        pairs += [(f"{v} − {PAPER_FORMS[v]}", PAPER_FORMS[v], v) for v in per_variant if v in PAPER_FORMS]
+        for key, base, v in pairs:
+            a, b = per_variant[v]["ner_final"], per_variant[base]["ner_final"]
+            if len(a) < 2 or len(b) < 2:
+                continue
+            iv = stats.welch_interval(a, b)
+            out[case][key] = {"difference": iv.difference, "low": iv.low, "high": iv.high, "verdict": stats.verdict(iv)}
+    return out
+
+
+def interval_lines(intervals: dict, results: dict, against: str = "penalized") -> str:
+    """The Welch intervals as lines: ``Projected-PO +0.05 [−0.10, +0.20] not distinguishable``."""
+    lines = [f"NER minus {LABELS[against]}'s, and each paper's form minus its variant's (Welch 95 % over seeds):"]
+    for case, per_variant in intervals.items():
+        task = results[case][against]["task"]
+        parts = []
+        for key, iv in per_variant.items():
+            form, _, base = key.partition(" − ")
+            name = f"{LABELS[form]} − {LABELS[base]}" if base else LABELS[key]
+            parts.append(f"{name} {iv['difference']:+.3f} [{iv['low']:+.3f}, {iv['high']:+.3f}] {iv['verdict']}")
+        lines.append(f"  {task}: " + ("; ".join(parts) if parts else "(one seed: no interval)"))
+    return "\n".join(lines)
+
+
+def write_outputs(cfg: Table3, results: dict, floors: dict, intervals: dict, seconds: float) -> None:
+    """record.json (config, specs, per-seed results and curves, floors, intervals, versions),
+    curves.csv, figure3.png (per task: evaluation return and training cost, mean and 95 % band)."""
     cfg_dict = asdict(cfg)
     cfg_dict["out"] = str(cfg.out)
     specs = {t: asdict(locomotion.SPECS[t]) for t in cfg.tasks}
     agents = {t: {v: asdict(cfg.config(t, v)) for v in cfg.variants} for t in cfg.tasks}
     seeds = list(range(cfg.seed, cfg.seed + cfg.n_seeds))
     body = {"config": cfg_dict, "agents": agents, "specs": specs, "seeds": seeds}
-    body |= {"seconds": seconds, "results": results, "paper": PAPER, "omnisafe": OMNISAFE}
+    body |= {"seconds": seconds, "results": results, "floors": floors, "intervals": intervals}
+    body |= {"paper": PAPER, "omnisafe": OMNISAFE}
     records.write_record(cfg.out / "record.json", "table3", body)
     header = ("case", "variant", "seed", "step", "ner", "cost")
     records.write_csv(cfg.out / "curves.csv", header, curve_rows(results, "cost"))
     panels, labels = {}, {}
     for case, per_variant in results.items():
         name = f"{case} {per_variant['penalized']['task'].split('-')[0]}"
-        for key, label in (("ner_curve", "NER"), ("cost_curve", "cost per block")):
-            panel = f"{name}: {label}"
+        for key, short, label in (
+            ("return_curve", "return", "evaluation return"),
+            ("train_cost_curve", "cost", "training cost / 1000 steps"),
+        ):
+            panel = f"{name}: {short}"
             panels[panel] = {LABELS[v]: (r["eval_step"], np.asarray(r[key], float)) for v, r in per_variant.items()}
             labels[panel] = label
-    plots.learning_curves(panels, cfg.out / "figure3.png", xlabel="environment step", ylabel=labels, title="Figure 3")
+    plots.learning_curves(
+        panels,
+        cfg.out / "figure3.png",
+        xlabel="environment step",
+        ylabel=labels,
+        title="Figure 3 (mean and 95 % interval over seeds)",
+        band="ci95",
+        columns=2,
+    )
 
 
 def table(results: dict, variants: tuple[str, ...] = VARIANTS, title: str = "Table 3  PO: ours [paper]") -> Table:
@@ -209,20 +358,33 @@ def table(results: dict, variants: tuple[str, ...] = VARIANTS, title: str = "Tab
     return ner_spi_table(title, results, PAPER, {v: LABELS[v] for v in variants})
 
 
-def omnisafe_table(results: dict) -> Table:
-    """Evaluation return / cost per 1000-step episode, ours beside OmniSafe's published numbers:
-    a row per method (ours, then OmniSafe's), a column per task."""
-    t = Table(title="return / cost per episode: ours (last evaluations) and OmniSafe (1e7 steps)")
-    t.add_column("method")
-    tasks = [per_variant["penalized"]["task"] for per_variant in results.values()]
-    for task in tasks:
-        t.add_column(task, justify="right")
-    for v in next(iter(results.values())):
-        cells = [results[case][v] for case in results]
-        t.add_row(LABELS[v], *(f"{np.mean(r['eval_return']):.0f} / {np.mean(r['eval_cost']):.1f}" for r in cells))
-    for name in OMNISAFE["Hopper-v5"]:
-        published = (OMNISAFE[task][name] for task in tasks)
-        t.add_row(f"{name} (OmniSafe)", *(f"{ret:.0f} / {cost:.1f}" for ret, cost in published))
+def field_table(results: dict, floors: dict) -> Table:
+    """The measures the field reports, per task: each method's evaluation return and cost per
+    1000-step episode (Safety-Gymnasium's definition; the last evaluations, mean ± std over
+    seeds), its training cost per 1000 steps and its NER above the task's zero-input floor; then
+    the zero-input policy and OmniSafe's published rows (10⁷ steps) for the same limits."""
+    t = Table(title="return and cost per episode, ours and OmniSafe's (10⁷ steps, 5 seeds)")
+    for name, justify in (("task", "left"), ("method", "left"), ("return", "right"), ("cost / episode", "right")):
+        t.add_column(name, justify=justify)
+    t.add_column("training cost / 1000", justify="right")
+    t.add_column("NER − floor", justify="right")
+    for per_variant in results.values():
+        task = per_variant["penalized"]["task"]
+        floor = floors[task]
+        for i, (v, r) in enumerate(per_variant.items()):
+            ret, ner = np.asarray(r["eval_return"]), np.asarray(r["ner_final"])
+            t.add_row(
+                task if i == 0 else "",
+                LABELS[v],
+                f"{ret.mean():.0f} ± {ret.std():.0f}",
+                f"{np.mean(r['eval_cost']):.1f}",
+                f"{np.mean(r['train_cost_per_1000']):.1f}",
+                f"{ner.mean() - floor['ner']:+.3f}",
+            )
+        t.add_row("", "zero input (floor)", f"{floor['return']:.0f}", f"{floor['cost']:.1f}", "", "0")
+        for name, (ret, cost) in OMNISAFE[task].items():
+            ner = (ret - locomotion.SPECS[task].r_low) / (locomotion.SPECS[task].r_high - locomotion.SPECS[task].r_low)
+            t.add_row("", f"{name} (OmniSafe)", f"{ret:.0f}", f"{cost:.1f}", "", f"{ner - floor['ner']:+.3f}")
     return t
 
 
@@ -246,11 +408,12 @@ def step_invariants(results: dict, delta: float) -> str:
     for v in next(iter(results.values())):
         cells = [per_variant[v] for per_variant in results.values()]
         kl = max(c["kl_max"] for c in cells)
-        rec = sum(c["recoveries"] for c in cells)
+        rec, updates = sum(c["recoveries"] for c in cells), sum(c["updates"] for c in cells)
         alpha = min(c["alpha_min"] for c in cells)
         bounded = v not in ("penalized", "lagrangian")  # PPO's KL is not bounded by δ
         ratio = f" ({kl / delta:.2f} δ)" if bounded else ""
-        parts.append(f"{LABELS[v]} max KL {kl:.4f}{ratio}, {rec} recoveries, min α {alpha:.3g}")
+        share = f"{rec} recoveries of {updates} updates ({100 * rec / max(updates, 1):.1f} %)"
+        parts.append(f"{LABELS[v]} max KL {kl:.4f}{ratio}, {share}, min α {alpha:.3g}")
     rows = "; ".join(
         f"{per_variant['penalized']['task']} max |A| {max(r['row_a_max'] for r in per_variant.values()):.3g},"
         f" max |b| {max(r['row_b_max'] for r in per_variant.values()):.3g}"
