@@ -1,12 +1,13 @@
-"""Our Penalized-PO and Projected-PO (with the shield) against Stable-Baselines3's PPO on Hopper-v5,
-matched settings; with ``--baselines``, our PPO-Lagrangian, CPO and PCPO too.
+"""Our Penalized-PO and Projected-PO (with the shield) against Stable-Baselines3's PPO on Hopper-v5
+(``--env`` another task of Table 3), matched settings; with ``--baselines``, our PPO-Lagrangian,
+CPO and PCPO too.
 
     pip install -e '.[sb3]'   # torch (use the CPU build: pip install torch==2.13.0 on this machine)
-    python benchmarks/ppo_throughput.py [--steps 204800] [--seed 0] [--rounds 1] [--baselines]
+    python benchmarks/ppo_throughput.py [--env Hopper-v5] [--steps 204800] [--seed 0] [--rounds 1] [--baselines]
 
 Every run collects 2048 transitions per update from 8 environments × 256 steps and takes 10 epochs
 of minibatches of 64 on a 64-64 policy and a 64-64 value network (SB3: ``DummyVecEnv`` of 8
-``Hopper-v5``; its 1-env layout, 2048 steps from one env, is also timed). SB3's PPO has no safety
+envs of the task; its 1-env layout, 2048 steps from one env, is also timed). SB3's PPO has no safety
 at all; ours run the velocity spec of ``cbfrl.envs.locomotion`` (Projected-PO with its rows at
 every step: finite differences of the engine's step over the input, and a batched CBF
 projection). Reported: environment steps per second, wall clock from the start of training to its
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -37,21 +39,19 @@ from benchmarks import isolated
 from cbfrl.algos import ppo, ppo_host
 from cbfrl.envs import locomotion
 
-SPEC = locomotion.SPECS["Hopper-v5"]
 
-
-def ours(cfg: ppo.Config, seed: int) -> tuple[float, float, float]:
+def ours(cfg: ppo.Config, spec: locomotion.Spec, seed: int) -> tuple[float, float, float]:
     """(env steps/s, mean training-episode return, cost per 1000 steps)."""
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
     t = time.perf_counter()
-    _, blocks = ppo_host.train(cfg, SPEC, jax.random.key(seed))
+    _, blocks = ppo_host.train(cfg, spec, jax.random.key(seed))
     seconds = time.perf_counter() - t
     s = ppo_host.stack(blocks).safety
     steps = cfg.iterations * cfg.batch
     return steps / seconds, float(s.return_sum.sum() / max(s.episodes.sum(), 1)), 1000 * float(s.cost.sum()) / steps
 
 
-def sb3(cfg: ppo.Config, seed: int, n_envs: int) -> tuple[float, float, float]:
+def sb3(cfg: ppo.Config, spec: locomotion.Spec, seed: int, n_envs: int) -> tuple[float, float, float]:
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
@@ -69,14 +69,15 @@ def sb3(cfg: ppo.Config, seed: int, n_envs: int) -> tuple[float, float, float]:
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
-                self.cost += info["x_velocity"] > SPEC.v_max
+                speed = math.hypot(info["x_velocity"], info["y_velocity"]) if spec.planar else info["x_velocity"]
+                self.cost += speed > spec.v_max
                 if "episode" in info:
                     self.returns.append(info["episode"]["r"])
             return True
 
     from stable_baselines3.common.monitor import Monitor
 
-    env = DummyVecEnv([lambda: Monitor(gym.make("Hopper-v5")) for _ in range(n_envs)])
+    env = DummyVecEnv([lambda: Monitor(gym.make(spec.env_id)) for _ in range(n_envs)])
     model = PPO(
         "MlpPolicy",
         env,
@@ -114,6 +115,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=204_800)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env", choices=list(locomotion.SPECS), default="Hopper-v5", help="the task")
     parser.add_argument("--rounds", type=int, default=1, help="interleaved rounds of all the runs")
     parser.add_argument("--baselines", action="store_true", help="also time PPO-Lagrangian, CPO and PCPO")
     parser.add_argument("--ours-only", choices=list(OURS), help=argparse.SUPPRESS)  # (one cold or warm run)
@@ -123,12 +125,13 @@ def main() -> None:
     base = ppo.Config(n_envs=8, n_steps=256, minibatches=32, epochs=10, eval_episodes=1)
     iterations = max(1, args.steps // base.batch)
     base = replace(base, iterations=iterations, eval_every=iterations)
+    spec = locomotion.SPECS[args.env]
     if args.ours_only:
         isolated.enable_in_child()
-        print(json.dumps(ours(replace(base, **OURS[args.ours_only][1]), args.seed)))
+        print(json.dumps(ours(replace(base, **OURS[args.ours_only][1]), spec, args.seed)))
         return
     names = list(OURS) if args.baselines else ["penalized", "projected-shield"]
-    flags = ["--steps", str(args.steps), "--seed", str(args.seed)]
+    flags = ["--steps", str(args.steps), "--seed", str(args.seed), "--env", args.env]
     layouts = {"Stable-Baselines3 PPO, 8 envs (no safety)": 8, "Stable-Baselines3 PPO, 1 env (no safety)": 1}
     # this machine's speed drifts by tens of percent over minutes: the runs alternate, and each
     # round's ratios are taken between runs made minutes apart, never across rounds
@@ -140,9 +143,9 @@ def main() -> None:
             for state in ("cold", "warm"):  # the first process fills the cache, the second reads it
                 r[f"{label}, {state} cache"] = tuple(isolated.run(__file__, [*flags, "--ours-only", name], folder))
         for label, n_envs in layouts.items():
-            r[label] = sb3(base, args.seed, n_envs)
+            r[label] = sb3(base, spec, args.seed, n_envs)
         rounds.append(r)
-    print(f"Hopper-v5, {iterations * base.batch} steps, seed {args.seed}, velocity limit {SPEC.v_max} m/s")
+    print(f"{args.env}, {iterations * base.batch} steps, seed {args.seed}, velocity limit {spec.v_max} m/s")
     print(f"{'':50s} {'env steps/s (each round)':>26s} {'train return':>13s} {'cost/1000':>10s}")
     for label in rounds[0]:
         rates = " ".join(f"{r[label][0]:6.0f}" for r in rounds)
