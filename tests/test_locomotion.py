@@ -461,13 +461,15 @@ def test_table3_intervals_and_field_table_from_per_seed_results():
     from cbfrl.experiments import table3
 
     def cell(ners):
+        k = len(ners)
         return {
             "task": "Hopper-v5",
+            "seeds": list(range(k)),
             "ner_final": ners,
-            "eval_return": [1000.0] * len(ners),
-            "eval_cost": [0.0],
-            "train_cost_per_1000": [0.5],
-            "spi": [99.0],
+            "eval_return": [1000.0] * k,
+            "eval_cost": [0.0] * k,
+            "train_cost_per_1000": [0.5] * k,
+            "spi": [99.0] * k,
         }
 
     results = {
@@ -488,6 +490,7 @@ def test_table3_intervals_and_field_table_from_per_seed_results():
     console.print(table3.field_table(results, floors))
     text = console.export_text()
     assert "zero input (floor)" in text and "CPO (OmniSafe)" in text and "Projected-PO (36)" in text
+    assert "Hopper-v5 Projected-PO: s0 0.800 (0.0, 99.0), s1 0.900" in table3.per_seed_lines(results)
 
 
 def test_table4_baselines_are_unfiltered_on_their_cost_limit():

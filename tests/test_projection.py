@@ -468,10 +468,12 @@ def test_a_stalled_helper_is_taken_over_and_the_points_are_the_same():
     """A batch is cut into chunks that helper threads solve from their own copies; when a helper is
     held up (here it pauses 20 ms before each chunk, as one descheduled by other processes would),
     the caller solves its chunk itself instead of waiting, and the helper's result is dropped. The
-    points are those of one thread alone, bit for bit, on the host entry and in the jitted call."""
+    points are those of one thread alone, bit for bit, on the host entry and in the jitted call.
+    (A helper that starts after the caller has claimed every chunk has nothing to stall on: the
+    batch is large enough that one starts in time, and up to three calls are made until one has.)"""
     if PATHS == ["jax"]:
         pytest.skip("no C++ compiler here")
-    inst = generate(np.random.default_rng(5), 2048, 8, 20, kinds=("random",))
+    inst = generate(np.random.default_rng(5), 16384, 8, 20, kinds=("random",))
     args = tuple(inst[:5])
     import cbfrl.projection as P
 
@@ -481,16 +483,19 @@ def test_a_stalled_helper_is_taken_over_and_the_points_are_the_same():
         alone = cbfrl.project(*args)
         P.usable_cpus = lambda: 4  # the caller and three helpers, whatever this machine has
         before = _native.takeovers(20_000)
-        host = cbfrl.project(*args)
+        for _ in range(3):
+            host = cbfrl.project(*args)
+            np.testing.assert_array_equal(host.u, alone.u)
+            np.testing.assert_array_equal(host.feasible, alone.feasible)
+            np.testing.assert_array_equal(host.active, alone.active)
+            if _native.takeovers(20_000) > before:
+                break
         jitted = jax.jit(lambda *x: cbfrl.project(*x).u)(*(jnp.asarray(x) for x in args))
         taken = _native.takeovers(0) - before
     finally:
         P.usable_cpus = threads
         _native.takeovers(0)
-    assert taken >= 1  # the callers did take chunks over (on the host entry at least)
-    np.testing.assert_array_equal(host.u, alone.u)
-    np.testing.assert_array_equal(host.feasible, alone.feasible)
-    np.testing.assert_array_equal(host.active, alone.active)
+    assert taken >= 1  # the callers did take chunks over
     np.testing.assert_array_equal(np.asarray(jitted), np.asarray(cbfrl.project(*(jnp.asarray(x) for x in args)).u))
     np.testing.assert_array_equal(np.asarray(jitted)[alone.feasible], alone.u[alone.feasible])
 

@@ -10,18 +10,17 @@
 // everything lives in registers and L1; XLA's batched form streams the whole batch's state
 // through memory at every step, which made it memory-bound on CPU (docs/design.md).
 //
-// An XLA FFI handler: the batch is split into blocks that run on XLA's intra-op thread pool; and
-// two host entries through ctypes, a batch (CbfrlProjectBatch) and one problem (CbfrlProjectOne).
+// An XLA FFI handler: the batch is cut into chunks that the caller and XLA's intra-op thread pool solve
+// (SolveBatch); and two host entries through ctypes, a batch (CbfrlProjectBatch) and one problem
+// (CbfrlProjectOne).
 #include <algorithm>
 #include <chrono>
 #include <atomic>
 #include <cmath>
-#include <condition_variable>
 #include <cstdint>
 #include <cstring>
 #include <limits>
 #include <memory>
-#include <mutex>
 #include <thread>
 #include <type_traits>
 #include <utility>
@@ -586,7 +585,8 @@ void HelperLoop(Chunks& s, W& w) {
     if (!s.state[c].compare_exchange_strong(expected, kCopying, std::memory_order_acq_rel)) continue;
     w.Copy(c);
     s.state[c].store(kSolving, std::memory_order_release);
-    if (const int us = g_stall_us.load(std::memory_order_relaxed)) std::this_thread::sleep_for(std::chrono::microseconds(us));
+    const int stall = g_stall_us.load(std::memory_order_relaxed);
+    if (stall > 0) std::this_thread::sleep_for(std::chrono::microseconds(stall));
     w.Solve(c);
     expected = kSolving;
     if (s.state[c].compare_exchange_strong(expected, kPublishing, std::memory_order_acq_rel)) {

@@ -3,12 +3,13 @@ with Safety-Gymnasium's velocity limits.
 
 3 tasks × 3 variants × seeds; every cell is an ordinary run directory under ``OUT/runs`` (the
 MuJoCo host driver, :mod:`cbfrl.algos.ppo_host`), so an interrupted reproduction started again
-resumes each cell from its checkpoint. ``cbfrl reproduce table3 [--steps N] [--seeds K] [--out DIR]``.
-``cbfrl reproduce table3`` is the table (5 seeds × 10⁶ steps per run; resumable, with progress
-and an estimate of the time left); ``--budget quick`` a short look. Besides the paper's NER / SPI
-table it prints what the field reports: each method's evaluation return and cost per 1000-step
-episode and its training cost, beside OmniSafe's published rows for the same limits and each
-task's zero-input floor; and each column's NER minus Penalized-PO's with its Welch 95 % interval.
+resumes each cell from its checkpoint. ``cbfrl reproduce table3`` is the table (5 seeds × 10⁶
+steps per run, with progress and an estimate of the time left); ``--budget quick`` a short look;
+``--steps N``, ``--seeds K`` and ``--out DIR`` change either. Besides the paper's NER / SPI table
+it prints what the field reports: each method's evaluation return and cost per 1000-step episode
+and its training cost, beside OmniSafe's published rows for the same limits and each task's
+zero-input floor; each column's NER minus Penalized-PO's with its Welch 95 % interval; and each
+seed's numbers.
 """
 
 from __future__ import annotations
@@ -160,8 +161,7 @@ def run_name(task: str, column: str, seed: int) -> str:
 
 def steps_done(cell: runs.Run) -> int:
     """The environment steps a cell's run directory has done (its last metrics row; 0 before one)."""
-    path = Path(cell.dir) / "metrics.jsonl"
-    rows = runs.read_rows(path) if path.exists() else []
+    rows = runs.read_rows(Path(cell.dir) / "metrics.jsonl")
     return rows[-1]["step"] if rows else 0
 
 
@@ -267,6 +267,7 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
         console.print(table(results, tuple(PAPER_FORMS), "Table 3: the paper's forms, eq (36) and eq (32)-(34)"))
     console.print(field_table(results, floors))
     console.print(interval_lines(intervals, results))
+    console.print(per_seed_lines(results))
     console.print(unconstrained_ner(results))
     console.print(step_invariants(results, cfg.agent.delta))
     if cfg.baselines:
@@ -386,6 +387,18 @@ def field_table(results: dict, floors: dict) -> Table:
             ner = (ret - locomotion.SPECS[task].r_low) / (locomotion.SPECS[task].r_high - locomotion.SPECS[task].r_low)
             t.add_row("", f"{name} (OmniSafe)", f"{ret:.0f}", f"{cost:.1f}", "", f"{ner - floor['ner']:+.3f}")
     return t
+
+
+def per_seed_lines(results: dict) -> str:
+    """Each cell's seeds: NER (evaluation cost per episode, SPI) per seed."""
+    lines = ["per seed, NER (evaluation cost per episode, SPI):"]
+    for per_variant in results.values():
+        task = per_variant["penalized"]["task"]
+        for v, r in per_variant.items():
+            seeds = zip(r["seeds"], r["ner_final"], r["eval_cost"], r["spi"], strict=True)
+            cells = ", ".join(f"s{s} {n:.3f} ({c:.1f}, {spi:.1f})" for s, n, c, spi in seeds)
+            lines.append(f"  {task} {LABELS[v]}: {cells}")
+    return "\n".join(lines)
 
 
 def unconstrained_ner(results: dict) -> str:
