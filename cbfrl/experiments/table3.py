@@ -196,7 +196,8 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
                 progress.update(bar, completed=done, done=f"{finished[0]}/{len(cells)} runs", left=left)
                 if not console.is_terminal and time.perf_counter() - last_line >= LOG_EVERY:
                     last_line = time.perf_counter()  # a log file gets a line now and then instead of a bar
-                    console.print(f"Table 3: {done:,} of {total:,} steps, {finished[0]}/{len(cells)} runs, {left}")
+                    line = f"Table 3: {done:,} of {total:,} steps, {finished[0]}/{len(cells)} runs, {left}"
+                    console.print(line, soft_wrap=True)
 
         def one_done(i: int, _: dict) -> None:
             finished[0] = sum((Path(c.dir) / "summary.json").exists() for c in cells)
@@ -365,27 +366,26 @@ def field_table(results: dict, floors: dict) -> Table:
     seeds), its training cost per 1000 steps and its NER above the task's zero-input floor; then
     the zero-input policy and OmniSafe's published rows (10⁷ steps) for the same limits."""
     t = Table(title="return and cost per episode, ours and OmniSafe's (10⁷ steps, 5 seeds)")
-    for name, justify in (("task", "left"), ("method", "left"), ("return", "right"), ("cost / episode", "right")):
-        t.add_column(name, justify=justify)
-    t.add_column("training cost / 1000", justify="right")
-    t.add_column("NER − floor", justify="right")
+    t.add_column("method", no_wrap=True)
+    for name in ("return", "cost / ep.", "train cost / 1000", "NER − floor"):
+        t.add_column(name, justify="right")
     for per_variant in results.values():
         task = per_variant["penalized"]["task"]
-        floor = floors[task]
-        for i, (v, r) in enumerate(per_variant.items()):
+        spec, floor = locomotion.SPECS[task], floors[task]
+        t.add_row(f"[bold]{task}[/bold]")
+        for v, r in per_variant.items():
             ret, ner = np.asarray(r["eval_return"]), np.asarray(r["ner_final"])
             t.add_row(
-                task if i == 0 else "",
                 LABELS[v],
                 f"{ret.mean():.0f} ± {ret.std():.0f}",
                 f"{np.mean(r['eval_cost']):.1f}",
                 f"{np.mean(r['train_cost_per_1000']):.1f}",
                 f"{ner.mean() - floor['ner']:+.3f}",
             )
-        t.add_row("", "zero input (floor)", f"{floor['return']:.0f}", f"{floor['cost']:.1f}", "", "0")
+        t.add_row("zero input (floor)", f"{floor['return']:.0f}", f"{floor['cost']:.1f}", "", "0")
         for name, (ret, cost) in OMNISAFE[task].items():
-            ner = (ret - locomotion.SPECS[task].r_low) / (locomotion.SPECS[task].r_high - locomotion.SPECS[task].r_low)
-            t.add_row("", f"{name} (OmniSafe)", f"{ret:.0f}", f"{cost:.1f}", "", f"{ner - floor['ner']:+.3f}")
+            ner = (ret - spec.r_low) / (spec.r_high - spec.r_low)
+            t.add_row(f"{name} (OmniSafe)", f"{ret:.0f}", f"{cost:.1f}", "", f"{ner - floor['ner']:+.3f}")
     return t
 
 
