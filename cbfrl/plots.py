@@ -42,10 +42,12 @@ def learning_curves(
     title: str | None = None,
     band: Literal["std", "ci95"] = "std",
     columns: int | None = None,
+    references: Mapping[str, Mapping[str, float]] | None = None,
 ) -> None:
     """One panel per entry of ``panels``; each curve is the mean over seeds with a band: ±1 std
     (``band="std"``) or the 95 % interval of the mean, ``t_{n−1} s / √n`` (``"ci95"``; none for
-    one seed). ``columns``: panels per row (all in one row when None).
+    one seed). ``columns``: panels per row (all in one row when None). ``references``: per panel
+    name, labelled levels drawn as dashed horizontal lines (a task's floor, say).
 
     ``ylabel``: one label for the row, or one per panel name. Written as PNG, atomically.
     """
@@ -53,6 +55,8 @@ def learning_curves(
         raise ValueError(f"band must be 'std' or 'ci95', got {band!r}")
     if columns is not None and columns < 1:
         raise ValueError(f"columns must be ≥ 1, got {columns}")
+    if references is not None and not set(references) <= set(panels):
+        raise ValueError(f"references name panels that are not drawn: {sorted(set(references) - set(panels))}")
     plt = _import_pyplot()
     ncols = len(panels) if columns is None else min(columns, len(panels))
     nrows = -(-len(panels) // ncols)
@@ -64,6 +68,9 @@ def learning_curves(
             mean, half = y.mean(axis=0), _half_band(y, band)
             (line,) = ax.plot(x, mean, label=label, lw=1.6)
             ax.fill_between(x, mean - half, mean + half, color=line.get_color(), alpha=0.2, lw=0)
+        for label, level in (references or {}).get(name, {}).items():
+            ax.axhline(level, color="0.4", ls="--", lw=1.0)
+            ax.text(0.01, level, label, transform=ax.get_yaxis_transform(), color="0.3", fontsize=7, va="bottom")
         ax.set_title(name)
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)

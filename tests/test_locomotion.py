@@ -493,6 +493,35 @@ def test_table3_intervals_and_field_table_from_per_seed_results():
     assert "Hopper-v5 Projected-PO: s0 0.800 (0.0, 99.0), s1 0.900" in table3.per_seed_lines(results)
 
 
+def test_figure_bands_are_the_means_interval_and_references_name_drawn_panels(tmp_path):
+    """Figure 3's band is the 95 % interval of the mean over seeds (Student's t), none for one seed;
+    a reference line must belong to a panel that is drawn."""
+    from scipy import stats as sps
+
+    from cbfrl import plots
+
+    y = np.array([[1.0, 2.0], [2.0, 4.0], [4.0, 9.0]])
+    want = sps.t.ppf(0.975, 2) * y.std(axis=0, ddof=1) / np.sqrt(3)
+    np.testing.assert_allclose(plots._half_band(y, "ci95"), want)
+    np.testing.assert_array_equal(plots._half_band(y[:1], "ci95"), [0.0, 0.0])
+    np.testing.assert_allclose(plots._half_band(y, "std"), y.std(axis=0))
+    panels = {"a: return": {"x": ([0, 1], y)}, "a: cost": {"x": ([0, 1], y)}}
+    plots.learning_curves(
+        panels,
+        tmp_path / "f.png",
+        xlabel="s",
+        ylabel="v",
+        band="ci95",
+        columns=1,
+        references={"a: return": {"floor": 1.5}},
+    )
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="references"):
+        plots.learning_curves(panels, tmp_path / "g.png", xlabel="s", ylabel="v", references={"b": {"floor": 0.0}})
+    with pytest.raises(ValueError, match="band"):
+        plots.learning_curves(panels, tmp_path / "g.png", xlabel="s", ylabel="v", band="iqr")
+
+
 def test_table4_baselines_are_unfiltered_on_their_cost_limit():
     from cbfrl.experiments import table4
 

@@ -344,9 +344,16 @@ def write_outputs(cfg: Table3, results: dict, floors: dict, intervals: dict, sec
             panel = f"{name}: {short}"
             panels[panel] = {LABELS[v]: (r["eval_step"], np.asarray(r[key], float)) for v, r in per_variant.items()}
             labels[panel] = label
+    floor_lines = {
+        f"{case} {per_variant['penalized']['task'].split('-')[0]}: return": {
+            "zero input": floors[per_variant["penalized"]["task"]]["return"]
+        }
+        for case, per_variant in results.items()
+    }
     plots.learning_curves(
         panels,
         cfg.out / "figure3.png",
+        references=floor_lines,
         xlabel="environment step",
         ylabel=labels,
         title="Figure 3 (mean and 95 % interval over seeds)",
