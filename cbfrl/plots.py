@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy import stats
 
 from cbfrl.records import write_atomic
 
@@ -98,4 +97,6 @@ def _half_band(y: np.ndarray, band: str) -> np.ndarray:
     n = y.shape[0]
     if n < 2:
         return np.zeros(y.shape[1:])
+    from scipy import stats  # (here: scipy.stats takes a second to import, and most figures need none)
+
     return stats.t.ppf(0.975, n - 1) * y.std(axis=0, ddof=1) / np.sqrt(n)
