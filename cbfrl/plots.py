@@ -50,6 +50,8 @@ def learning_curves(
 
     ``ylabel``: one label for the row, or one per panel name. Written as PNG, atomically.
     """
+    if not panels:
+        raise ValueError("panels must name at least one panel")
     if band not in ("std", "ci95"):
         raise ValueError(f"band must be 'std' or 'ci95', got {band!r}")
     if columns is not None and columns < 1:
@@ -77,10 +79,9 @@ def learning_curves(
             ax.set_ylabel(ylabel[name])
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
-    axes = grid
     if isinstance(ylabel, str):
-        axes[0][0].set_ylabel(ylabel)
-    axes[0][min(ncols, len(panels)) - 1].legend(loc="lower right", fontsize=8)
+        grid[0][0].set_ylabel(ylabel)
+    grid[0][ncols - 1].legend(loc="lower right", fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -97,6 +98,6 @@ def _half_band(y: np.ndarray, band: str) -> np.ndarray:
     n = y.shape[0]
     if n < 2:
         return np.zeros(y.shape[1:])
-    from scipy import stats  # (here: scipy.stats takes a second to import, and most figures need none)
+    from scipy import stats  # imported here: it is slow to import, and most figures draw no such band
 
     return stats.t.ppf(0.975, n - 1) * y.std(axis=0, ddof=1) / np.sqrt(n)
