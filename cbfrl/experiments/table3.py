@@ -165,6 +165,11 @@ def steps_done(cell: runs.Run) -> int:
     return rows[-1]["step"] if rows else 0
 
 
+def runs_finished(cells: list[runs.Run]) -> int:
+    """How many of ``cells`` have finished (their run directory holds its summary)."""
+    return sum((Path(c.dir) / "summary.json").exists() for c in cells)
+
+
 def cell_steps(cell: runs.Run) -> int:
     """A cell's whole budget in environment steps."""
     return cell.config.iterations * cell.config.batch
@@ -181,7 +186,7 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
     columns += (TextColumn("{task.fields[left]}"),)
     with Progress(*columns, console=console, transient=True) as progress:
         before = sum(steps_done(c) for c in cells)  # (a resumed table's steps are not this session's speed)
-        finished = [sum((Path(c.dir) / "summary.json").exists() for c in cells)]
+        finished = [runs_finished(cells)]
         runs_done = f"{finished[0]}/{len(cells)} runs"
         bar = progress.add_task(f"Table 3: {what}", total=total, completed=before, done=runs_done, left="")
 
@@ -200,7 +205,7 @@ def run(cfg: Table3, console: Console | None = None) -> dict:
                     console.print(line, soft_wrap=True)
 
         def one_done(i: int, _: dict) -> None:
-            finished[0] = sum((Path(c.dir) / "summary.json").exists() for c in cells)
+            finished[0] = runs_finished(cells)
 
         stop = threading.Event()
         poller = threading.Thread(target=poll, args=(stop,), daemon=True)
@@ -334,9 +339,10 @@ def write_outputs(cfg: Table3, results: dict, floors: dict, intervals: dict, sec
     records.write_record(cfg.out / "record.json", "table3", body)
     header = ("case", "variant", "seed", "step", "ner", "cost")
     records.write_csv(cfg.out / "curves.csv", header, curve_rows(results, "cost"))
-    panels, labels = {}, {}
+    panels, labels, floor_lines = {}, {}, {}
     for case, per_variant in results.items():
-        name = f"{case} {per_variant['penalized']['task'].split('-')[0]}"
+        task = per_variant["penalized"]["task"]
+        name = f"{case} {task.split('-')[0]}"
         for key, short, label in (
             ("return_curve", "return", "evaluation return"),
             ("train_cost_curve", "cost", "training cost / 1000 steps"),
@@ -344,12 +350,7 @@ def write_outputs(cfg: Table3, results: dict, floors: dict, intervals: dict, sec
             panel = f"{name}: {short}"
             panels[panel] = {LABELS[v]: (r["eval_step"], np.asarray(r[key], float)) for v, r in per_variant.items()}
             labels[panel] = label
-    floor_lines = {
-        f"{case} {per_variant['penalized']['task'].split('-')[0]}: return": {
-            "zero input": floors[per_variant["penalized"]["task"]]["return"]
-        }
-        for case, per_variant in results.items()
-    }
+        floor_lines[f"{name}: return"] = {"zero input": floors[task]["return"]}
     plots.learning_curves(
         panels,
         cfg.out / "figure3.png",
@@ -391,7 +392,7 @@ def field_table(results: dict, floors: dict) -> Table:
             )
         t.add_row("zero input (floor)", f"{floor['return']:.0f}", f"{floor['cost']:.1f}", "", "0")
         for name, (ret, cost) in OMNISAFE[task].items():
-            ner = (ret - spec.r_low) / (spec.r_high - spec.r_low)
+            ner = float(metrics.ner_affine(ret, spec.r_low, spec.r_high))
             t.add_row(f"{name} (OmniSafe)", f"{ret:.0f}", f"{cost:.1f}", "", f"{ner - floor['ner']:+.3f}")
     return t
 
