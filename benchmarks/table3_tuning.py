@@ -2,9 +2,11 @@
 
     python benchmarks/table3_tuning.py [--seed 1000] [--seeds 2] [--steps N] [--out DIR] COLUMN [COLUMN ...]
 
-Each COLUMN is ``task:variant[:kappa=K][,margin=M]``, a Table 3 cell (``Hopper-v5:projected``,
-``HalfCheetah-v5:guided:kappa=1.0``, ``Hopper-v5:projected:margin=0.1``) whose velocity spec
-(:class:`cbfrl.envs.locomotion.Spec`) has κ or the rows' margin changed; everything else is Table 3's
+Each COLUMN is ``task:variant[:key=value,...]``, a Table 3 cell (``Hopper-v5:projected``,
+``HalfCheetah-v5:guided:kappa=1.0``, ``Hopper-v5:projected:margin=0.1``,
+``HalfCheetah-v5:projected:condition_input=mean``) whose velocity spec
+(:class:`cbfrl.envs.locomotion.Spec`) has κ or the rows' margin changed, or whose PPO setting (any
+other key: a field of :class:`cbfrl.algos.ppo.Config`) is changed; everything else is Table 3's
 (its agent, its per-task budget unless ``--steps``). Each column runs seeds ``--seed`` … ``--seed + seeds − 1`` as
 ordinary, resumable run directories under ``--out``, two at a time. Printed per column: NER mean ±
 std over seeds and per seed, SPI (the safe variants are held to ≥ 95), the evaluation cost per
@@ -20,12 +22,13 @@ from __future__ import annotations
 import argparse
 import re
 import sys
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from cbfrl import report, runs, sweep
+from cbfrl.algos import ppo
 from cbfrl.envs import locomotion
 from cbfrl.experiments import TUNING_SEEDS, table3
 
@@ -55,8 +58,19 @@ def __getattr__(name: str):
     return build
 
 
-def parse_column(text: str) -> tuple[str, str, float, float]:
-    """``task:variant[:kappa=K,margin=M]`` → (task, variant, κ, margin), the task's own by default."""
+def _setting(key: str, text: str) -> object:
+    """A PPO setting's value from its text, by the type of the field's default."""
+    default = getattr(ppo.Config(), key)
+    if isinstance(default, bool):
+        if text not in ("true", "false"):
+            raise ValueError(f"{key} takes true or false, got {text!r}")
+        return text == "true"
+    return type(default)(text) if isinstance(default, int | float) else text
+
+
+def parse_column(text: str) -> tuple[str, str, float, float, dict]:
+    """``task:variant[:key=value,...]`` → (task, variant, κ, margin, PPO settings), the task's
+    own κ and margin by default."""
     task, _, rest = text.partition(":")
     variant, _, changes = rest.partition(":")
     if task not in locomotion.SPECS:
@@ -64,13 +78,23 @@ def parse_column(text: str) -> tuple[str, str, float, float]:
     if variant not in table3.VARIANTS:
         raise ValueError(f"unknown variant {variant!r}: one of {list(table3.VARIANTS)}")
     values = {"kappa": locomotion.SPECS[task].kappa, "margin": locomotion.SPECS[task].margin}
+    settings, known = {}, {f.name for f in fields(ppo.Config)} - {"variant", "iterations"}
     for item in filter(None, changes.split(",")):
         key, _, value = item.partition("=")
-        if key not in values:
-            raise ValueError(f"{key!r} is not kappa or margin")
-        values[key] = float(value)
+        if key in values:
+            values[key] = float(value)
+        elif key in known and not isinstance(getattr(ppo.Config(), key), tuple):
+            settings[key] = _setting(key, value)
+        else:
+            raise ValueError(f"{key!r} is not kappa, margin or a scalar PPO setting")
     replace(locomotion.SPECS[task], **values)  # the Spec's own checks on κ and the margin
-    return task, variant, values["kappa"], values["margin"]
+    replace(ppo.Config(), **settings)  # and the Config's on the settings
+    return task, variant, values["kappa"], values["margin"], settings
+
+
+def _suffix(settings: dict) -> str:
+    """The run directories' tag of changed PPO settings ("" when none)."""
+    return "".join(f"-{k}={v}" for k, v in sorted(settings.items()))
 
 
 def main() -> None:
@@ -102,12 +126,12 @@ def main() -> None:
                 "ppo",
                 f"table3_tuning:{table3_tuning.task_name(task, kappa, margin)}",
                 s,
-                cfg.config(task, variant),
-                args.out / f"{table3_tuning.task_name(task, kappa, margin)}-{variant}-s{s}",
+                replace(cfg.config(task, variant), **settings),
+                args.out / f"{table3_tuning.task_name(task, kappa, margin)}-{variant}{_suffix(settings)}-s{s}",
             )
             for s in range(args.seed, args.seed + args.seeds)
         ]
-        for text, task, variant, kappa, margin in columns
+        for text, task, variant, kappa, margin, settings in columns
     }
     todo = [c for cs in cells.values() for c in cs]
     print(f"{len(todo)} runs, seeds {args.seed}-{args.seed + args.seeds - 1}, under {args.out}", flush=True)

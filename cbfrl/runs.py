@@ -163,10 +163,14 @@ def env_id(env: str | Callable[[], Any]) -> str:
 # what a run is
 
 
-_WRITTEN_BEFORE: dict[str, dict[str, Any]] = {"dqn": {"ensemble_select": "online"}}
+_WRITTEN_BEFORE: dict[str, dict[str, Any]] = {
+    "dqn": {"ensemble_select": "online"},
+    "ppo": {"condition_input": "mean"},
+}
 """Config fields whose default differs from what a run recorded before the field existed did:
 such a run resumes as it was run (Ensembled-DQN chose a⊥ by the online Q⁰ before
-``ensemble_select`` existed)."""
+``ensemble_select`` existed; Projected-PO held the condition of the raw mean before
+``condition_input``)."""
 
 
 @dataclass(frozen=True)

@@ -160,6 +160,33 @@ def test_a_hugely_violated_condition_keeps_the_measured_kl_within_the_trust_regi
         assert float(stats.condition_after) > float(stats.condition_before)
 
 
+def test_the_projection_holds_the_condition_of_the_input_the_env_executes():
+    """The recorded condition is that of ``clip(μ, lo, hi)``, the input the env executes, computed
+    here by hand; the raw mean's (``condition_input="mean"``) differs where μ leaves the box. (With
+    several inputs a mean outside the box can meet a row on paper that its clipped input breaks:
+    HalfCheetah's Projected-PO learned such means.)"""
+    task = control.cart_pole(position_band=False)
+    cfg = ppo.Config(variant="projected", n_envs=4, n_steps=64, delta=0.01, condition="violation")
+    c, batch, *_ = _projected_batch(task, cfg, key=4, seed=11, spread=0.3)
+    mean = np.asarray(batch.mean)[:, 0]
+    lo, hi = -0.05, 0.05  # a box the means leave
+    assert np.mean(np.abs(mean) > hi) > 0.3
+    A = np.ones((len(mean), 1, 1))  # one row u ≤ b, broken by every raw mean ...
+    b = mean - 0.01  # ... and met by the clipped one where μ > b + 0.01 > hi, within the box's reach
+    assert np.all(b - lo > 0)  # the row's slack at its best input: no shift
+
+    def by_hand(u):
+        return float(np.mean(np.minimum(b - u, 0.0)))
+
+    step = jax.jit(ppo.projected_policy_step, static_argnums=0)
+    for config, u in ((cfg, np.clip(mean, lo, hi)), (replace(cfg, condition_input="mean"), mean)):
+        *_, stats = step(config, c.params, c.normalizer, batch, jnp.asarray(A), jnp.asarray(b[:, None]), 0.0, lo, hi)
+        assert float(stats.condition_before) == pytest.approx(by_hand(u), rel=1e-5, abs=1e-7)
+    assert by_hand(mean) == pytest.approx(-0.01) and by_hand(np.clip(mean, lo, hi)) > -0.01 + 1e-3
+    with pytest.raises(ValueError, match="condition_input"):
+        ppo.Config(condition_input="clipped")
+
+
 def test_unit_rows_make_the_projected_step_independent_of_the_rows_scales():
     """With ``unit_rows`` a row's margin is μ's signed distance to its half-space, so rescaling any
     row (A_j, b_j) by a positive factor leaves the Projected-PO step as it was; without it the
@@ -316,3 +343,64 @@ def test_guided_po_reward_step_is_eq_7_alone_whatever_the_rows():
     assert float(violated.condition_before) < 0 and float(violated.condition_after) != float(violated.condition_before)
     with pytest.raises(ValueError, match="guide_step"):
         ppo.Config(variant="guided", guide_step="ppo")
+
+
+def test_discounted_returns_match_a_hand_written_loop():
+    rng = np.random.default_rng(12)
+    T, E, gamma = 40, 3, 0.97
+    r, done = rng.normal(size=(T, E)), rng.random((T, E)) < 0.1
+    acc0 = rng.normal(size=E)
+    want, g = np.zeros((T, E)), acc0.copy()
+    for t in range(T):
+        g = gamma * g + r[t]
+        want[t] = g
+        g = np.where(done[t], 0.0, g)
+    acc, got = ppo.discounted_returns(jnp.asarray(acc0), jnp.asarray(r), jnp.asarray(done * 1.0), gamma)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    np.testing.assert_allclose(acc, g, rtol=1e-6)
+
+
+def test_reward_scale_makes_the_update_independent_of_the_rewards_units():
+    """With ``reward_scale``, rewards k·r and return statistics k²·var (of returns k·G) give the
+    update of rewards r and var: the same networks, and statistics that move alike (k²·var'); without
+    it the units change the critic and the advantages, and so the update."""
+    cfg = ppo.Config(variant="penalized", n_envs=4, n_steps=32, minibatches=4, epochs=2, hidden=(16, 16))
+    T, E, obs_dim, d = cfg.n_steps, cfg.n_envs, 5, 2
+    rng = np.random.default_rng(13)
+    learner = ppo.init_learner(replace(cfg, reward_scale=True), obs_dim, d, jax.random.key(0))
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)  # noqa: E731
+    obs, mean, action = f(T, E, obs_dim), f(T, E, d), f(T, E, d)
+    ro = ppo.Rollout(
+        obs,
+        action,
+        ppo.log_prob(mean, learner.params.log_std, action),
+        mean,
+        f(T, E) + 2.0,
+        jnp.zeros((T, E)),
+        f(T, E, obs_dim),
+        jnp.zeros((T, E), bool),
+        jnp.asarray(rng.random((T, E)) < 0.05),
+        jnp.zeros((T, E, 0, d)),
+        jnp.zeros((T, E, 0)),
+        jnp.zeros((T, E, d)),
+    )
+    stats = ppo.Normalizer(jnp.asarray(500.0), jnp.asarray([3.0]), jnp.asarray([4.0]))
+    primed = learner._replace(return_stats=stats, return_acc=f(E))
+    k = 37.0
+    scaled = primed._replace(
+        return_stats=stats._replace(mean=stats.mean * k, var=stats.var * k**2), return_acc=primed.return_acc * k
+    )
+    update = jax.jit(ppo.update, static_argnums=0)
+    key, on = jax.random.key(1), replace(cfg, reward_scale=True)
+    a, _ = update(on, primed, ro, key, -1.0, 1.0)
+    b, _ = update(on, scaled, ro._replace(reward=ro.reward * k), key, -1.0, 1.0)
+    flat = lambda x: jax.flatten_util.ravel_pytree(x.params)[0]  # noqa: E731
+    np.testing.assert_allclose(flat(b), flat(a), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(b.return_stats.var, a.return_stats.var * k**2, rtol=1e-4)
+    np.testing.assert_allclose(b.return_acc, a.return_acc * k, rtol=1e-4, atol=1e-4)
+    assert float(b.return_stats.count) == float(stats.count) + T * E
+
+    plain = ppo.init_learner(cfg, obs_dim, d, jax.random.key(0))
+    c, _ = update(cfg, plain, ro, key, -1.0, 1.0)
+    e, _ = update(cfg, plain, ro._replace(reward=ro.reward * k), key, -1.0, 1.0)
+    assert np.linalg.norm(flat(e) - flat(c)) > 1e-2 * np.linalg.norm(flat(c) - flat(plain))

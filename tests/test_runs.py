@@ -128,7 +128,8 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
 
 def test_a_run_recorded_before_a_default_changed_resumes_as_it_was_run(tmp_path):
     """A DQN run's config.json from before ``ensemble_select`` existed reads as the online choice
-    it was trained with, not the new default; one that records the field keeps it."""
+    it was trained with, not the new default; one that records the field keeps it. The same for a
+    PPO run from before ``condition_input``."""
     from cbfrl.algos import dqn
 
     run = runs.Run("dqn", "CartPole-v1", 0, dqn.Config(variant="ensembled"), tmp_path / "e")
@@ -136,6 +137,12 @@ def test_a_run_recorded_before_a_default_changed_resumes_as_it_was_run(tmp_path)
     assert runs.Run.from_json(data, run.dir).config.ensemble_select == "target"
     older = {**data, "config": {k: v for k, v in data["config"].items() if k != "ensemble_select"}}
     assert runs.Run.from_json(older, run.dir).config == replace(run.config, ensemble_select="online")
+    # Projected-PO held the raw mean's condition before ``condition_input`` existed
+    run = runs.Run("ppo", "CartPole-v1", 0, ppo.Config(variant="projected"), tmp_path / "p")
+    data = json.loads(json.dumps(run.to_json()))
+    assert runs.Run.from_json(data, run.dir).config.condition_input == "executed"
+    older = {**data, "config": {k: v for k, v in data["config"].items() if k != "condition_input"}}
+    assert runs.Run.from_json(older, run.dir).config == replace(run.config, condition_input="mean")
 
 
 def test_sweep_on_local_ray_cluster_equals_the_process_pool_and_reports(tmp_path):

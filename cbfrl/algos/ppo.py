@@ -108,6 +108,11 @@ class Config:
     kl_coef_min: float = 0.05
     """β never falls below this: with β near zero the penalized objective has no trust region
     left, and one update can move the policy arbitrarily far (docs/design.md)."""
+    reward_scale: bool = False
+    """Divide the learning reward by the running std of each env's discounted return, clipped to
+    ±10 (Stable-Baselines3's ``VecNormalize(norm_reward=True)``): the critic then fits returns of
+    order one whatever the task's reward scale. The statistics move after each update, from its
+    rollout, and live in the checkpoint."""
     value_coef: float = 0.5
     entropy_coef: float = 0.0
     max_grad_norm: float = 0.5
@@ -141,6 +146,12 @@ class Config:
     """Projected-PO: what the projection holds up: the expected worst-row margin
     ``E_s[min_j (b_j − A_j μθ(s))]`` (the paper's expected CBF condition), or its negative part
     ``E_s[min(0, min_j (b_j − A_j μθ(s)))]``, which only the states that break a row move."""
+    condition_input: Literal["executed", "mean"] = "executed"
+    """Projected-PO, Guided-PO: the input whose condition the projection holds: the one the env
+    executes, ``clip(μθ(s) + offset, lo, hi)``, or the raw mean ``μθ(s) + offset`` (earlier
+    versions). On the raw mean a network can satisfy a row on paper with a mean outside the box
+    that the executed, clipped input breaks: HalfCheetah's Projected-PO learned exactly that
+    (docs/reproduction.md)."""
     unit_rows: bool = False
     """Projected-PO: measure each row's margin in input units, ``(b_j − A_j μ) / ‖A_j‖`` (the signed
     distance of μ to the row's half-space), so that rows of different scales weigh alike in the
@@ -209,6 +220,8 @@ class Config:
             )
         if self.condition not in ("margin", "violation"):
             raise ValueError(f"condition must be margin or violation, got {self.condition!r}")
+        if self.condition_input not in ("executed", "mean"):
+            raise ValueError(f"condition_input must be executed or mean, got {self.condition_input!r}")
         if self.lagrange_update not in ("adam", "pid"):
             raise ValueError(f"lagrange_update must be adam or pid, got {self.lagrange_update!r}")
         if self.metric not in ("kl", "l2"):
@@ -327,6 +340,10 @@ class Learner(NamedTuple):
     lagrange: Array | tuple = ()
     """PPO-Lagrangian's multiplier λ ≥ 0 on the cost; ``()`` otherwise."""
     lagrange_opt: optax.OptState | tuple = ()
+    return_stats: Normalizer | tuple = ()
+    """``reward_scale``: the running statistics of the discounted returns; ``()`` otherwise."""
+    return_acc: Array | tuple = ()
+    """``reward_scale``: each env's discounted learning return so far, ``[n_envs]``."""
 
 
 class Rollout(NamedTuple):
@@ -398,7 +415,24 @@ def init_learner(config: Config, obs_dim: int, act_dim: int, key: Array) -> Lear
     if config.variant == "lagrangian":
         lagrange = jnp.asarray(config.lagrange_init, jnp.float32)
         learner = learner._replace(lagrange=lagrange, lagrange_opt=_lagrange_state(config, lagrange))
+    if config.reward_scale:
+        stats = Normalizer(jnp.asarray(1e-4), jnp.zeros((1,)), jnp.ones((1,)))
+        learner = learner._replace(return_stats=stats, return_acc=jnp.zeros((config.n_envs,)))
     return learner
+
+
+def discounted_returns(acc: Array, rewards: Array, done: Array, gamma: float) -> tuple[Array, Array]:
+    """Each env's running discounted return ``G_t = γ G_{t−1} + r_t`` over a ``[T, E]`` rollout
+    from ``acc: [E]``, restarted after an episode's end: ``(acc after the rollout, G: [T, E])``."""
+
+    def step(g, x):
+        r, d = x
+        g = gamma * g + r
+        return g * (1 - d), g
+
+    # in the rewards' precision (a float32 rollout under x64 keeps its carry float32)
+    out, seen = lax.scan(step, acc.astype(rewards.dtype), (rewards, done.astype(rewards.dtype)))
+    return out.astype(acc.dtype), seen
 
 
 def _policy(params: Params, normalizer: Normalizer, obs: Array) -> Array:
@@ -532,7 +566,9 @@ def projected_policy_step(
       negative part): the expected CBF condition of the policy's mean input
       u = μθ(s) + offset(s) (Guided-PO: the compensated one, offset = φ_k), its worst row at each
       state (rows ``A: [N, m, d]``, ``b: [N, m]``: the nominal model linearised at the proposed
-      input). A row's margin counts only what the input box ``[lo, hi]`` can deliver:
+      input), u clipped to the box as the env executes it (``condition_input="executed"``; its
+      gradient is then zero in a component the box holds, which no step of θ can move). A row's
+      margin counts only what the input box ``[lo, hi]`` can deliver:
       ``m_j = (b_j − A_j u) − min(0, b̄_j)`` with ``b̄_j = max_{lo≤u≤hi} (b_j − A_j u)``, so a state
       whose row no input satisfies asks for the best the box allows, not for more, and cannot
       dominate the gradient by the size of its violation;
@@ -556,7 +592,10 @@ def projected_policy_step(
 
     def condition(theta):
         mean, _ = policy(theta)
-        slack = b - jnp.einsum("nkd,nd->nk", A, mean + offset) - shift
+        u = mean + offset
+        if config.condition_input == "executed":
+            u = jnp.clip(u, lo, hi)
+        slack = b - jnp.einsum("nkd,nd->nk", A, u) - shift
         if config.unit_rows:  # a row without u (‖A_j‖ = 0) is one the policy cannot move: left out
             norm = jnp.linalg.norm(A, axis=-1)
             slack = jnp.where(norm > 1e-12, slack / jnp.where(norm > 1e-12, norm, 1.0), jnp.inf)
@@ -720,6 +759,13 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     optimizer = _optimizer(config)
     c = learner
     learn_reward = ro.reward - config.penalty * ro.cost if config.variant == "penalized" else ro.reward
+    return_stats, return_acc = c.return_stats, c.return_acc
+    if config.reward_scale:
+        # scaled by the statistics before this rollout, which then join them (as the observations')
+        scale = jnp.sqrt(c.return_stats.var[0] + 1e-8)
+        return_acc, seen = discounted_returns(c.return_acc, learn_reward, ro.done * 1.0, config.gamma)
+        return_stats = update_normalizer(c.return_stats, seen.reshape(-1, 1))
+        learn_reward = jnp.clip(learn_reward / scale, -10.0, 10.0)
     values = _value(c.params, c.normalizer, ro.obs)
     next_values = _value(c.params, c.normalizer, ro.next_obs)
     adv = gae(learn_reward, values, next_values, ro.terminal * 1.0, ro.done * 1.0, config.gamma, config.gae_lambda)
@@ -807,7 +853,18 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     normalizer = update_normalizer(c.normalizer, flat.obs)
     rows = {"row_a_max": jnp.max(jnp.abs(ro.A), initial=0.0), "row_b_max": jnp.max(jnp.abs(ro.b), initial=0.0)}
     learner = Learner(
-        params, opt_state, normalizer, beta, guide, guide_opt, cost_value, cost_opt, lagrange, lagrange_opt
+        params,
+        opt_state,
+        normalizer,
+        beta,
+        guide,
+        guide_opt,
+        cost_value,
+        cost_opt,
+        lagrange,
+        lagrange_opt,
+        return_stats,
+        return_acc,
     )
     return learner, step._replace(kl=kl, **rows)
 
