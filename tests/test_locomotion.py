@@ -416,6 +416,12 @@ def test_table3_budgets():
     assert seeds == sorted(seeds)
     with pytest.raises(ValueError, match="budget"):
         table3.Table3(budget="long")
+    # the per-task changes (Ant's exploration noise), and the shared agent without them
+    for task in table3.TASKS:
+        cfg, shared = full.config(task, "projected"), table3.Table3(task_agent=False).config(task, "projected")
+        assert cfg == replace(shared, **table3.TASK_AGENT.get(task, {}))
+        assert shared.log_std_init == table3.AGENT.log_std_init
+    assert full.config("Ant-v5", "guided").log_std_init == -1.5 != full.config("Hopper-v5", "guided").log_std_init
     # --baselines: PPO-Lag, CPO and PCPO on the same budgets, seeds and (unshielded) cost limit
     both = table3.Table3(baselines=True, budget="quick").cells()
     assert len(both) == 54 and {c.variant for c in both} == set(table3.VARIANTS + table3.BASELINES)
@@ -427,6 +433,34 @@ def test_table3_budgets():
             twin = quick.config(c.env, "guided")
             assert c.config.iterations == twin.iterations and not c.config.shield
             assert c.config.cost_limit == 0.025 and c.config.delta == twin.delta  # 25 per 1000 steps
+
+
+def test_ants_episodes_under_the_shared_agents_noise_end_by_hopping_over_the_healthy_range():
+    """Why Table 3's Ant starts its exploration at σ = 0.22 (``TASK_AGENT``): Gaussian inputs of
+    the shared agent's σ = exp(−0.5) lift the torso above z = 1 and end Ant's episodes early;
+    at σ = exp(−1.5) the same episodes run far longer."""
+    import gymnasium as gym
+
+    from cbfrl.experiments import table3
+
+    env = gym.make("Ant-v5").unwrapped
+
+    def lengths(log_std: float) -> tuple[list[int], int]:
+        rng, out, over = np.random.default_rng(0), [], 0
+        for ep in range(4):
+            env.reset(seed=ep)
+            steps, terminated = 0, False
+            while steps < 1000 and not terminated:
+                *_, terminated, _, _ = env.step(np.clip(np.exp(log_std) * rng.standard_normal(8), -1, 1))
+                steps += 1
+            over += bool(terminated and env.data.qpos[2] > 1.0)
+            out.append(steps)
+        return out, over
+
+    short, over = lengths(table3.AGENT.log_std_init)
+    long, _ = lengths(table3.TASK_AGENT["Ant-v5"]["log_std_init"])
+    assert max(short) < 500 and over == len(short)  # every one ended by hopping over z = 1
+    assert np.mean(long) > 3 * np.mean(short)
 
 
 def test_the_zero_input_floor_is_gymnasiums_own_episodes_at_zero_input():

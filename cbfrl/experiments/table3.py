@@ -57,6 +57,11 @@ LABELS = PO_LABELS | {"projected-36": "Projected-PO (36)", "guided-32": "Guided-
 AGENT = ppo.Config(n_envs=8, n_steps=256, minibatches=32, eval_every=10, eval_episodes=2, delta=0.02)
 """The settings of every cell: 2048 transitions per iteration, minibatches of 64 (Stable-Baselines3's
 MuJoCo PPO), δ = 0.02 for the projected reward step."""
+TASK_AGENT: dict[str, dict] = {"Ant-v5": {"log_std_init": -1.5}}
+"""Per-task changes to the agent, chosen on the tuning range (docs/reproduction.md). Ant: the
+exploration noise starts at σ = 0.22 instead of 0.61. At 0.61 its random hops lift the torso over
+the healthy range's top (z > 1) and end the episode after about 160 steps, so the learner sees
+little beyond falling and ends under the standing policy's return."""
 STEPS = {"Hopper-v5": 204_800, "HalfCheetah-v5": 204_800, "Ant-v5": 81_920}
 """The quick look's budget per run (environment steps): the rows of Ant (8 inputs, 9 engine steps
 per step) make it the slowest task per step. ``--steps`` sets one budget for every task."""
@@ -92,7 +97,11 @@ class Table3(Cells):
     tasks: tuple[Literal["Hopper-v5", "HalfCheetah-v5", "Ant-v5"], ...] = TASKS
     """The rows of the table to run (all three by default)."""
     agent: ppo.Config = field(default_factory=lambda: AGENT)
-    """PPO settings shared by every cell (the variant is set per column)."""
+    """PPO settings shared by every cell (the variant is set per column; ``TASK_AGENT`` changes
+    some per task)."""
+    task_agent: bool = True
+    """Apply ``TASK_AGENT``'s per-task changes to the agent (``--no-task-agent``: the shared
+    agent on every task, as before they were chosen)."""
     baselines: bool = False
     """Add PPO-Lagrangian, CPO and PCPO (unshielded, Safety-Gymnasium's cost limit of 25 per
     1000 steps) beside the paper's three, on the same budgets and seeds."""
@@ -127,9 +136,10 @@ class Table3(Cells):
         return VARIANTS + (BASELINES if self.baselines else ()) + (tuple(PAPER_FORMS) if self.paper_forms else ())
 
     def config(self, task: str, variant: str) -> ppo.Config:
-        """The column's settings on ``task``: the shared agent with the column's variant, for the
-        budget's steps in whole evaluation blocks. The paper's forms: eq (36) with c = 0 on the
-        expected margin, no line search; Guided-PO's compensator the plain sum of eq (32)."""
+        """The column's settings on ``task``: the shared agent with the task's ``TASK_AGENT``
+        changes and the column's variant, for the budget's steps in whole evaluation blocks. The
+        paper's forms: eq (36) with c = 0 on the expected margin, no line search; Guided-PO's
+        compensator the plain sum of eq (32)."""
         if variant in PAPER_FORMS:
             base = PAPER_FORMS[variant]
             form = replace(self.config(task, base), constraint_value=False, condition="margin", line_search=False)
@@ -137,7 +147,8 @@ class Table3(Cells):
         steps = self.steps or BUDGETS[self.budget][1] or STEPS[task]
         block = self.agent.batch * self.agent.eval_every  # whole evaluation blocks, at least the budget
         iterations = max(1, -(-steps // block)) * self.agent.eval_every
-        return replace(self.agent, variant=variant, iterations=iterations)
+        agent = replace(self.agent, **TASK_AGENT.get(task, {})) if self.task_agent else self.agent
+        return replace(agent, variant=variant, iterations=iterations)
 
     def cells(self) -> list[runs.Run]:
         """Every (task, variant, seed) run, seed by seed, and within a seed the slowest kinds
