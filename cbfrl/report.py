@@ -227,7 +227,7 @@ class Report:
 
 def main(argv: list[str]) -> int:
     spec = tyro.cli(Report, args=argv, prog="cbfrl report")
-    console = Console()
+    console = Console(markup=False)  # env names and paths print as they are, brackets included
     paths = list(spec.paths)
     out = spec.out or (paths[0] if len(paths) == 1 else Path(os.path.commonpath([p.resolve() for p in paths])))
     try:

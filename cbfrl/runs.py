@@ -508,7 +508,7 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
 
     A fresh run refuses a directory that already holds one. A resumed run continues after its
     last checkpoint, or from the start when it has none; a finished run is left as it is."""
-    console = console or Console(stderr=True)
+    console = console or Console(stderr=True, markup=False)  # (paths and names print as they are)
     cache.one_thread_schedule()  # (counts only before the process's first computation)
     cache.enable()  # (a sweep's workers and Ray's start here)
     d = Path(run.dir)
@@ -548,8 +548,9 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
 
     start = time.perf_counter()
     first_step = kept[-1]["step"] if kept else 0
-    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} blocks"))
-    columns += (TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
+    columns = (TextColumn("{task.description}", markup=False), BarColumn())
+    columns += (TextColumn("{task.completed}/{task.total} blocks"), TextColumn("{task.fields[last]}", markup=False))
+    columns += (TimeElapsedColumn(), TimeRemainingColumn())
     with (
         _StopOnInterrupt() as stop,
         Progress(*columns, console=console, disable=not progress, transient=True) as bar,
@@ -856,7 +857,9 @@ def _extension(argv: list[str]) -> int | None:
 
 
 def main(argv: list[str]) -> int:
-    console = Console(stderr=True)
+    # no rich markup: a message's square brackets ('cbfrl[tensorboard]', a run name 'my[run]',
+    # an array [[nan, 1.0]]) are text, not style tags
+    console = Console(stderr=True, markup=False)
     try:
         if argv and argv[0] == "--resume":
             budget = _extension(argv)

@@ -184,7 +184,7 @@ def sweep_command(algorithm: base.Algorithm) -> type:
 
 def sweep(spec: _Common, console: Console | None = None) -> list[dict]:
     """Run every cell of ``spec``; write ``sweep.json`` (the cells and their last rows) in ``out``."""
-    console = console or Console(stderr=True)
+    console = console or Console(stderr=True, markup=False)
     cells = spec.cells()
     if not cells:
         raise ValueError("the sweep is empty: give at least one env, safety mode and seed")
@@ -215,7 +215,7 @@ def main(argv: list[str]) -> int:
 
     commands = {name: sweep_command(a) for name, a in runs.ALGORITHMS.items()}
     spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl sweep")
-    console = Console()
+    console = Console(markup=False)  # (env names and paths print as they are)
     try:
         spec.cells()  # every run's config, validated before any starts
     except (ValueError, TypeError) as e:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple
 
@@ -201,3 +202,22 @@ def test_report_keeps_configs_apart_and_fails_in_one_line(registered, tmp_path, 
     (tmp_path / "empty").mkdir()
     assert report.main([str(tmp_path / "empty")]) == 2
     assert "no run directory with metrics" in capsys.readouterr().err
+
+
+def test_messages_keep_their_square_brackets(registered, tmp_path, capsys, monkeypatch):
+    """Messages print as text, not rich markup: a run name ``my[run]``, an extra
+    ``'cbfrl[tensorboard]'`` and an array ``[[nan, 1.0]]`` keep their brackets."""
+    flags = ["random", "--env", "CartPole-v1", "--steps", "200", "--n-evals", "2", "--runs", str(tmp_path)]
+    assert runs.main([*flags, "--name", "my[run]"]) == 2
+    assert "got 'my[run]'" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # not installed
+    assert runs.main([*flags, "--name", "tb", "--tensorboard"]) == 2
+    assert "pip install 'cbfrl[tensorboard]'" in capsys.readouterr().err
+
+    def refuse(run, **_):
+        raise ValueError("the rows function returned NaN at x [0.5]: A [[nan, 1.0]], b [1.0]")
+
+    monkeypatch.setattr(runs, "execute", refuse)
+    assert runs.main([*flags, "--name", "ok"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert err == "cbfrl train: the rows function returned NaN at x [0.5]: A [[nan, 1.0]], b [1.0]"

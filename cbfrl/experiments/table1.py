@@ -63,7 +63,7 @@ def train_cell(job: tuple[Table1, int, str]) -> qlearning.Metrics:
 
 def run(cfg: Table1, console: Console | None = None) -> dict:
     """Train every (MDP, variant) over the seeds; write the record and figure; return the results."""
-    console = console or Console()
+    console = console or Console(markup=False)  # (--out and names print as they are)
     start = time.perf_counter()
     plots.preload()  # (Figure 1 at the end)
     # an MDP's three variants share one program (qlearning.train_seeds): the MDPs first, so that

@@ -166,7 +166,7 @@ def train_cell(job: tuple[Table2, str, str]) -> tuple[base.Block, float]:
 
 def run(cfg: Table2, console: Console | None = None) -> dict:
     """Train every (task, variant) over the seeds; write the record and figure; return the results."""
-    console = console or Console()
+    console = console or Console(markup=False)  # (--out and names print as they are)
     start = time.perf_counter()
     tasks = {case: make() for case, make in zip(CASES, TASKS, strict=True) if make().name in cfg.tasks}
     columns = cfg.columns()

@@ -24,6 +24,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from cbfrl import metrics, plots, records, report, runs, stats, sweep
 from cbfrl.algos import ppo
@@ -188,7 +189,7 @@ def cell_steps(cell: runs.Run) -> int:
 
 def run(cfg: Table3, console: Console | None = None) -> dict:
     """Run (or resume) every cell; write the record and figure; return the results."""
-    console = console or Console()
+    console = console or Console(markup=False)  # (--out and names print as they are)
     start = time.perf_counter()
     cells = cfg.cells()
     total = sum(cell_steps(c) for c in cells)
@@ -391,7 +392,7 @@ def field_table(results: dict, floors: dict) -> Table:
     for per_variant in results.values():
         task = per_variant["penalized"]["task"]
         spec, floor = locomotion.SPECS[task], floors[task]
-        t.add_row(f"[bold]{task}[/bold]")
+        t.add_row(Text(task, style="bold"))
         for v, r in per_variant.items():
             ret, ner = np.asarray(r["eval_return"]), np.asarray(r["ner_final"])
             t.add_row(

@@ -345,7 +345,7 @@ def label(variant: str) -> str:
 
 def run(cfg: Table4, console: Console | None = None) -> dict:
     """Train and test every variant; write the record and pictures; return the results."""
-    console = console or Console()
+    console = console or Console(markup=False)  # (--out and names print as they are)
     start = time.perf_counter()
     if cfg.seed >= TUNING_SEEDS:
         console.print(f"seed {cfg.seed} is in the tuning range (≥ {TUNING_SEEDS}): not a reported table")
