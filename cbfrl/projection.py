@@ -118,7 +118,9 @@ def project(
     Raises:
       ValueError: naming the argument, for NaN or inf in ``u_hat`` or ``A``, NaN or −inf in
         ``b``, NaN in ``lo``/``hi``, ``lo > hi``, or shapes that do not fit. Value checks run on concrete
-        inputs; under ``jit`` only the shape checks run (a traced value cannot be inspected).
+        inputs; under ``jit`` only the shape checks run (a traced value cannot be inspected), and a
+        problem with such a value returns ``u``, ``correction`` and ``violation`` NaN and
+        ``feasible`` False.
 
     Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``.
     A single problem given as numpy arrays (the path of a Gymnasium wrapper) is solved on the host
@@ -165,15 +167,20 @@ def _project(u_hat, A, b, lo, hi, *, boxed: bool, native: bool = True) -> Projec
     def spread(x, tail):
         return jnp.broadcast_to(x.astype(dtype), (*batch, *tail)).reshape(flat, *tail)
 
-    out = _project_flat(
-        spread(u_hat, (d,)), spread(A, (m, d)), spread(b, (m,)), spread(lo, (d,)), spread(hi, (d,)), boxed, native
-    )
+    u_hat, A, b, lo, hi = spread(u_hat, (d,)), spread(A, (m, d)), spread(b, (m,)), spread(lo, (d,)), spread(hi, (d,))
+    out = _project_flat(u_hat, A, b, lo, hi, boxed, native)
+    # what _check_inputs refuses, where a traced input could not be inspected: such a problem
+    # says so (u NaN, not feasible) instead of returning a point (it never is one on concrete input)
+    bad = jnp.any(~jnp.isfinite(u_hat), axis=-1) | jnp.any(~jnp.isfinite(A), axis=(-2, -1))
+    bad = bad | jnp.any(jnp.isnan(b) | (b == -jnp.inf), axis=-1)
+    bad = bad | jnp.any(jnp.isnan(lo) | jnp.isnan(hi) | (lo > hi), axis=-1)
+    nan = jnp.asarray(jnp.nan, dtype)
     return Projection(
-        u=out.u.reshape(*batch, d),
-        correction=out.correction.reshape(batch),
-        violation=out.violation.reshape(batch),
-        feasible=out.feasible.reshape(batch),
-        active=out.active.reshape(*batch, m),
+        u=jnp.where(bad[:, None], nan, out.u).reshape(*batch, d),
+        correction=jnp.where(bad, nan, out.correction).reshape(batch),
+        violation=jnp.where(bad, nan, out.violation).reshape(batch),
+        feasible=(out.feasible & ~bad).reshape(batch),
+        active=(out.active & ~bad[:, None]).reshape(*batch, m),
     )
 
 

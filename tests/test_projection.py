@@ -219,6 +219,34 @@ def test_bad_inputs_raise_value_error_naming_the_argument(kwargs, name):
         cbfrl.project(**args)
 
 
+@pytest.mark.parametrize("path", PATHS)
+def test_under_jit_a_bad_value_says_so_instead_of_returning_a_point(path):
+    """The values the eager checks refuse cannot be inspected under ``jit``: each such problem
+    comes back NaN and not feasible, and the others of its batch as they would be alone."""
+    project = jax.jit(projector(path))
+    good = {"u_hat": [0.9, 0.0], "A": [[1.0, 1.0]], "b": [0.5], "lo": [-1.0, -1.0], "hi": [1.0, 1.0]}
+    cases = [
+        {"u_hat": [np.nan, 0.0]},
+        {"u_hat": [np.inf, 0.0]},
+        {"A": [[np.inf, 1.0]]},
+        {"A": [[np.nan, 1.0]]},
+        {"b": [np.nan]},
+        {"b": [-np.inf]},
+        {"lo": [0.2, -1.0], "hi": [0.1, 1.0]},
+        {"lo": [np.nan, -1.0]},
+    ]
+    batch = [good | c for c in cases] + [good]
+    args = [jnp.asarray([p[k] for p in batch]) for k in ("u_hat", "A", "b", "lo", "hi")]
+    res = project(*args)
+    assert np.all(np.isnan(res.u[:-1])) and np.all(np.isnan(res.correction[:-1]))
+    assert not np.any(res.feasible[:-1]) and not np.any(res.active[:-1])
+    alone = cbfrl.project(*(np.asarray(good[k]) for k in ("u_hat", "A", "b", "lo", "hi")))
+    np.testing.assert_allclose(res.u[-1], alone.u, atol=1e-6)
+    assert bool(res.feasible[-1]) and float(res.violation[-1]) <= 1e-6
+    b_open = project(*args[:2], jnp.full_like(args[2], jnp.inf), *args[3:])  # b = +inf: a row left out
+    assert bool(b_open.feasible[-1]) and np.allclose(b_open.u[-1], good["u_hat"])
+
+
 def test_single_host_problem_from_mixed_inputs():
     # lists, ints and float32 arrays mixed in one call: float32 wins only when nothing is wider
     res = cbfrl.project(np.array([1.0, 2.0], np.float32), [[3, 4]], [5.0])
