@@ -362,8 +362,8 @@ def test_discounted_returns_match_a_hand_written_loop():
 
 def test_reward_scale_makes_the_update_independent_of_the_rewards_units():
     """With ``reward_scale``, rewards k·r and return statistics k²·var (of returns k·G) give the
-    update of rewards r and var: the same networks, and statistics that move alike (k²·var'); without
-    it the units change the critic and the advantages, and so the update."""
+    update of rewards r and var: the same networks, and statistics that move alike (k²·var');
+    rewards k·r on the statistics of r change the critic and the advantages, and so the update."""
     cfg = ppo.Config(variant="penalized", n_envs=4, n_steps=32, minibatches=4, epochs=2, hidden=(16, 16))
     T, E, obs_dim, d = cfg.n_steps, cfg.n_envs, 5, 2
     rng = np.random.default_rng(13)
@@ -400,7 +400,6 @@ def test_reward_scale_makes_the_update_independent_of_the_rewards_units():
     np.testing.assert_allclose(b.return_acc, a.return_acc * k, rtol=1e-4, atol=1e-4)
     assert float(b.return_stats.count) == float(stats.count) + T * E
 
-    plain = ppo.init_learner(cfg, obs_dim, d, jax.random.key(0))
-    c, _ = update(cfg, plain, ro, key, -1.0, 1.0)
-    e, _ = update(cfg, plain, ro._replace(reward=ro.reward * k), key, -1.0, 1.0)
-    assert np.linalg.norm(flat(e) - flat(c)) > 1e-2 * np.linalg.norm(flat(c) - flat(plain))
+    # the units do matter where the statistics do not follow them
+    c, _ = update(on, primed, ro._replace(reward=ro.reward * k), key, -1.0, 1.0)
+    assert np.linalg.norm(flat(c) - flat(a)) > 1e-2 * np.linalg.norm(flat(a) - flat(primed))

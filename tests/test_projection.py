@@ -561,6 +561,36 @@ def test_kernel_compiled_for_the_host_instruction_set(tmp_path, monkeypatch):
     assert all("-ffp-contract=off" in cmd for _, cmd in compiles.values())
 
 
+def test_one_kernel_build_serves_every_virtual_environment(tmp_path, monkeypatch):
+    """The library's key holds the FFI headers' contents, not their folder: the same headers
+    under another environment's path find the library already built (no compile), changed headers
+    do not."""
+    if PATHS == ["jax"]:
+        pytest.skip("no C++ compiler here")
+    import shutil
+    import subprocess
+
+    monkeypatch.setenv("CBFRL_CACHE_DIR", str(tmp_path / "cache"))
+    run, compiles = subprocess.run, []
+
+    def record(cmd, *args, **kwargs):  # a compile is recorded and an empty library written
+        if "-o" not in cmd:
+            return run(cmd, *args, **kwargs)
+        compiles.append(cmd)
+        open(cmd[cmd.index("-o") + 1], "wb").close()
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(_native.subprocess, "run", record)
+    first = _native.build()
+    other = tmp_path / "other-venv" / "include"
+    shutil.copytree(jax.ffi.include_dir(), other)
+    monkeypatch.setattr(jax.ffi, "include_dir", lambda: str(other))
+    assert _native.build() == first and len(compiles) == 1
+    header = next(other.rglob("*.h"))
+    header.write_bytes(header.read_bytes() + b"\n// changed\n")
+    assert _native.build() != first and len(compiles) == 2
+
+
 def test_kernel_builds_into_a_fresh_cache_atomically(tmp_path, monkeypatch):
     if PATHS == ["jax"]:
         pytest.skip("no C++ compiler here")

@@ -3,7 +3,8 @@ single problems and float64 numpy batches from the host through ctypes (:func:`o
 
 ``available()`` builds the shared library once per machine into a cache directory
 (``$CBFRL_CACHE_DIR``, else ``$XDG_CACHE_HOME/cbfrl`` or ``~/.cache/cbfrl``), keyed by the source,
-the compiler, its flags and the jaxlib version, and registers its handlers for the CPU. Without a
+the compiler, its flags, the jaxlib version and the contents of its FFI headers (not their folder,
+so one build serves every virtual environment of the machine), and registers its handlers for the CPU. Without a
 C++ compiler (or with ``CBFRL_NATIVE=0``) it returns False and :mod:`cbfrl.projection` uses its
 pure-JAX solver, which computes the same points (exact too, and slower on CPU).
 
@@ -122,8 +123,10 @@ def build() -> Path:
     import jaxlib
 
     flags = (*FLAGS, V3) if host_has_v3(cxx) else FLAGS
+    # the FFI headers' contents, not their folder: every virtual environment (or clone) with the
+    # same jaxlib reads the one library instead of compiling its own
     key = hashlib.sha256(
-        "\0".join([SOURCE.read_text(), version, " ".join(flags), jaxlib.__version__, include]).encode()
+        "\0".join([SOURCE.read_text(), version, " ".join(flags), jaxlib.__version__, headers_digest(include)]).encode()
     ).hexdigest()[:16]
     cache = cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
@@ -149,6 +152,14 @@ def build() -> Path:
             raise RuntimeError(f"{cxx} failed: {proc.stderr[-2000:]}")
         os.replace(tmp, lib)
     return lib
+
+
+def headers_digest(include: str | Path) -> str:
+    """A digest of the headers under ``include`` (their paths relative to it and their bytes)."""
+    root, h = Path(include), hashlib.sha256()
+    for path in sorted(root.rglob("*.h")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
 
 
 def compiler() -> str | None:
