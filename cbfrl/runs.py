@@ -856,6 +856,24 @@ def _extension(argv: list[str]) -> int | None:
         raise ValueError(f"{flag} needs an integer, got {argv[3]!r}") from None
 
 
+_STEP_BUDGET_FLAGS = ("--total-steps", "--total-timesteps", "--timesteps", "--steps")
+
+
+def _check_budget_flags(algo: str, flags: list[str]) -> None:
+    """A step budget asked of an algorithm that counts its budget otherwise (PPO in iterations,
+    Q-learning in episodes) is refused naming that algorithm's own budget flag."""
+    budget = ALGORITHMS[algo].budget
+    if not budget or budget == "total_steps":
+        return
+    own = {"--" + f.name.replace("_", "-") for f in fields(ALGORITHMS[algo].config)}
+    asked = next((f.split("=")[0] for f in flags if f.split("=")[0] in set(_STEP_BUDGET_FLAGS) - own), None)
+    if asked:
+        own = "--" + budget.replace("_", "-")
+        batch = getattr(ALGORITHMS[algo].config(), "batch", None)
+        per = f" of n_envs × n_steps environment steps each ({batch} by default)" if batch else ""
+        raise ValueError(f"{algo} has no {asked}: its budget is {own}{per}")
+
+
 def main(argv: list[str]) -> int:
     # no rich markup: a message's square brackets ('cbfrl[tensorboard]', a run name 'my[run]',
     # an array [[nan, 1.0]]) are text, not style tags
@@ -872,7 +890,11 @@ def main(argv: list[str]) -> int:
                 "`--resume runs/<name> --total-steps N` (DQN; --iterations for PPO, --episodes for "
                 "Q-learning) extends it."
             )
-            spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train", description=about)
+            if argv and argv[0] in commands:  # one algorithm's flags: no suggestion from another's
+                _check_budget_flags(argv[0], argv[1:])
+                spec = tyro.cli(commands[argv[0]], args=argv[1:], prog=f"cbfrl train {argv[0]}")
+            else:
+                spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train", description=about)
             d = execute(spec.run(), console=console)
     except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders
         console.print(f"cbfrl train: {e}", soft_wrap=True)

@@ -202,3 +202,20 @@ def test_one_thread_schedule_sets_the_flag_once(monkeypatch):
     assert not cache.one_thread_schedule() and os.environ["XLA_FLAGS"] == f"--{cache.SCHEDULE_FLAG}=true"
     monkeypatch.delenv("XLA_FLAGS")
     assert cache.one_thread_schedule() and os.environ["XLA_FLAGS"] == f"--{cache.SCHEDULE_FLAG}=false"
+
+
+def test_a_step_budget_asked_of_ppo_names_its_own_budget_flag(capsys):
+    """``cbfrl train ppo --total-timesteps`` (SB3's name) is refused naming PPO's budget, not a DQN
+    flag under another command; an unknown flag is suggested only among the algorithm's own."""
+    assert main(["train", "ppo", "--total-timesteps", "10"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert err == (
+        "cbfrl train: ppo has no --total-timesteps: its budget is --iterations of n_envs × n_steps "
+        "environment steps each (1024 by default)"
+    )
+    assert main(["train", "qlearning", "--total-steps=5"]) == 2
+    assert "its budget is --episodes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "ppo", "--buffer-size", "10"])  # a DQN flag
+    err = capsys.readouterr().err
+    assert "--buffer-size" in err and "dqn" not in err and "cbfrl train ppo --help" in err
