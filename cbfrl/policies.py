@@ -412,15 +412,21 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
         images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
         images[0].save(tmp, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
     else:
-        try:
-            import imageio.v2 as imageio
-        except ImportError:
-            raise ValueError("an .mp4 needs imageio and ffmpeg (pip install 'cbfrl[video]'); a .gif does not") from None
+        import importlib.util
+
+        # imageio writes an .mp4 through its ffmpeg plugin (or PyAV); without either its own error
+        # is four lines naming our temporary file
+        plugins = ("imageio_ffmpeg", "av")
+        if importlib.util.find_spec("imageio") is None or not any(map(importlib.util.find_spec, plugins)):
+            raise ValueError("an .mp4 needs imageio with ffmpeg: pip install 'cbfrl[video]' (a .gif does not)")
+        import imageio.v2 as imageio
+
         try:
             imageio.mimwrite(tmp, [np.asarray(f, np.uint8) for f in frames], fps=fps)
         except (ValueError, RuntimeError, OSError) as e:
             tmp.unlink(missing_ok=True)
-            raise ValueError(f"cannot write {path}: {e} (pip install 'cbfrl[video]' for ffmpeg)") from None
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(f"cannot write {path}: {first}") from None
     tmp.replace(path)
 
 

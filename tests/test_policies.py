@@ -93,3 +93,21 @@ def test_policy_files_round_trip_and_bad_ones_are_named(tmp_path):
         policies.evaluate(tmp_path)
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
         policies.evaluate(tmp_path, video=tmp_path / "x.avi")
+
+
+def test_an_mp4_without_ffmpeg_is_one_line_naming_the_extra(tmp_path, monkeypatch):
+    """Without imageio's ffmpeg plugin (nor PyAV) an .mp4 is refused in one line that names the
+    extra, not imageio's four lines about a temporary file; nothing is left behind."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name in ("imageio_ffmpeg", "av") else real(name, *a)
+    )
+    frames = [np.zeros((8, 8, 3), np.uint8)] * 3
+    with pytest.raises(ValueError) as e:
+        policies.write_video(tmp_path / "v.mp4", frames)
+    assert str(e.value) == "an .mp4 needs imageio with ffmpeg: pip install 'cbfrl[video]' (a .gif does not)"
+    assert not list(tmp_path.iterdir())
+    policies.write_video(tmp_path / "v.gif", frames)  # a .gif needs nothing more
+    assert (tmp_path / "v.gif").read_bytes()[:3] == b"GIF"
