@@ -25,7 +25,7 @@ ViolationFn = Callable[[Any], np.ndarray]
 StateFn = Callable[[gym.Env], Any]
 
 
-class SafetyFilter(gym.ActionWrapper):
+class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Replace the agent's action by the nearest safe one before the base env sees it.
 
     * ``Box`` actions: ``u = argmin ‖u − û‖² s.t. A u ≤ b, low ≤ u ≤ high`` (eq 6, 43) by
@@ -65,7 +65,9 @@ class SafetyFilter(gym.ActionWrapper):
         state: StateFn | None = None,
         refine: int = 2,
     ):
-        super().__init__(env)
+        # (the arguments recorded, so that Gymnasium can rebuild the wrapped env: its spec, check_env)
+        gym.utils.RecordConstructorArgs.__init__(self, rows=rows, violation=violation, state=state, refine=refine)
+        gym.ActionWrapper.__init__(self, env)
         space = env.action_space
         base = env.unwrapped
         if not (isinstance(refine, int) and refine >= 0):

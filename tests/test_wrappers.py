@@ -1,5 +1,7 @@
 """SafetyFilter: what the base env receives, under Box and Discrete actions and vector envs."""
 
+import warnings
+
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -278,3 +280,25 @@ def test_the_one_call_record_equals_the_general_paths(dtype, monkeypatch):
         assert fast_info["feasible"] == slow_info["feasible"]
         for key in ("correction", "clipped", "violation"):
             assert fast_info[key] == pytest.approx(slow_info[key], abs=tol), key
+
+
+def test_gymnasiums_env_checker_and_spec_rebuild_a_filtered_env():
+    """``check_env`` accepts a filtered registered env, and ``gym.make(env.spec)`` rebuilds the
+    filter with its arguments: the same proposals give the same executed actions."""
+    from gymnasium.utils.env_checker import check_env
+
+    def rows(state, u):  # the torque at most 0.5
+        return np.ones((1, 1)), np.array([0.5])
+
+    env = SafetyFilter(gym.make("Pendulum-v1"), rows=rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (its advice on wrapped envs and the action space's range)
+        check_env(env, skip_render_check=True)
+    again = gym.make(env.spec)
+    assert isinstance(again, SafetyFilter) and env.spec.additional_wrappers[-1].kwargs["rows"] is rows
+    for e in (env, again):
+        e.reset(seed=3)
+    for u in (1.7, -0.3, 0.9):
+        for e in (env, again):
+            e.step(np.array([u], np.float32))
+        assert env._record == again._record and env._record["proposed_action"][0] == np.float32(u)
