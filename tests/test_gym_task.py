@@ -118,6 +118,19 @@ def cartpole_spec() -> SafetySpec:
     return SafetySpec(violation=violation, r_low=20.0, r_high=500.0)
 
 
+def test_runs_on_a_users_gymnasium_env_are_a_function_of_their_seed(tmp_path):
+    """Two runs of the same seed on a user's Gymnasium env, DQN and PPO, write the same rows and
+    the same policy, byte for byte (the first block's envs restart the episodes init began, from
+    their seeds)."""
+    for algo, env, spec, cfg in (
+        ("dqn", "my_gym_env:make_discrete", "my_gym_env:discrete_spec", DQN),
+        ("ppo", "my_gym_env:make", "my_gym_env:spec", replace(PPO, variant="penalized")),
+    ):
+        a, b = (cbfrl.train(algo, env, cfg, spec=spec, runs=tmp_path / name) for name in ("a", "b"))
+        assert (a.dir / "metrics.jsonl").read_bytes() == (b.dir / "metrics.jsonl").read_bytes()
+        assert (a.dir / "policy.npz").read_bytes() == (b.dir / "policy.npz").read_bytes()
+
+
 def test_gym_envs_restore_keeps_the_episode_or_starts_it_again_and_the_time_limit_truncates():
     task = GymTask(my_gym_env.make, my_gym_env.spec)
     envs = task.make(2)
@@ -129,7 +142,7 @@ def test_gym_envs_restore_keeps_the_episode_or_starts_it_again_and_the_time_limi
     assert envs.restore(0, snap) is None  # the episode under way: nothing to do
     other = task.make(1)  # another instance (a resumed run's) has never seen the token
     fresh = other.restore(0, snap)
-    assert fresh is not None and fresh.shape == first.shape
+    assert fresh is not None and np.array_equal(fresh, first)  # the episode again, from its seed
     assert other.restore(0, other.snapshot(0)) is None
     assert (task.horizon, task.obs_dim, task.rows, task.discrete) == (200, 2, 1, False)
     # the env's time limit at the task's horizon is a truncation (the drivers bootstrap there); one

@@ -21,7 +21,6 @@ way when it stopped (the learner and its replay buffer resume exactly).
 from __future__ import annotations
 
 import functools
-import secrets
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -153,8 +152,9 @@ class GymEnvs:
     (with ``violation`` and discrete actions for DQN).
 
     A snapshot holds a token of the copy's episode, not its state: restoring a snapshot of the
-    episode under way does nothing, and any other one (a resumed run in a new process) resets
-    the copy and returns its first observation."""
+    episode under way does nothing, and any other one (the run's first block, a resumed run in
+    a new process) resets the copy from the seed that episode began with and returns its first
+    observation, so a run is a function of its seed."""
 
     def __init__(self, task: GymTask, n: int, render: bool = False):
         if not (isinstance(n, int) and n >= 1):
@@ -187,9 +187,11 @@ class GymEnvs:
             raise ValueError(f"task {task.env_id!r}: the env has no time limit; give SafetySpec(horizon=...)")
         self._obs: list[Any] = [None] * n
         self._t = [0] * n  # steps since the copy's reset
-        # tokens of the episodes under way: a fresh nonce per instance, so no other process matches
-        self._nonce, self._count = secrets.randbelow(2**31) + 1, 0
-        self._tokens = np.zeros(n)
+        # tokens of the episodes under way: the reset seed and this instance's count of resets, so
+        # that a copy in another instance (the run's first block; a resumed process) restarts the
+        # episode from the same seed, and a run is a function of its seed
+        self._count = 0
+        self._tokens = np.full(n, -1.0)
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -206,7 +208,7 @@ class GymEnvs:
         obs, _ = self.envs[i].reset(seed=int(seed))
         self._obs[i], self._t[i] = obs, 0
         self._count += 1
-        self._tokens[i] = float(self._nonce * 2**20 + self._count % 2**20)
+        self._tokens[i] = float(int(seed) % 2**31 + (self._count % 2**21) * 2**31)  # (exact in float64)
         return self._flat(obs)
 
     def rows(self, i: int, u_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -277,12 +279,12 @@ class GymEnvs:
         return {"physics": self._tokens[i : i + 1].copy(), "xpos": np.zeros(0), "velocity": np.zeros(())}
 
     def restore(self, i: int, snap: dict[str, np.ndarray]) -> np.ndarray | None:
-        """None when copy i is in the snapshot's episode; otherwise the copy is reset (from a
-        seed of the token) and its first observation returned."""
+        """None when copy i is in the snapshot's episode; otherwise the copy is reset from the
+        seed that episode began with (the token's) and its first observation returned."""
         token = np.asarray(snap["physics"], np.float64).reshape(-1)
         if token.size == 1 and token[0] == self._tokens[i] and self._obs[i] is not None:
             return None
-        return self.reset(i, int(token[0]) % 2**31 if token.size else 0)
+        return self.reset(i, int(token[0]) % 2**31 if token.size == 1 and token[0] >= 0 else 0)
 
     def render(self, i: int) -> np.ndarray:
         frame = self.envs[i].render()
