@@ -33,6 +33,7 @@ import json
 import os
 import re
 import signal
+import sys
 import threading
 import time
 import zipfile
@@ -144,19 +145,43 @@ def make_task(algorithm: base.Algorithm, env: str, spec: str = "") -> Any:
     return build()
 
 
-def env_id(env: str | Callable[[], Any]) -> str:
-    """An env argument as a run stores it: an id or import path as given; a module-level function
-    as its import path."""
+def env_id(env: Any, argument: str = "env") -> str:
+    """An env (or spec) argument as a run stores it: an id or import path as given; a module-level
+    function, or a function or spec (a ``SafetySpec``) bound to a module-level name, as its
+    import path. ``argument`` names it in the error."""
     if isinstance(env, str):
         return env
     module, name = getattr(env, "__module__", None), getattr(env, "__qualname__", "")
-    if not callable(env) or module in (None, "__main__") or not name.isidentifier():
+    if callable(env) and module not in (None, "__main__") and name.isidentifier():
+        return f"{module}:{name}"
+    # an object bound to a module-level name: a spec (a SafetySpec), or a lambda given a name
+    bound = _module_level_name(env) if argument == "spec" or callable(env) else None
+    if bound:
+        return bound
+    if argument == "env" and type(env).__name__ == "SafetySpec":
         raise ValueError(
-            f"env must be an env id, an import path module:function, or a module-level function of an "
-            f"importable module (a run stores how to rebuild its task; a script's own functions are "
-            f"__main__'s: give 'script_module:function'), got {env!r}"
+            f"a SafetySpec is the spec= argument; env is the Gymnasium env it makes a task of, got env={env!r}"
         )
-    return f"{module}:{name}"
+    what = {"env": "an env id, an import path module:function", "spec": "an import path module:name"}[argument]
+    kind = "a lambda or a nested function" if callable(env) and not name.isidentifier() else type(env).__name__
+    raise ValueError(
+        f"{argument} must be {what}, or a module-level function or object of an importable module (a "
+        f"run stores how to rebuild its task, and {kind} has no import path; a script's own names are "
+        f"__main__'s: give 'script_module:name'), got {env!r}"
+    )
+
+
+def _module_level_name(obj: Any) -> str | None:
+    """``module:name`` of the one global of an imported module (not ``__main__``) bound to this
+    very object; None when there is none or more than one."""
+    found = {
+        f"{m}:{k}"
+        for m, mod in list(sys.modules.items())
+        if m != "__main__" and mod is not None
+        for k, v in list(getattr(mod, "__dict__", {}).items())
+        if v is obj and k.isidentifier() and not k.startswith("_")
+    }
+    return found.pop() if len(found) == 1 else None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -778,7 +803,7 @@ def train(
     progress: bool = True,
     tensorboard: bool = False,
     wandb: str = "",
-    spec: str | Callable[[], Any] = "",
+    spec: str | Callable[[], Any] | Any = "",
 ) -> Trained:
     """Train a registered algorithm (``"dqn"``, ``"ppo"``, ``"qlearning"``, …) in a run directory,
     as ``cbfrl train`` does.
@@ -791,11 +816,12 @@ def train(
     ``<algo>-<env>-<safety>-s<seed>``, ``module.function`` for a user's task); with
     ``resume``, a run already there continues after its last checkpoint (a finished one is
     returned as it is) instead of being refused. ``tensorboard``, ``wandb``: also log every row
-    as TensorBoard scalars (``<dir>/tensorboard``) or to that W&B project. ``spec``: the import
-    path of a :class:`~cbfrl.envs.gym_task.SafetySpec` (or a module-level function returning one),
-    which makes ``env`` any Gymnasium environment: a registered id, or a function building it."""
+    as TensorBoard scalars (``<dir>/tensorboard``) or to that W&B project. ``spec``: a
+    :class:`~cbfrl.envs.gym_task.SafetySpec` (or a function returning one) of a module, as its
+    import path or the object itself (stored as its path), which makes ``env`` any Gymnasium
+    environment: a registered id, or a function building it."""
     algo = _algorithm(algorithm)
-    env, spec = env_id(env), env_id(spec) if spec else ""
+    env, spec = env_id(env), env_id(spec, "spec") if spec else ""
     config = algo.config() if config is None else config
     name = _folder_name(name or run_name(algo, env, config, seed))
     run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every, (), tensorboard, wandb, spec)

@@ -187,7 +187,22 @@ def test_bad_gymnasium_tasks_are_named(tmp_path):
         _ = GymTask(my_gym_env.make, SafetySpec(rows=lambda x, u: (np.ones(3), np.ones(3)))).rows
     with pytest.raises(ValueError, match="r_high"):
         SafetySpec(r_low=1.0, r_high=0.0)
+    # a spec given as env is named as such; a lambda and an unbound object have no import path
+    with pytest.raises(ValueError, match="a SafetySpec is the spec= argument"):
+        train("ppo", my_gym_env.spec, "")
+    with pytest.raises(ValueError, match=r"^env must .* a lambda or a nested function has no import path"):
+        train("ppo", lambda: my_gym_env.make(), "my_gym_env:spec")
+    with pytest.raises(ValueError, match=r"^spec must .* SafetySpec has no import path"):
+        train("ppo", "my_gym_env:make", SafetySpec(rows=my_gym_env.rows))
     assert not any(tmp_path.iterdir())  # a refused start writes no run directory
+
+
+def test_a_spec_object_bound_to_a_module_level_name_trains_as_its_import_path(tmp_path):
+    """``spec=my_gym_env.spec`` (the object, not its path) is stored as ``my_gym_env:spec``."""
+    cfg = replace(PPO, variant="penalized", iterations=2, eval_every=1)
+    run = cbfrl.train("ppo", my_gym_env.make, cfg, spec=my_gym_env.spec, runs=tmp_path, progress=False)
+    saved = json.loads((run.dir / "config.json").read_text())
+    assert (saved["env"], saved["spec"]) == ("my_gym_env:make", "my_gym_env:spec") and len(run.rows) == 2
 
 
 def empty_spec() -> SafetySpec:
