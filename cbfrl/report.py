@@ -14,8 +14,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -127,14 +128,35 @@ def _cells(rs: list[RunData], last: int) -> tuple[list[str], str]:
         cells.append(f"{fmt.format(v.mean())} ± {fmt.format(v.std())}" if v.size else "n/a")
     done = sum(r.finished for r in rs)
     runs_cell = f"{len(rs)}" if done == len(rs) else f"{len(rs)} ({len(rs) - done} unfinished)"
+    repeated = repeated_seeds(rs)
+    if repeated:
+        runs_cell += f" (seed {', '.join(map(str, repeated))} repeated)"
     return cells, runs_cell
+
+
+def repeated_seeds(rs: list[RunData]) -> list[int]:
+    """The seeds that more than one of the runs have (their mean is not one over seeds)."""
+    seen = Counter(r.run.seed for r in rs)
+    return sorted(s for s, k in seen.items() if k > 1)
+
+
+def plot_name(env: str, taken: set[str]) -> str:
+    """``curves-<env>.png`` with every character but letters, digits, ``.``, ``_`` and ``-``
+    replaced by ``_`` (``dbl:make`` is a URL scheme to a markdown reader and no Windows file
+    name), numbered where two envs would share a name; the name is added to ``taken``."""
+    stem = "curves-" + re.sub(r"[^A-Za-z0-9._-]", "_", env)
+    name, k = f"{stem}.png", 2
+    while name in taken:
+        name, k = f"{stem}-{k}.png", k + 1
+    taken.add(name)
+    return name
 
 
 def summary_table(data: list[RunData], last: int = 3) -> Table:
     """The report's table for the terminal."""
     t = Table(title=f"mean ± std over seeds (NER, return: last {last} evaluations)")
     for name in ("algo", "env", "safety", "runs", *(c[0] for c in COLUMNS.values())):
-        t.add_column(name)
+        t.add_column(name, overflow="fold")  # a long env or config label wraps, never cut to "…"
     for g, rs in groups(data).items():
         cells, runs_cell = _cells(rs, last)
         t.add_row(g.algo, g.env, g.variant, runs_cell, *cells)
@@ -177,6 +199,17 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
         cells, runs_cell = _cells(rs, last)
         lines.append(f"| {g.algo} | {g.env} | {g.variant} | {runs_cell} | " + " | ".join(cells) + " |")
     lines.append("")
+    repeats = [
+        f"{g.algo} {g.env} {g.variant} (seed {', '.join(map(str, repeated_seeds(rs)))})"
+        for g, rs in by_group.items()
+        if repeated_seeds(rs)
+    ]
+    if repeats:
+        lines += [
+            "Seeds repeat within a row, whose mean ± std then counts a seed twice: " + "; ".join(repeats) + ".",
+            "",
+        ]
+    taken: set[str] = set()
     for env in sorted({g.env for g in by_group}):
         # blocks of a fixed number of steps share the x axis of steps; blocks of episodes (tabular
         # runs, whose steps differ between seeds) share the axis of training episodes
@@ -192,7 +225,7 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
                 y = np.array([[np.nan if row[key] is None else row[key] for row in r.rows[:n]] for r in rs])
                 curves[f"{g.algo} {g.variant}"] = (x, y)
             panels[label] = curves
-        name = f"curves-{env}.png"
+        name = plot_name(env, taken)
         plots.learning_curves(
             panels,
             out / name,

@@ -221,3 +221,21 @@ def test_messages_keep_their_square_brackets(registered, tmp_path, capsys, monke
     assert runs.main([*flags, "--name", "ok"]) == 2
     err = " ".join(capsys.readouterr().err.split())
     assert err == "cbfrl train: the rows function returned NaN at x [0.5]: A [[nan, 1.0]], b [1.0]"
+
+
+def test_report_flags_repeated_seeds_and_names_plots_as_files(registered, tmp_path, capsys):
+    """Two runs of one seed and config are not "seeds": the row says the seed repeats and the
+    report says what its mean counts; a plot's name holds no ":" (a URL scheme to a markdown
+    reader, no Windows file name), and two envs never share one."""
+    flags = ["random", "--env", "CartPole-v1", "--steps", "200", "--n-evals", "2", "--seed", "0"]
+    for name in ("a", "b"):
+        assert runs.main([*flags, "--runs", str(tmp_path / "runs"), "--name", name]) == 0
+    assert report.main([str(tmp_path / "runs")]) == 0
+    text = (tmp_path / "runs" / "report.md").read_text()
+    assert "| random | CartPole-v1 | uniform | 2 (seed 0 repeated) |" in text
+    assert "Seeds repeat within a row" in text and "(seed 0)" in text
+    assert "repeated" in capsys.readouterr().out  # (the terminal's table folds the cell)
+    taken: set[str] = set()
+    assert report.plot_name("dbl:make_discrete", taken) == "curves-dbl_make_discrete.png"
+    assert report.plot_name("dbl_make/discrete", taken) == "curves-dbl_make_discrete-2.png"
+    assert report.plot_name("CartPole-v1", taken) == "curves-CartPole-v1.png"
