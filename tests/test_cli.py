@@ -129,6 +129,18 @@ def test_help_texts_are_plain_and_complete(capsys):
             main(argv)
         text = capsys.readouterr().out
         assert "``" not in text and ":func:" not in text and ":class:" not in text, argv
+    import re
+
+    for algo in ("dqn", "ppo", "qlearning"):  # every flag has its help
+        with pytest.raises(SystemExit):
+            main(["train", algo, "--help"])
+        lines = [line.strip("│ ").strip() for line in capsys.readouterr().out.splitlines()]
+        for i, line in enumerate(lines):
+            if not re.match(r"--[a-z]", line):
+                continue
+            parts = re.split(r"\s{2,}", line, maxsplit=1)  # the flag and its metavar, then its help
+            text = parts[1] if len(parts) > 1 else lines[i + 1]
+            assert text and not text.startswith("(default"), f"cbfrl train {algo}: {parts[0]} has no help"
     with pytest.raises(SystemExit):
         main(["train", "dqn", "--help"])
     raw = capsys.readouterr().out

@@ -95,14 +95,23 @@ class Config:
     iterations: int = 50
     """Policy iterations (each n_steps × n_envs environment steps)."""
     n_envs: int = 8
+    """Environments stepped side by side; each iteration collects n_envs × n_steps transitions."""
     n_steps: int = 128
     """Rollout length per env and iteration."""
     epochs: int = 10
+    """Passes of Adam over each rollout (the policy's, Penalized-PO and the baselines; every
+    variant's value function)."""
     minibatches: int = 4
+    """Minibatches per pass (each n_envs × n_steps / minibatches transitions)."""
     lr: float = 3e-4
+    """Adam's step size for the networks."""
     gamma: float = 0.99
+    """Discount factor."""
     gae_lambda: float = 0.95
+    """λ of the generalised advantage estimates."""
     kl_target: float = 0.01
+    """Penalized-PO: the adaptive KL penalty doubles β above 1.5 × this mean KL per update and
+    halves it below this / 1.5."""
     kl_coef: float = 1.0
     """Initial β of the adaptive KL penalty."""
     kl_coef_min: float = 0.05
@@ -114,13 +123,19 @@ class Config:
     order one whatever the task's reward scale. The statistics move after each update, from its
     rollout, and live in the checkpoint."""
     value_coef: float = 0.5
+    """Weight of the value loss beside the policy's in one Adam step."""
     entropy_coef: float = 0.0
+    """Weight of the policy's entropy bonus (Penalized-PO and the PPO-step baselines)."""
     max_grad_norm: float = 0.5
+    """Adam's gradients are clipped to this global norm."""
     hidden: tuple[int, ...] = (64, 64)
+    """Hidden layers of the policy's mean and of the value function."""
     log_std_init: float = -0.5
+    """log σ of the Gaussian policy at the start (a learned parameter, one per input)."""
     eval_every: int = 5
     """Iterations between deterministic evaluations."""
     eval_episodes: int = 5
+    """Deterministic evaluation episodes after each block."""
     delta: float = 0.01
     """Projected-PO, Guided-PO, CPO, PCPO: the trust region δ of the policy step (a mean KL)."""
     cg_iters: int = 10
@@ -159,6 +174,7 @@ class Config:
     guide_hidden: tuple[int, ...] = (64, 64)
     """Guided-PO: hidden layers of the compensator φ."""
     guide_lr: float = 1e-3
+    """Guided-PO: Adam's step size for the compensator φ."""
     guide_epochs: int = 5
     """Guided-PO: Adam passes (of ``minibatches`` minibatches) over each rollout to fit φ."""
     guide_decay: float = 0.5
