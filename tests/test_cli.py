@@ -19,6 +19,7 @@ def test_reproduce_table1_tiny_budget_writes_record_curves_and_figure(tmp_path, 
     assert code == 0
     printed = capsys.readouterr().out
     assert "Table 1" in printed and "[0.938 ± 0.006]" in printed  # the paper's numbers beside ours
+    assert "ours [paper]" in printed  # the title says which the brackets are (no markup eats it)
     record = records.read_record(out / "record.json")
     assert record["config"]["agent"]["episodes"] == 30 and record["seeds"] == [0, 1]
     for case in ("(a)", "(b)", "(c)"):
