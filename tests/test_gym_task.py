@@ -253,3 +253,21 @@ def test_evaluation_episodes_run_side_by_side_each_counted_once(variant):
     np.testing.assert_allclose(out.eval.ret, lengths.mean())
     np.testing.assert_allclose(out.eval.cost, costs.mean())
     np.testing.assert_allclose(out.eval.violation_rate, costs.sum() / lengths.sum())
+
+
+def test_drawing_a_gymnasium_env_needs_no_window_and_prints_nothing():
+    """A task's frames are drawn off-screen: pygame is told there is no window nor sound device,
+    so SDL prints no "XDG_RUNTIME_DIR is invalid" on a machine without a session (as here)."""
+    code = (
+        "import numpy as np\n"
+        "from cbfrl.envs.gym_task import GymTask, SafetySpec\n"
+        "env = GymTask('CartPole-v1', SafetySpec(violation=lambda x: np.zeros(2))).build(render=True)\n"
+        "env.reset(seed=0)\n"
+        "print(env.render().shape)\n"
+        "env.close()\n"
+    )
+    drop = ("XDG_RUNTIME_DIR", "SDL_VIDEODRIVER", "SDL_AUDIODRIVER", "DISPLAY", "WAYLAND_DISPLAY")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "(400, 600, 3)" and "XDG_RUNTIME_DIR" not in out.stderr, out.stderr

@@ -21,6 +21,7 @@ way when it stopped (the learner and its replay buffer resume exactly).
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -86,6 +87,9 @@ class GymTask:
 
     def build(self, render: bool = False) -> gym.Env:
         """One fresh environment (an id's drawing frames with ``render``)."""
+        if render:  # frames drawn off-screen: pygame needs no window and no sound device
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+            os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
         if isinstance(self.env, str):
             try:
                 env = gym.make(self.env, render_mode="rgb_array") if render else gym.make(self.env)
