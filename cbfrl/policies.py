@@ -82,6 +82,25 @@ class Policy:
         out = _mlp(self.net, x)
         return out + _mlp(self.guide, x) if self.guide else out
 
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray | int, None]:
+        """Stable-Baselines3's call: ``(action, None)`` (no recurrent state), batched like
+        :meth:`__call__`. The policy is the trained one's deterministic part, so
+        ``deterministic=False`` is refused; the filter is not applied here (``SafetyFilter`` or
+        ``cbfrl eval`` put it between the policy and the env)."""
+        if not deterministic:
+            raise ValueError(
+                "a cbfrl Policy is deterministic (the mean input or the greedy action): use deterministic=True"
+            )
+        if state is not None:
+            raise ValueError("a cbfrl Policy has no recurrent state: pass state=None")
+        return self(observation), None
+
     def __call__(self, obs: np.ndarray) -> np.ndarray | int:
         """The action at ``obs`` ``(obs_dim,)`` (an int, or a float32 input) or at a batch ``(n, obs_dim)``."""
         s = self.scores(obs)

@@ -70,6 +70,14 @@ def test_policy_files_round_trip_and_bad_ones_are_named(tmp_path):
     hidden = np.maximum(x @ net[0]["w"], 0)
     expected = np.clip(hidden @ net[1]["w"] + 1 + x @ guide[0]["w"], -1, 1)
     np.testing.assert_allclose(q(obs), expected, rtol=1e-5)
+    # Stable-Baselines3's predict: (action, state), the same actions, one observation or a batch
+    action, state = q.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, q(obs))
+    assert state is None and np.array_equal(q.predict(obs[0])[0], q(obs[0]))
+    with pytest.raises(ValueError, match="deterministic"):
+        q.predict(obs, deterministic=False)
+    with pytest.raises(ValueError, match="recurrent state"):
+        q.predict(obs, state=np.zeros(1))
     # not a policy, a truncated one, a missing one
     np.savez(tmp_path / "other.npz", header=np.array('{"format": "something else"}'))
     with pytest.raises(ValueError, match="not a cbfrl policy"):
