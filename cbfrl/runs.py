@@ -37,7 +37,7 @@ import sys
 import threading
 import time
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple, get_args, get_type_hints
@@ -528,11 +528,22 @@ def _append_row(path: Path, row: dict) -> None:
         os.fsync(f.fileno())
 
 
-def execute(run: Run, *, resume: bool = False, console: Console | None = None, progress: bool = True) -> Path:
+def execute(
+    run: Run,
+    *,
+    resume: bool = False,
+    console: Console | None = None,
+    progress: bool = True,
+    callbacks: Sequence[Callable[[dict], bool | None]] = (),
+) -> Path:
     """Run (or, with ``resume``, continue) ``run`` in ``run.dir``; returns the directory.
 
     A fresh run refuses a directory that already holds one. A resumed run continues after its
-    last checkpoint, or from the start when it has none; a finished run is left as it is."""
+    last checkpoint, or from the start when it has none; a finished run is left as it is.
+    ``callbacks`` are called after every block with its metrics row, in order; one that returns
+    False stops the run there, checkpointed and resumable (Stable-Baselines3's rule)."""
+    if not all(callable(cb) for cb in callbacks):
+        raise TypeError(f"callbacks must be functions of a metrics row, got {list(callbacks)!r}")
     console = console or Console(stderr=True, markup=False)  # (paths and names print as they are)
     cache.one_thread_schedule()  # (counts only before the process's first computation)
     cache.enable()  # (a sweep's workers and Ray's start here)
@@ -591,13 +602,17 @@ def execute(run: Run, *, resume: bool = False, console: Console | None = None, p
             metrics_row = row(i, jax.device_get(out))
             _append_row(metrics_path, metrics_row)
             loggers.log(metrics_row)
-            if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys) or stop.requested:
+            halt = [cb(dict(metrics_row)) for cb in callbacks].count(False) > 0  # (every one is called)
+            if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys) or stop.requested or halt:
                 save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
                 _save_policy(run, prog.task, carry, metrics_row)
                 for old in _checkpoints(d)[:-2]:
                     old.unlink(missing_ok=True)
             rate = (metrics_row["step"] - first_step) / max(time.perf_counter() - start, 1e-9)
             bar.update(task_bar, completed=i + 1, last=_status(metrics_row, rate))
+            if halt and i + 1 < len(keys):
+                console.print(f"{d}: stopped by a callback after block {i + 1} of {len(keys)} (checkpointed)")
+                return d
             if stop.requested and i + 1 < len(keys):
                 raise Interrupted(
                     f"{d}: interrupted after block {i + 1} of {len(keys)} (checkpointed); "
@@ -804,6 +819,7 @@ def train(
     tensorboard: bool = False,
     wandb: str = "",
     spec: str | Callable[[], Any] | Any = "",
+    callbacks: Sequence[Callable[[dict], bool | None]] = (),
 ) -> Trained:
     """Train a registered algorithm (``"dqn"``, ``"ppo"``, ``"qlearning"``, …) in a run directory,
     as ``cbfrl train`` does.
@@ -819,13 +835,15 @@ def train(
     as TensorBoard scalars (``<dir>/tensorboard``) or to that W&B project. ``spec``: a
     :class:`~cbfrl.envs.gym_task.SafetySpec` (or a function returning one) of a module, as its
     import path or the object itself (stored as its path), which makes ``env`` any Gymnasium
-    environment: a registered id, or a function building it."""
+    environment: a registered id, or a function building it. ``callbacks``: functions called with
+    each block's metrics row; one returning False stops the run after that block, checkpointed
+    (``resume=True`` continues it)."""
     algo = _algorithm(algorithm)
     env, spec = env_id(env), env_id(spec, "spec") if spec else ""
     config = algo.config() if config is None else config
     name = _folder_name(name or run_name(algo, env, config, seed))
     run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every, (), tensorboard, wandb, spec)
-    d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress)
+    d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress, callbacks=callbacks)
     return Trained(d, read_rows(d / "metrics.jsonl"))
 
 

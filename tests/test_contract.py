@@ -239,3 +239,28 @@ def test_report_flags_repeated_seeds_and_names_plots_as_files(registered, tmp_pa
     assert report.plot_name("dbl:make_discrete", taken) == "curves-dbl_make_discrete.png"
     assert report.plot_name("dbl_make/discrete", taken) == "curves-dbl_make_discrete-2.png"
     assert report.plot_name("CartPole-v1", taken) == "curves-CartPole-v1.png"
+
+
+def test_a_callback_sees_every_row_and_can_stop_the_run_resumably(registered, tmp_path):
+    """``runs.train(..., callbacks=[...])``: each callback gets every block's row; one returning
+    False stops the run after that block, checkpointed and unfinished, and ``resume=True``
+    continues it to the same rows as a run never stopped."""
+    flags = dict(seed=0, progress=False)
+    cfg = RandomConfig(steps=200, n_evals=4)
+    seen, stop_at = [], 2
+
+    def watch(row):
+        seen.append(row["block"])
+
+    def stop(row):
+        return row["block"] + 1 < stop_at  # False after the second block
+
+    whole = runs.train("random", "CartPole-v1", cfg, runs=tmp_path / "whole", **flags)
+    cut = runs.train("random", "CartPole-v1", cfg, runs=tmp_path / "cut", callbacks=[watch, stop], **flags)
+    assert seen == [0, 1] and [r["block"] for r in cut.rows] == [0, 1]
+    assert not (cut.dir / "summary.json").exists() and list((cut.dir / "checkpoints").iterdir())
+    again = runs.train("random", "CartPole-v1", cfg, runs=tmp_path / "cut", resume=True, callbacks=[watch], **flags)
+    assert seen == [0, 1, 2, 3] and (again.dir / "summary.json").exists()
+    assert (again.dir / "metrics.jsonl").read_bytes() == (whole.dir / "metrics.jsonl").read_bytes()
+    with pytest.raises(TypeError, match="callbacks"):
+        runs.train("random", "CartPole-v1", cfg, runs=tmp_path / "bad", callbacks=[1], **flags)
