@@ -909,13 +909,13 @@ def _check_budget_flags(algo: str, flags: list[str]) -> None:
     budget = ALGORITHMS[algo].budget
     if not budget or budget == "total_steps":
         return
-    own = {"--" + f.name.replace("_", "-") for f in fields(ALGORITHMS[algo].config)}
-    asked = next((f.split("=")[0] for f in flags if f.split("=")[0] in set(_STEP_BUDGET_FLAGS) - own), None)
+    its_flags = {"--" + f.name.replace("_", "-") for f in fields(ALGORITHMS[algo].config)}
+    foreign = set(_STEP_BUDGET_FLAGS) - its_flags
+    asked = next((f.split("=")[0] for f in flags if f.split("=")[0] in foreign), None)
     if asked:
-        own = "--" + budget.replace("_", "-")
         batch = getattr(ALGORITHMS[algo].config(), "batch", None)
         per = f" of n_envs × n_steps environment steps each ({batch} by default)" if batch else ""
-        raise ValueError(f"{algo} has no {asked}: its budget is {own}{per}")
+        raise ValueError(f"{algo} has no {asked}: its budget is --{budget.replace('_', '-')}{per}")
 
 
 def main(argv: list[str]) -> int:
