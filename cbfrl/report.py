@@ -199,11 +199,8 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
         cells, runs_cell = _cells(rs, last)
         lines.append(f"| {g.algo} | {g.env} | {g.variant} | {runs_cell} | " + " | ".join(cells) + " |")
     lines.append("")
-    repeats = [
-        f"{g.algo} {g.env} {g.variant} (seed {', '.join(map(str, repeated_seeds(rs)))})"
-        for g, rs in by_group.items()
-        if repeated_seeds(rs)
-    ]
+    repeated = {g: repeated_seeds(rs) for g, rs in by_group.items()}
+    repeats = [f"{g.algo} {g.env} {g.variant} (seed {', '.join(map(str, r))})" for g, r in repeated.items() if r]
     if repeats:
         lines += [
             "Seeds repeat within a row, whose mean ± std then counts a seed twice: " + "; ".join(repeats) + ".",

@@ -528,6 +528,24 @@ def test_a_stalled_helper_is_taken_over_and_the_points_are_the_same():
     np.testing.assert_array_equal(np.asarray(jitted)[alone.feasible], alone.u[alone.feasible])
 
 
+def _fake_compiles(monkeypatch) -> list[list[str]]:
+    """The kernel's compiles recorded instead of run (each writes an empty library); other
+    commands (the compiler's version, its macros) run as they are. Returns the recorded commands."""
+    import subprocess
+
+    run, commands = subprocess.run, []
+
+    def record(cmd, *args, **kwargs):
+        if "-o" not in cmd:
+            return run(cmd, *args, **kwargs)
+        commands.append(cmd)
+        open(cmd[cmd.index("-o") + 1], "wb").close()
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(_native.subprocess, "run", record)
+    return commands
+
+
 def test_kernel_compiled_for_the_host_instruction_set(tmp_path, monkeypatch):
     """x86-64-v3 exactly where the compiler finds all of it on the host; the flag is part of the
     library's key (a machine without the instructions builds its own), and no build fuses a
@@ -543,16 +561,7 @@ def test_kernel_compiled_for_the_host_instruction_set(tmp_path, monkeypatch):
     defined = {line.split()[1] for line in probe.stdout.splitlines() if line.startswith("#define ")}
     assert _native.host_has_v3(cxx) == (probe.returncode == 0 and {"__AVX2__", "__FMA__", "__BMI2__"} <= defined)
     monkeypatch.setenv("CBFRL_CACHE_DIR", str(tmp_path))
-    run, commands, compiles = subprocess.run, [], {}
-
-    def record(cmd, *args, **kwargs):  # a compile is recorded and an empty library written
-        if "-o" not in cmd:
-            return run(cmd, *args, **kwargs)
-        commands.append(cmd)
-        open(cmd[cmd.index("-o") + 1], "wb").close()
-        return subprocess.CompletedProcess(cmd, 0, "", "")
-
-    monkeypatch.setattr(_native.subprocess, "run", record)
+    commands, compiles = _fake_compiles(monkeypatch), {}
     for has in (True, False):
         monkeypatch.setattr(_native, "host_has_v3", lambda cxx, has=has: has)
         compiles[has] = (_native.build(), commands[-1])
@@ -568,19 +577,9 @@ def test_one_kernel_build_serves_every_virtual_environment(tmp_path, monkeypatch
     if PATHS == ["jax"]:
         pytest.skip("no C++ compiler here")
     import shutil
-    import subprocess
 
     monkeypatch.setenv("CBFRL_CACHE_DIR", str(tmp_path / "cache"))
-    run, compiles = subprocess.run, []
-
-    def record(cmd, *args, **kwargs):  # a compile is recorded and an empty library written
-        if "-o" not in cmd:
-            return run(cmd, *args, **kwargs)
-        compiles.append(cmd)
-        open(cmd[cmd.index("-o") + 1], "wb").close()
-        return subprocess.CompletedProcess(cmd, 0, "", "")
-
-    monkeypatch.setattr(_native.subprocess, "run", record)
+    compiles = _fake_compiles(monkeypatch)
     first = _native.build()
     other = tmp_path / "other-venv" / "include"
     shutil.copytree(jax.ffi.include_dir(), other)
