@@ -168,7 +168,7 @@ def _project(u_hat, A, b, lo, hi, *, boxed: bool, native: bool = True) -> Projec
         return jnp.broadcast_to(x.astype(dtype), (*batch, *tail)).reshape(flat, *tail)
 
     u_hat, A, b, lo, hi = spread(u_hat, (d,)), spread(A, (m, d)), spread(b, (m,)), spread(lo, (d,)), spread(hi, (d,))
-    out = _project_flat(u_hat, A, b, lo, hi, boxed, native)
+    out = _project_differentiable(u_hat, A, b, lo, hi, boxed, native)
     # what _check_inputs refuses, where a traced input could not be inspected: such a problem
     # says so (u NaN, not feasible) instead of returning a point (it never is one on concrete input)
     bad = jnp.any(~jnp.isfinite(u_hat), axis=-1) | jnp.any(~jnp.isfinite(A), axis=(-2, -1))
@@ -182,6 +182,74 @@ def _project(u_hat, A, b, lo, hi, *, boxed: bool, native: bool = True) -> Projec
         feasible=(out.feasible & ~bad).reshape(batch),
         active=(out.active & ~bad[:, None]).reshape(*batch, m),
     )
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(5, 6))
+def _project_differentiable(u_hat, A, b, lo, hi, boxed, native) -> Projection:
+    """:func:`_project_flat` with its derivative from the KKT system at the solution's active set
+    (the solvers' loops and the FFI call have none of their own; see :func:`_project_jvp`)."""
+    return _project_flat(u_hat, A, b, lo, hi, boxed, native)
+
+
+@_project_differentiable.defjvp
+def _project_jvp(boxed, native, primals, tangents):
+    """The derivative of ``u*(û, A, b, lo, hi)`` on a flat batch, from the KKT system.
+
+    At a solution whose active set is locally fixed, u* is the projection onto an affine set: the
+    coordinates C at a bound (u_C = lo_C or hi_C) and, on the free ones F, the active rows S,
+    ``G u_F = b_S − A_{S,C} u_C`` with ``G = A_{S,F}``. Stationarity ``û_F − u_F = Gᵀλ`` and
+    ``G u_F = h`` differentiated give, with G⁺ the pseudo-inverse and ``P = I − G⁺G``,
+
+        du_C = dlo_C or dhi_C,
+        du_F = P (dû_F − dGᵀλ) + G⁺ (db_S − dA_S u − A_{S,C} du_C),   λ = G⁺ᵀ (û_F − u_F),
+
+    the derivative wherever the active set is strictly complementary with independent active
+    rows. Elsewhere u* is not differentiable, and this is one of its one-sided derivatives: a
+    constraint that holds with equality counts as active whatever its multiplier, and dependent
+    active rows take G⁺'s least-norm multipliers. Where the set is empty the least-violation
+    point's tangent is zero (it is not differentiated). ``correction`` and ``violation`` get the
+    tangents of their formulas at u*.
+    """
+    u_hat, A, b, lo, hi = primals
+    du_hat, dA, db, dlo, dhi = tangents
+    out = _project_flat(u_hat, A, b, lo, hi, boxed, native)
+    u, feasible = out.u, out.feasible
+    tol = _tolerance(jnp.concatenate([u, lo, hi], axis=1).T)[:, None]  # (B, 1)
+    at_lo = jnp.isfinite(lo) & (u <= lo + tol * (1 + jnp.abs(lo)))
+    at_hi = ~at_lo & jnp.isfinite(hi) & (u >= hi - tol * (1 + jnp.abs(hi)))
+    free = ~(at_lo | at_hi)
+    du_fixed = jnp.where(at_lo, dlo, jnp.where(at_hi, dhi, 0))
+    if A.shape[1]:
+        active = out.active  # (B, m): the rows that hold with equality at u
+        G = jnp.where(active[:, :, None] & free[:, None, :], A, 0)  # (B, m, d)
+        dG = jnp.where(active[:, :, None] & free[:, None, :], dA, 0)
+        G_pinv = jnp.linalg.pinv(G)  # (B, d, m)
+        lam = jnp.einsum("bdm,bd->bm", G_pinv, jnp.where(free, u_hat - u, 0))
+        w = jnp.where(free, du_hat - jnp.einsum("bmd,bm->bd", dG, lam), 0)
+        q = db - jnp.einsum("bmd,bd->bm", dA, u) - jnp.einsum("bmd,bd->bm", A, du_fixed)
+        q = jnp.where(active, q, 0)
+        pw = w - jnp.einsum("bdm,bmk,bk->bd", G_pinv, G, w)
+        du_free = pw + jnp.einsum("bdm,bm->bd", G_pinv, q)
+        residual = jnp.einsum("bmd,bd->bm", A, u) - b
+        d_residual = jnp.einsum("bmd,bd->bm", dA, u) - db
+    else:
+        du_free = du_hat
+    du = jnp.where(free, du_free, du_fixed)
+    du = jnp.where(feasible[:, None], du, 0)
+    diff = u - u_hat
+    correction = out.correction
+    d_correction = jnp.sum(diff * (du - du_hat), axis=1) / jnp.where(correction > 0, correction, 1)
+    d_correction = jnp.where(correction > 0, d_correction, 0)
+    if A.shape[1]:
+        # the violation max_j (A u − b)_j⁺ moves with its worst row (0 on a feasible problem)
+        d_residual = d_residual + jnp.einsum("bmd,bd->bm", A, du)
+        worst = jnp.argmax(residual, axis=1)
+        d_violation = jnp.take_along_axis(d_residual, worst[:, None], axis=1)[:, 0]
+        d_violation = jnp.where(feasible | (out.violation <= 0), 0, d_violation)
+    else:
+        d_violation = jnp.zeros_like(correction)
+    zero = lambda x: np.zeros(x.shape, jax.dtypes.float0)  # noqa: E731  (bool outputs)
+    return out, Projection(du, d_correction, d_violation, zero(out.feasible), zero(out.active))
 
 
 # DAQP reads bounds beyond this magnitude as absent.
