@@ -477,6 +477,51 @@ def _status(row_: dict, steps_per_s: float) -> str:
     return f"step {row_['step']}  {steps_per_s:,.0f} steps/s  return {ret}  cost {row_['cost']}  SPI {spi}"
 
 
+PLAIN_EVERY = 10.0
+"""Seconds between the progress lines of a run whose console is not a terminal (a log file)."""
+
+
+class _PlainProgress:
+    """A run's progress as plain lines, for a console that is not a terminal (where a bar prints
+    nothing until it ends): a line after every block, and while a block runs (one jitted call or
+    a host loop, which report nothing until they return) a line every :data:`PLAIN_EVERY` seconds
+    with its time so far against the last block's."""
+
+    def __init__(self, console: Console, name: str, blocks: int, enabled: bool):
+        self.console, self.name, self.blocks, self.enabled = console, name, blocks, enabled
+        self.block, self.since, self.last_took = 0, time.perf_counter(), None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def __enter__(self):
+        if self.enabled:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        return False
+
+    def _print(self, line: str) -> None:
+        self.console.print(line, soft_wrap=True, markup=False, highlight=False)
+
+    def block_started(self, i: int) -> None:
+        self.block, self.since = i, time.perf_counter()
+
+    def block_done(self, i: int, status: str) -> None:
+        self.last_took = time.perf_counter() - self.since
+        if self.enabled:
+            self._print(f"{self.name}: block {i + 1}/{self.blocks} done in {self.last_took:.0f} s, {status}")
+
+    def _beat(self) -> None:
+        while not self._stop.wait(PLAIN_EVERY):
+            so_far = time.perf_counter() - self.since
+            of = "compiling first" if self.last_took is None else f"the last took {self.last_took:.0f} s"
+            self._print(f"{self.name}: block {self.block + 1}/{self.blocks} running for {so_far:.0f} s ({of})")
+
+
 class Interrupted(Exception):
     """A run stopped by Ctrl-C after its current block was checkpointed."""
 
@@ -587,10 +632,12 @@ def execute(
     columns = (TextColumn("{task.description}", markup=False), BarColumn())
     columns += (TextColumn("{task.completed}/{task.total} blocks"), TextColumn("{task.fields[last]}", markup=False))
     columns += (TimeElapsedColumn(), TimeRemainingColumn())
+    plain = progress and not console.is_terminal  # (a log file: lines instead of a bar)
     with (
         _StopOnInterrupt() as stop,
-        Progress(*columns, console=console, disable=not progress, transient=True) as bar,
+        Progress(*columns, console=console, disable=not progress or plain, transient=True) as bar,
         contextlib.closing(loggers),
+        _PlainProgress(console, f"{run.algo} {run.variant} {run.env} seed {run.seed}", len(keys), plain) as lines,
     ):
         # the first block of a process compiles its programs before it runs (seconds to a minute)
         task_bar = bar.add_task(
@@ -598,6 +645,7 @@ def execute(
         )
         bar.update(task_bar, completed=done)
         for i in range(done, len(keys)):
+            lines.block_started(i)
             carry, out = prog.block(carry, keys[i])
             metrics_row = row(i, jax.device_get(out))
             _append_row(metrics_path, metrics_row)
@@ -610,6 +658,7 @@ def execute(
                     old.unlink(missing_ok=True)
             rate = (metrics_row["step"] - first_step) / max(time.perf_counter() - start, 1e-9)
             bar.update(task_bar, completed=i + 1, last=_status(metrics_row, rate))
+            lines.block_done(i, _status(metrics_row, rate))
             if halt and i + 1 < len(keys):
                 console.print(f"{d}: stopped by a callback after block {i + 1} of {len(keys)} (checkpointed)")
                 return d

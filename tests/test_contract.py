@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple
 
@@ -264,3 +265,19 @@ def test_a_callback_sees_every_row_and_can_stop_the_run_resumably(registered, tm
     assert (again.dir / "metrics.jsonl").read_bytes() == (whole.dir / "metrics.jsonl").read_bytes()
     with pytest.raises(TypeError, match="callbacks"):
         runs.train("random", "CartPole-v1", cfg, runs=tmp_path / "bad", callbacks=[1], **flags)
+
+
+def test_a_run_logged_to_a_file_prints_plain_progress_lines(registered, tmp_path, capsys, monkeypatch):
+    """Where the console is not a terminal (``cbfrl train … > log 2>&1``) a bar prints nothing
+    until it ends: the run prints a line after every block and, while a block runs, one every
+    ``PLAIN_EVERY`` seconds."""
+    monkeypatch.setattr(runs, "PLAIN_EVERY", 0.05)
+    flags = dict(seed=0, runs=tmp_path / "runs", callbacks=[lambda row: time.sleep(0.3)])
+    runs.train("random", "CartPole-v1", RandomConfig(steps=200, n_evals=3), **flags)
+    lines = capsys.readouterr().err.splitlines()
+    done = [line for line in lines if " done in " in line]
+    assert [line.split(": block ")[1].split(" ")[0] for line in done] == ["1/3", "2/3", "3/3"]
+    assert all("steps/s" in line and "return" in line for line in done)
+    running = [line for line in lines if "running for" in line]
+    assert len(running) >= 3 and all(line.startswith("random uniform CartPole-v1 seed 0: block ") for line in running)
+    assert not any("━" in line for line in lines)  # no bar
