@@ -322,7 +322,8 @@ def row(i: int, b: base.Block) -> dict:
         "correction_rate": int(s.corrections) / max(int(s.steps), 1),
         "infeasible": int(s.infeasible),
     }
-    return out | {f"safety/{name}": float(v) for name, v in (b.extra._asdict() if b.extra else {}).items()}
+    out |= {f"safety/{name}": float(v) for name, v in (b.extra._asdict() if b.extra else {}).items()}
+    return out | {f"loss/{name}": float(v) for name, v in (b.losses._asdict() if b.losses else {}).items()}
 
 
 @functools.cache
@@ -454,8 +455,12 @@ class _Loggers:
             config = {"algo": run.algo, "env": run.env, "seed": run.seed, **asdict(run.config)}
             self.wandb = wandb.init(project=run.wandb, name=run.dir.name, id=run_id, resume="allow", config=config)
 
-    def log(self, row_: dict) -> None:
+    def log(self, row_: dict, fps: float | None = None) -> None:
+        """The row's numeric columns and, where given, the env steps per second of this session
+        (``time/fps``: not in ``metrics.jsonl``, which is a function of the seed alone)."""
         scalars = {k: v for k, v in row_.items() if isinstance(v, int | float) and k not in ("block", "step")}
+        if fps is not None:
+            scalars["time/fps"] = fps
         if self.tb is not None:
             for name, value in scalars.items():
                 self.tb.add_scalar(name, value, row_["step"])
@@ -649,14 +654,14 @@ def execute(
             carry, out = prog.block(carry, keys[i])
             metrics_row = row(i, jax.device_get(out))
             _append_row(metrics_path, metrics_row)
-            loggers.log(metrics_row)
+            rate = (metrics_row["step"] - first_step) / max(time.perf_counter() - start, 1e-9)
+            loggers.log(metrics_row, fps=rate)
             halt = [cb(dict(metrics_row)) for cb in callbacks].count(False) > 0  # (every one is called)
             if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys) or stop.requested or halt:
                 save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
                 _save_policy(run, prog.task, carry, metrics_row)
                 for old in _checkpoints(d)[:-2]:
                     old.unlink(missing_ok=True)
-            rate = (metrics_row["step"] - first_step) / max(time.perf_counter() - start, 1e-9)
             bar.update(task_bar, completed=i + 1, last=_status(metrics_row, rate))
             lines.block_done(i, _status(metrics_row, rate))
             if halt and i + 1 < len(keys):

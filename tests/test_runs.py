@@ -12,7 +12,7 @@ import pytest
 
 from cbfrl import report, runs, sweep
 from cbfrl.__main__ import main
-from cbfrl.algos import ppo, qlearning
+from cbfrl.algos import dqn, ppo, qlearning
 from tests.processes import interrupt_after_rows, kill_after_rows
 
 # a small DQN run: 12 blocks of 500 steps, a few seconds after compilation
@@ -310,6 +310,8 @@ def test_rows_are_logged_to_tensorboard_and_wandb(tmp_path, monkeypatch):
     assert [step for step, _ in scalars["ner"]] == [r["step"] for r in rows]
     np.testing.assert_allclose([v for _, v in scalars["eval_return"]], [r["eval_return"] for r in rows], rtol=1e-6)
     assert "block" not in scalars and "cost" in scalars
+    fps = [v for _, v in scalars["time/fps"]]  # (the session's speed: TensorBoard's, not the record's)
+    assert len(fps) == len(rows) and min(fps) > 0 and not any("time/" in k for k in rows[0])
     assert calls[0][0] == "init" and calls[0][1]["project"] == "cbfrl-tests" and calls[0][1]["resume"] == "allow"
     assert calls[0][1]["config"]["episodes"] == 60
     logged = [c for c in calls if c[0] == "log"]
@@ -327,3 +329,21 @@ def test_the_progress_line_shows_speed_return_cost_and_spi():
     line = runs._status({"step": 5000, "eval_return": 123.456, "cost": 7, "spi": 95.25}, 1234.5)
     assert line == "step 5000  1,234 steps/s  return 123.5  cost 7  SPI 95.2"
     assert "SPI n/a" in runs._status({"step": 1, "eval_return": 0.0, "cost": 0, "spi": None}, 1.0)
+
+
+def test_ppo_and_dqn_rows_hold_their_training_losses(tmp_path):
+    """Each block's row holds the algorithm's losses (``loss/<name>``, means over its updates)
+    beside the KL and the safety counters, on both PPO drivers' path and DQN's; TensorBoard and
+    W&B log every numeric column, these included."""
+    p = runs.execute(_pporun(tmp_path), progress=False)
+    rows = runs.read_rows(p / "metrics.jsonl")
+    for r in rows:
+        assert {"loss/policy", "loss/value", "loss/entropy", "safety/kl", "cost", "spi"} <= set(r)
+        assert r["loss/value"] > 0 and np.isfinite(r["loss/policy"])
+    # the entropy of a diagonal Gaussian, Σ (log σ + ½ log 2πe), one input, near its start
+    log_std = np.asarray(ppo.Config().log_std_init)
+    assert rows[0]["loss/entropy"] == pytest.approx(float(log_std + 0.5 * np.log(2 * np.pi * np.e)), abs=0.05)
+    cfg = dqn.Config(total_steps=600, eval_every=300, learning_starts=100, buffer_size=500, eval_episodes=1)
+    d = runs.execute(runs.Run("dqn", "CartPole-v1", 0, cfg, tmp_path / "d"), progress=False)
+    rows = runs.read_rows(d / "metrics.jsonl")
+    assert all(r["loss/td"] > 0 for r in rows) and "safety/kl" not in rows[0]

@@ -68,6 +68,9 @@ class Block(NamedTuple):
     extra: Any = ()
     """The algorithm's own scalars, a NamedTuple (e.g. the policy step's invariants), recorded in a
     run's metrics as ``safety/<field>``; ``()`` when it has none."""
+    losses: Any = ()
+    """The block's training losses, a NamedTuple of scalars (means over its updates), recorded as
+    ``loss/<field>``; ``()`` when it has none."""
 
 
 def zero_safety() -> SafetyStats:

@@ -322,6 +322,19 @@ def random_pairs(key: Array, n: int, shape: tuple[int, ...]) -> Array:
     return jnp.stack([first, second], axis=-1)
 
 
+class Losses(NamedTuple):
+    """Both drivers' ``Block.losses`` (a run's metrics record ``loss/td``)."""
+
+    td: Array
+    """The mean Huber TD loss of the block's gradient steps, each before its step (0 before
+    learning starts)."""
+
+
+def block_losses(loss_sum: Array, updates: Array) -> Losses:
+    """``Losses`` from the sum of the block's TD losses over ``updates`` gradient steps."""
+    return Losses(loss_sum / jnp.maximum(updates, 1))
+
+
 def loss_fn(params, y: Array, batch: Transition) -> Array:
     """Huber loss of every member's Q(s, a) against the shared target y, summed over members."""
     q = nets.ensemble(params, batch.obs)  # [n_q, B, A]
@@ -456,22 +469,22 @@ def block(
         idx = (bits % jnp.maximum(c.size, 1).astype(bits.dtype)).astype(jnp.int32)
         batch = jax.tree.map(lambda x: x[idx], c.buffer)
         y = lax.stop_gradient(td_target(config, c.params, c.target, batch, pair))
-        grads = jax.grad(loss_fn)(c.params, y, batch)
+        loss, grads = jax.value_and_grad(loss_fn)(c.params, y, batch)
         updates, opt_state = jax.vmap(optimizer.update)(grads, c.opt_state, c.params)
         learn = c.step >= config.learning_starts
         params = jax.tree.map(lambda p, u: jnp.where(learn, p + u, p), c.params, updates)
         opt_state = jax.tree.map(lambda new, old: jnp.where(learn, new, old), opt_state, c.opt_state)
-        return c._replace(params=params, opt_state=opt_state), None
+        return c._replace(params=params, opt_state=opt_state), (jnp.where(learn, loss, 0.0), learn)
 
-    def iteration(cs: tuple[_Carry, base.SafetyStats], xs) -> tuple[tuple[_Carry, base.SafetyStats], None]:
+    def iteration(cs: tuple[_Carry, base.SafetyStats], xs) -> tuple[tuple[_Carry, base.SafetyStats], tuple]:
         u, resets, bits, pairs = xs
         before = cs[0].step
         (c, s), _ = lax.scan(env_step, cs, (u, resets))
-        c, _ = lax.scan(update, c, (bits, pairs))
+        c, (loss, learned) = lax.scan(update, c, (bits, pairs))
         # hard target sync whenever a multiple of target_update was crossed
         sync = (c.step // config.target_update) > (before // config.target_update)
         target = jax.tree.map(lambda t, p: jnp.where(sync, p, t), c.target, c.params)
-        return (c._replace(target=target), s), None
+        return (c._replace(target=target), s), (jnp.sum(loss), jnp.sum(learned))
 
     # Every random draw of the block happens here, once, outside the loops. On CPU each draw site
     # compiles to its own kernels (threefry is a loop), so drawing inside the loops' bodies made
@@ -489,12 +502,13 @@ def block(
         pairs = random_pairs(k_pair, config.ensemble, phase)
     else:  # unused: no draw site to compile
         pairs = jnp.zeros((*phase, 2), jnp.int32)
-    (c, stats), _ = lax.scan(iteration, (c, base.zero_safety()), (u, resets, bits, pairs))
+    (c, stats), (loss, learned) = lax.scan(iteration, (c, base.zero_safety()), (u, resets, bits, pairs))
     stats = stats._replace(steps=jnp.asarray(config.eval_every, jnp.int32))
     ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)
     ner = metrics.ner_affine(ret, task.r_low, task.r_high)
     # an episode ends at its violation: the cost per episode is the violation rate
-    return c, base.Block(base.EvalStats(c.step, ner, ret, violation_rate, violation_rate), stats)
+    evaluation = base.EvalStats(c.step, ner, ret, violation_rate, violation_rate)
+    return c, base.Block(evaluation, stats, (), block_losses(jnp.sum(loss), jnp.sum(learned)))
 
 
 def block_keys(config: Config, key: Array) -> Array:

@@ -122,12 +122,12 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
             params, opt_state = c
             batch, pair = xs
             y = lax.stop_gradient(dqn.td_target(config, params, target, batch, pair))
-            grads = jax.grad(dqn.loss_fn)(params, y, batch)
+            loss, grads = jax.value_and_grad(dqn.loss_fn)(params, y, batch)
             updates, opt_state = jax.vmap(optimizer.update)(grads, opt_state, params)
-            return (jax.tree.map(lambda p, u: p + u, params, updates), opt_state), None
+            return (jax.tree.map(lambda p, u: p + u, params, updates), opt_state), loss
 
-        (params, opt_state), _ = lax.scan(one, (params, opt_state), (batch, pairs))
-        return params, opt_state
+        (params, opt_state), loss = lax.scan(one, (params, opt_state), (batch, pairs))
+        return params, opt_state, jnp.sum(loss)
 
     def safe_set(e: GymEnvs) -> tuple[np.ndarray, np.ndarray]:
         if not config.safe:
@@ -179,6 +179,7 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
         stats = dict(episodes=0, return_sum=0.0, cost=0, corrections=0, infeasible=0, spi_sum=0, spi_windows=0)
         safe, v = safe_set(env)
         q_params = q0(params)
+        loss_sum, updates = 0.0, 0
         for _ in range(config.eval_every // config.train_freq):
             before = step
             for _ in range(config.train_freq):
@@ -215,7 +216,8 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
             pair = pairs(rng)
             if step >= config.learning_starts:
                 batch = dqn.Transition(*(buf[idx] for buf in buffer))
-                params, opt_state = update(params, target, opt_state, batch, pair)
+                params, opt_state, loss = update(params, target, opt_state, batch, pair)
+                loss_sum, updates = loss_sum + loss, updates + config.gradient_steps
                 q_params = q0(params)
             if step // config.target_update > before // config.target_update:
                 target = params
@@ -237,7 +239,8 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
         evaluation = base.EvalStats(*map(np.asarray, (step, ner, mean_ret, violation_rate, violation_rate)))
         counters = {name: np.asarray(value) for name, value in stats.items()}
         safety = base.SafetyStats(steps=np.asarray(config.eval_every), **counters)
-        return carry, base.Block(evaluation, safety)
+        losses = jax.tree.map(np.asarray, dqn.block_losses(jnp.asarray(loss_sum), jnp.asarray(updates)))
+        return carry, base.Block(evaluation, safety, (), losses)
 
     return block
 

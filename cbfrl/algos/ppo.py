@@ -518,6 +518,12 @@ class StepStats(NamedTuple):
     row_a_max: Array | float = 0.0
     row_b_max: Array | float = 0.0
     """The largest |A_jk| and |b_j| of the CBF rows the rollout recorded (0 without rows)."""
+    policy_loss: Array | float = 0.0
+    value_loss: Array | float = 0.0
+    entropy: Array | float = 0.0
+    """The update's losses on its rollout, at the parameters after it: PPO's clipped-free
+    surrogate ``−E[r_θ Â]`` (Â normalised), the value loss ``E[(V − R)²]`` and the policy's
+    entropy (the quantities SB3 logs as train/policy_gradient_loss, value_loss, entropy)."""
 
 
 class StepSummary(NamedTuple):
@@ -549,6 +555,20 @@ class StepSummary(NamedTuple):
     row_a_max: Array
     row_b_max: Array
     """The largest |A_jk| and |b_j| of the CBF rows the block's rollouts recorded."""
+
+
+class Losses(NamedTuple):
+    """Both drivers' ``Block.losses``: the means over a block's updates (a run's metrics record
+    each field as ``loss/<name>``)."""
+
+    policy: Array
+    value: Array
+    entropy: Array
+
+
+def block_losses(steps: StepStats) -> Losses:
+    """The means of a block's ``[I]`` updates' losses."""
+    return Losses(jnp.mean(steps.policy_loss), jnp.mean(steps.value_loss), jnp.mean(steps.entropy))
 
 
 def step_summary(steps: StepStats, kl_coef: Array) -> StepSummary:
@@ -809,16 +829,20 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
     batch = Batch(ro.obs, ro.action, ro.logp, ro.mean, adv, returns)
     flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), batch)
 
-    def loss_fn(params: Params, mb: Batch, beta):
+    def parts(params: Params, mb: Batch):
         mean = _policy(params, c.normalizer, mb.obs)
         ratio = jnp.exp(log_prob(mean, params.log_std, mb.action) - mb.logp)
         ad = (mb.adv - mb.adv.mean()) / (mb.adv.std() + 1e-8)
         kl = jnp.mean(gaussian_kl(mb.mean, c.params.log_std, mean, params.log_std))
         entropy = jnp.sum(params.log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
         v_loss = jnp.mean((_value(params, c.normalizer, mb.obs) - mb.returns) ** 2)
+        return -jnp.mean(ratio * ad), v_loss, kl, entropy
+
+    def loss_fn(params: Params, mb: Batch, beta):
+        surrogate, v_loss, kl, entropy = parts(params, mb)
         if not config.ppo_step:  # the policy moves by the projected step below; Adam fits V
             return config.value_coef * v_loss
-        return -jnp.mean(ratio * ad) + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
+        return surrogate + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
 
     def epoch(carry, k):
         perm = jax.random.permutation(k, n).reshape(config.minibatches, -1)
@@ -882,7 +906,9 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
         return_stats,
         return_acc,
     )
-    return learner, step._replace(kl=kl, **rows)
+    surrogate, v_loss, _, entropy = parts(params, flat)
+    losses = {"policy_loss": surrogate, "value_loss": v_loss, "entropy": entropy}
+    return learner, step._replace(kl=kl, **rows, **losses)
 
 
 def block_keys(config: Config, key: Array) -> Array:

@@ -240,8 +240,9 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
         counters = {name: np.asarray(v) for name, v in totals.items()}
         steps_done = np.asarray(config.eval_every * config.batch)
         safety_stats = base.SafetyStats(steps=steps_done, cost=np.asarray(cost), **counters)
-        summary = ppo.step_summary(stack(steps), c.learner.kl_coef)
-        return c, base.Block(evaluation, safety_stats, jax.tree.map(np.asarray, summary))
+        stacked = stack(steps)
+        summary, losses = ppo.step_summary(stacked, c.learner.kl_coef), ppo.block_losses(stacked)
+        return c, base.Block(evaluation, safety_stats, *jax.tree.map(np.asarray, (summary, losses)))
 
     return block
 

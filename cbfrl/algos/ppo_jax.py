@@ -182,7 +182,8 @@ def block(config: ppo.Config, task: SafeTask, c: _Carry, key: Array) -> tuple[_C
     safety_stats = jax.tree.map(jnp.sum, per_iteration)
     # an episode ends at its violation: the cost per episode is the violation rate
     evaluation = base.EvalStats(c.step, ner, ret, violation_rate, violation_rate)
-    return c, base.Block(evaluation, safety_stats, ppo.step_summary(steps, c.learner.kl_coef))
+    summary = ppo.step_summary(steps, c.learner.kl_coef)
+    return c, base.Block(evaluation, safety_stats, summary, ppo.block_losses(steps))
 
 
 def train(config: ppo.Config, task: SafeTask, key: Array) -> tuple[ppo.Learner, base.Block]:
