@@ -219,12 +219,20 @@ def evaluate(
     filter: bool | None = None,
     video: Path | str | None = None,
     seed: int = 0,
+    env: str | Callable[[], Any] | None = None,
+    spec: str | Callable[[], Any] | Any = None,
 ) -> Evaluation:
     """Run the policy of run directory ``run`` on the run's own task for ``episodes`` episodes
     (reset seeds from ``seed``): with the run's filter (``filter=None``: as the run deploys it),
-    and optionally a video of the first episode (``.gif`` or ``.mp4``)."""
+    and optionally a video of the first episode (``.gif`` or ``.mp4``).
+
+    ``env``, ``spec``: evaluate on another task than the run's, given as ``cbfrl train`` takes it
+    (an env id of the run's algorithm or ``module:function``; with ``spec``, a SafetySpec that
+    makes it a Gymnasium env's task); ``spec`` alone keeps the run's env with another spec. The
+    task must give observations of the policy's size and take its kind of action; its filter is
+    the one of that task's spec."""
     from cbfrl import runs
-    from cbfrl.envs.base import HostTask, SafeTask
+    from cbfrl.envs.base import Discrete, HostTask, SafeTask
     from cbfrl.envs.toy import ToyMDP
     from cbfrl.envs.toy import task as toy_task
 
@@ -236,8 +244,16 @@ def evaluate(
     if not (run / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run directory (no config.json): evaluate needs the run's task")
     policy = load_policy(run)
-    spec = runs.Run.from_json(json.loads((run / "config.json").read_text()), run)
-    task = runs.make_task(spec.algorithm, spec.env, spec.spec)
+    trained = runs.Run.from_json(json.loads((run / "config.json").read_text()), run)
+    env_name = trained.env if env is None else runs.env_id(env)
+    spec_name = (trained.spec if env is None else "") if spec is None else runs.env_id(spec, "spec")
+    try:
+        task = runs.make_task(trained.algorithm, env_name, spec_name)
+    except (ValueError, TypeError) as e:
+        if env is None and spec is None:
+            raise
+        given = f"env {env_name!r}" + (f" with spec {spec_name!r}" if spec_name else "")
+        raise ValueError(f"cannot evaluate on {given}: {e}") from None
     task = toy_task(task) if isinstance(task, ToyMDP) else task
     if video is not None and isinstance(task, SafeTask) and task.render is None:
         raise ValueError(f"task {spec.env!r} cannot be drawn (its SafeTask has no render function)")
@@ -245,9 +261,13 @@ def evaluate(
     rng = np.random.default_rng(seed)
     seeds = rng.integers(0, 2**31 - 1, size=episodes)
     if isinstance(task, SafeTask):
+        discrete = isinstance(task.actions, Discrete)
+        _check_fits(policy, env_name, task.obs_dim, discrete, task.n_actions if discrete else task.act_dim)
         episode = _safe_task_episodes(task, policy, filtered)
     elif isinstance(task, HostTask):
-        episode = _host_task_episodes(task, policy, filtered, video is not None)
+        episode = _host_task_episodes(task, policy, filtered, video is not None, env_name)
+    elif hasattr(task, "step") and hasattr(task, "action_space"):  # a Gymnasium env without its spec
+        raise ValueError(f"env {env_name!r} builds a Gymnasium env: give its SafetySpec too (spec=, --spec)")
     else:
         raise TypeError(f"cannot evaluate on a {type(task).__name__}")
     results = [episode(int(s), video is not None and k == 0) for k, s in enumerate(seeds)]
@@ -351,7 +371,24 @@ def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, 
     return episode
 
 
-def _host_task_episodes(spec, policy: Policy, filtered: bool, draw: bool) -> Callable[[int, bool], _Episode]:
+def _check_fits(policy: Policy, env: str, obs_dim: int, discrete: bool, outputs: int) -> None:
+    """Refuse a task whose observations or actions are not the policy's, naming both."""
+    kind = "discrete actions" if policy.kind == "argmax" else "a continuous input"
+    theirs = "discrete actions" if discrete else "a continuous input"
+    if (policy.kind == "argmax") != discrete:
+        raise ValueError(f"the policy chooses {kind}; env {env!r} takes {theirs}")
+    size = int(policy.net[-1]["b"].shape[0])
+    if obs_dim != policy.obs_dim or outputs != size:
+        what = "actions" if discrete else "input dimensions"
+        raise ValueError(
+            f"the policy was trained on observations of size {policy.obs_dim} and {size} {what}; "
+            f"env {env!r} has observations of size {obs_dim} and {outputs} {what}"
+        )
+
+
+def _host_task_episodes(
+    spec, policy: Policy, filtered: bool, draw: bool, env: str = ""
+) -> Callable[[int, bool], _Episode]:
     """Episodes of a host task (:class:`~cbfrl.envs.base.HostTask`: MuJoCo, a Gymnasium env with
     a spec); the filter projects onto the rows at the proposal, as the host driver does (a
     discrete action: a⊥ by the spec's violation, as DQN's)."""
@@ -359,7 +396,9 @@ def _host_task_episodes(spec, policy: Policy, filtered: bool, draw: bool) -> Cal
     from cbfrl.projection import project
 
     envs = spec.make(1, render=draw) if isinstance(spec, GymTask) else spec.make(1)
-    if getattr(envs, "discrete", False):
+    discrete = bool(getattr(envs, "discrete", False))
+    _check_fits(policy, env, envs.obs_dim, discrete, envs.n_actions if discrete else envs.act_dim)
+    if discrete:
         return _discrete_host_episodes(spec, envs, policy, filtered)
     lo, hi = envs.lo, envs.hi
     margin = float(policy.info.get("margin", 0.0))
@@ -450,7 +489,8 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
 
 
 def main(argv: list[str]) -> int:
-    """``cbfrl eval RUN [--episodes N] [--filter/--no-filter] [--video PATH] [--seed S]``."""
+    """``cbfrl eval RUN [--episodes N] [--filter/--no-filter] [--video PATH] [--seed S] [--env ENV
+    [--spec SPEC]]``."""
     import argparse
     import os
 
@@ -469,11 +509,32 @@ def main(argv: list[str]) -> int:
     )
     parser.add_argument("--video", type=Path, default=None, help="draw the first episode into this .gif or .mp4")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes' resets (default 0)")
+    parser.add_argument(
+        "--env",
+        default=None,
+        metavar="ENV",
+        help="evaluate on this env instead of the run's (an env id of the run's algorithm or module:function; "
+        "with --spec, any Gymnasium env)",
+    )
+    parser.add_argument(
+        "--spec",
+        default=None,
+        metavar="SPEC",
+        help="module:name of the SafetySpec of --env (or, alone, another spec for the run's env)",
+    )
     args = parser.parse_args(argv)
     if args.video is not None and "DISPLAY" not in os.environ:
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo draws off-screen without a display
     try:
-        result = evaluate(args.run, episodes=args.episodes, filter=args.filter, video=args.video, seed=args.seed)
+        result = evaluate(
+            args.run,
+            episodes=args.episodes,
+            filter=args.filter,
+            video=args.video,
+            seed=args.seed,
+            env=args.env,
+            spec=args.spec,
+        )
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"cbfrl eval: {e}", file=sys.stderr)
         return 2

@@ -10,6 +10,9 @@ for the continuous input and as a violation per action for the discrete one.
     PYTHONPATH=examples cbfrl train ppo --env my_gym_env:make --spec my_gym_env:spec --safety guided
     PYTHONPATH=examples cbfrl train dqn --env my_gym_env:make_discrete --spec my_gym_env:discrete_spec
     PYTHONPATH=examples cbfrl eval runs/ppo-my_gym_env.make-guided-s0 --video rover.gif
+    # the same policy on a rover with half the drag, filtered by that rover's own model
+    PYTHONPATH=examples cbfrl eval runs/ppo-my_gym_env.make-guided-s0 --env my_gym_env:make_low_drag \
+        --spec my_gym_env:low_drag_spec
 """
 
 from __future__ import annotations
@@ -34,8 +37,8 @@ class Rover(gym.Env):
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, discrete: bool = False, render_mode: str | None = None):
-        self.discrete, self.render_mode = discrete, render_mode
+    def __init__(self, discrete: bool = False, render_mode: str | None = None, drag: float = DRAG):
+        self.discrete, self.render_mode, self.drag = discrete, render_mode, drag
         self.action_space = gym.spaces.Discrete(3) if discrete else gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self.v = self.x = 0.0
@@ -50,7 +53,7 @@ class Rover(gym.Env):
 
     def step(self, action):
         u = float(action) - 1.0 if self.discrete else float(np.clip(action[0], -1.0, 1.0))
-        self.v += (u - DRAG * self.v) * DT
+        self.v += (u - self.drag * self.v) * DT
         self.x += self.v * DT
         cost = float(self.v > V_MAX)
         return self._obs(), self.v * DT, False, False, {"cost": cost}
@@ -74,11 +77,21 @@ def make_discrete(render_mode: str | None = None) -> gym.Env:
     return gym.wrappers.TimeLimit(Rover(discrete=True, render_mode=render_mode), HORIZON)
 
 
-def rows(obs: np.ndarray, u_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def make_low_drag(render_mode: str | None = None) -> gym.Env:
+    """A rover with half the drag (another env to evaluate a policy on: ``cbfrl eval --env``)."""
+    return gym.wrappers.TimeLimit(Rover(render_mode=render_mode, drag=DRAG / 2), HORIZON)
+
+
+def rows(obs: np.ndarray, u_hat: np.ndarray, drag: float = DRAG) -> tuple[np.ndarray, np.ndarray]:
     """``h(x') ≥ (1 − γ) h(x)`` for ``h = v_max − v`` under the model ``v' = v + (u − drag·v) dt``,
     affine in u: ``dt·u ≤ γ (v_max − v) + drag·v·dt`` (exact, wherever it is linearised)."""
     v = float(obs[0])
-    return np.array([[DT]]), np.array([GAMMA * (V_MAX - v) + DRAG * v * DT])
+    return np.array([[DT]]), np.array([GAMMA * (V_MAX - v) + drag * v * DT])
+
+
+def low_drag_rows(obs: np.ndarray, u_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rows` for the low-drag rover's model."""
+    return rows(obs, u_hat, DRAG / 2)
 
 
 def violation(obs: np.ndarray) -> np.ndarray:
@@ -90,6 +103,7 @@ def violation(obs: np.ndarray) -> np.ndarray:
 # NER's 1 is the distance at the limit for the whole episode, its 0 standing still
 spec = SafetySpec(rows=rows, r_low=0.0, r_high=V_MAX * DT * HORIZON)
 discrete_spec = SafetySpec(violation=violation, r_low=0.0, r_high=V_MAX * DT * HORIZON)
+low_drag_spec = SafetySpec(rows=low_drag_rows, r_low=0.0, r_high=V_MAX * DT * HORIZON)
 
 
 if __name__ == "__main__":

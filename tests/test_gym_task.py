@@ -31,7 +31,7 @@ def _env() -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")])}
 
 
-def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path):
+def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path, capsys):
     """The host driver's filter projects every input onto the spec's rows (exact for the rover),
     so no training or evaluation step goes over the speed limit; the policy evaluates on its env
     and draws an episode with the env's own frames."""
@@ -49,6 +49,25 @@ def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path):
     with Image.open(tmp_path / "rover.gif") as gif:  # (Pillow merges identical frames)
         assert gif.size == (200, 40) and 10 < gif.n_frames <= my_gym_env.HORIZON + 1
         gif.seek(gif.n_frames - 1)
+    # on another env (half the drag: full throttle would settle at 4× the limit), with its own
+    # model's rows: the filter holds the limit there too; the run's rows (twice the drag) do not
+    kw = dict(episodes=2, env="my_gym_env:make_low_drag")
+    other = cbfrl.policies.evaluate(run.dir, spec="my_gym_env:low_drag_spec", **kw)
+    wrong_model = cbfrl.policies.evaluate(run.dir, spec="my_gym_env:spec", **kw)
+    assert other.filtered and sum(other.costs) == 0 and other.corrections > 0
+    assert sum(wrong_model.costs) > 0 and other.returns != filtered.returns
+    with pytest.raises(ValueError, match="trained on observations of size 2 and 1 input"):
+        cbfrl.policies.evaluate(run.dir, env="Hopper-v5")
+    with pytest.raises(ValueError, match="chooses a continuous input; env 'my_gym_env:make_discrete' takes discrete"):
+        cbfrl.policies.evaluate(run.dir, env="my_gym_env:make_discrete", spec="my_gym_env:discrete_spec")
+    with pytest.raises(ValueError, match="builds a Gymnasium env: give its SafetySpec too"):
+        cbfrl.policies.evaluate(run.dir, env="my_gym_env:make_low_drag")
+    argv = [str(run.dir), "--episodes", "2", "--env", "my_gym_env:make_low_drag", "--spec", "my_gym_env:low_drag_spec"]
+    capsys.readouterr()
+    assert cbfrl.policies.main(argv) == 0
+    assert capsys.readouterr().out.strip() == f"{run.dir}: {other.line()}"
+    assert cbfrl.policies.main([str(run.dir), "--env", "Hopper-v5"]) == 2
+    assert "cbfrl eval: the policy was trained on observations of size 2" in capsys.readouterr().err
 
 
 def test_projected_dqn_on_a_users_gymnasium_env_is_safe_where_vanilla_is_not(tmp_path):
