@@ -27,7 +27,7 @@ import json
 import sys
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -221,6 +221,8 @@ def evaluate(
     seed: int = 0,
     env: str | Callable[[], Any] | None = None,
     spec: str | Callable[[], Any] | Any = None,
+    refine: int | None = None,
+    margin: float | None = None,
 ) -> Evaluation:
     """Run the policy of run directory ``run`` on the run's own task for ``episodes`` episodes
     (reset seeds from ``seed``): with the run's filter (``filter=None``: as the run deploys it),
@@ -230,7 +232,8 @@ def evaluate(
     (an env id of the run's algorithm or ``module:function``; with ``spec``, a SafetySpec that
     makes it a Gymnasium env's task); ``spec`` alone keeps the run's env with another spec. The
     task must give observations of the policy's size and take its kind of action; its filter is
-    the one of that task's spec."""
+    the one of that task's spec. ``refine``, ``margin``: the filter's re-linearisations and the
+    tightening of its rows (in units of h), as the run trained with (``policy.npz``) unless given."""
     from cbfrl import runs
     from cbfrl.envs.base import Discrete, HostTask, SafeTask
     from cbfrl.envs.toy import ToyMDP
@@ -243,7 +246,14 @@ def evaluate(
     run = Path(run)
     if not (run / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run directory (no config.json): evaluate needs the run's task")
+    if refine is not None and not (isinstance(refine, int) and refine >= 0):
+        raise ValueError(f"refine must be an int ≥ 0, got {refine!r}")
+    if margin is not None and not (isinstance(margin, int | float) and np.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a finite number ≥ 0, got {margin!r}")
     policy = load_policy(run)
+    told = {k: v for k, v in (("refine", refine), ("margin", margin)) if v is not None}
+    if told:
+        policy = replace(policy, info={**policy.info, **told})
     trained = runs.Run.from_json(json.loads((run / "config.json").read_text()), run)
     env_name = trained.env if env is None else runs.env_id(env)
     spec_name = (trained.spec if env is None else "") if spec is None else runs.env_id(spec, "spec")
@@ -401,7 +411,7 @@ def _host_task_episodes(
     if discrete:
         return _discrete_host_episodes(spec, envs, policy, filtered)
     lo, hi = envs.lo, envs.hi
-    margin = float(policy.info.get("margin", 0.0))
+    margin, refine = float(policy.info.get("margin", 0.0)), int(policy.info.get("refine", 0))
 
     def episode(seed: int, draw: bool) -> _Episode:
         ep = _Episode()
@@ -409,7 +419,15 @@ def _host_task_episodes(
         feasible = [True]
 
         def choose(A, b):
-            res = project(np.clip(u_pre, lo, hi), A[0], b[0] - margin, lo, hi)
+            # the training filter's: the clipped proposal projected, the rows again where it lands
+            A, b = A[0], b[0]
+            res = project(np.clip(u_pre, lo, hi), A, b - margin, lo, hi)
+            for _ in range(refine):
+                A_k, b_k = (np.asarray(x, np.float64) for x in envs.rows(0, np.asarray(res.u, np.float64)))
+                if np.array_equal(A_k, A) and np.array_equal(b_k, b):
+                    break
+                A, b = A_k, b_k
+                res = project(np.clip(u_pre, lo, hi), A, b - margin, lo, hi)
             feasible[0] = bool(res.feasible)
             return np.asarray(res.u, np.float64)[None]
 
@@ -489,8 +507,8 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
 
 
 def main(argv: list[str]) -> int:
-    """``cbfrl eval RUN [--episodes N] [--filter/--no-filter] [--video PATH] [--seed S] [--env ENV
-    [--spec SPEC]]``."""
+    """``cbfrl eval RUN [--episodes N] [--filter/--no-filter] [--video PATH] [--seed S] [--refine N]
+    [--margin M] [--env ENV [--spec SPEC]]``."""
     import argparse
     import os
 
@@ -509,6 +527,19 @@ def main(argv: list[str]) -> int:
     )
     parser.add_argument("--video", type=Path, default=None, help="draw the first episode into this .gif or .mp4")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes' resets (default 0)")
+    parser.add_argument(
+        "--refine",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the filter's re-linearisations at the filtered input (default: as the run trained)",
+    )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=None,
+        help="tighten the filter's rows by this much, in units of h (default: as the run trained)",
+    )
     parser.add_argument(
         "--env",
         default=None,
@@ -534,6 +565,8 @@ def main(argv: list[str]) -> int:
             seed=args.seed,
             env=args.env,
             spec=args.spec,
+            refine=args.refine,
+            margin=args.margin,
         )
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"cbfrl eval: {e}", file=sys.stderr)

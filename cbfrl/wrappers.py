@@ -35,6 +35,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
       filtered action and û projected anew, so that a condition that is not affine in u holds
       where the action lands, not only where it was proposed; rows that come back unchanged end
       the refinement (an affine condition costs one extra ``rows`` call; ``refine=0`` saves it).
+      ``margin`` tightens every row, ``A u ≤ b − margin`` (in units of the condition, as training's
+      ``shield_margin``), for what the model leaves out.
     * ``Discrete`` actions: ``violation(x)`` per action (≤ 0 is safe, e.g. the one-step CBF
       condition); a safe action passes unchanged, an unsafe one is replaced by the safe action with
       the widest margin, and with no safe action by the least unsafe one (``feasible=False``).
@@ -45,6 +47,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
       violation: ``state → (n,)`` for Discrete actions.
       state: ``env → state`` that ``rows`` / ``violation`` take.
       refine: at most this many re-linearisations at the filtered action (Box actions).
+      margin: the rows' tightening ≥ 0 (Box actions).
       Any of the three functions left out is taken from ``env.unwrapped`` when it provides
       ``safety_rows``, ``action_violation`` or ``safety_state`` (as
       :class:`cbfrl.envs.control.ControlEnv` does); without ``safety_state``, the state is the
@@ -52,7 +55,9 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     ``info`` gains ``correction`` (the filter's change of the action: ‖u − clip(û)‖, or 1.0 when a
     discrete action was replaced), ``clipped`` (‖clip(û) − û‖, what the box alone changed),
-    ``violation`` (the model's largest row violation of the executed action, ≤ 0 when safe),
+    ``violation`` (the model's largest row violation of the executed action, ≤ 0 when safe, with
+    the rows linearised at the executed action itself wherever refinement is on, so that a
+    condition nonlinear in u is reported where the action landed; the margin not counted),
     ``feasible``, ``proposed_action`` and ``cost`` (the step's cost: Safety-Gymnasium's return
     value, else the base env's ``info["cost"]``, else 0.0).
     """
@@ -64,14 +69,19 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         violation: ViolationFn | None = None,
         state: StateFn | None = None,
         refine: int = 2,
+        margin: float = 0.0,
     ):
         # (the arguments recorded, so that Gymnasium can rebuild the wrapped env: its spec, check_env)
-        gym.utils.RecordConstructorArgs.__init__(self, rows=rows, violation=violation, state=state, refine=refine)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, rows=rows, violation=violation, state=state, refine=refine, margin=margin
+        )
         gym.ActionWrapper.__init__(self, env)
         space = env.action_space
         base = env.unwrapped
         if not (isinstance(refine, int) and refine >= 0):
             raise ValueError(f"refine must be an int ≥ 0, got {refine!r}")
+        if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite number ≥ 0, got {margin!r}")
         if isinstance(space, gym.spaces.Box):
             if len(space.shape) != 1 or not np.issubdtype(space.dtype, np.floating):
                 raise TypeError(f"SafetyFilter needs a 1-D float Box action space, got {space}")
@@ -87,6 +97,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         if state is None and hasattr(base, "safety_state"):
             state = lambda e: e.unwrapped.safety_state()  # noqa: E731
         self._rows, self._violation, self._state_fn, self._refine = rows, violation, state, refine
+        self._tighten = float(margin)
         self._space, self._box = space, isinstance(space, gym.spaces.Box)
         if self._box:
             self._shape, self._dtype = space.shape, space.dtype
@@ -126,9 +137,13 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         ``cbfrl.projection._host_filter``). On the host in one call where it can be; else by
         :func:`cbfrl.project` (an empty set's least-violation point, or an error that names the
         input), with the record None."""
+        b = b - self._tighten if self._tighten else b
         out = _host_filter(u_hat, A, b, self._lo, self._hi, self._margin, self._f32)
         if out is not None:
-            return out[0], True, out[1] if self._kernel_record else None
+            record = out[1] if self._kernel_record else None
+            if record is not None and self._tighten:
+                record[0] -= self._tighten  # (the violation of the untightened rows)
+            return out[0], True, record
         try:
             res = project(u_hat, A, b - np.abs(A).sum(axis=1) * self._margin, self._lo, self._hi)
         except ValueError:  # a NaN or inf from the user's rows, named as theirs
@@ -155,12 +170,15 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             clipped = np.minimum(np.maximum(u_hat, self._lo), self._hi)
             A, b = self._rows_at(x, clipped)
             u, feasible, record = self._project(x, u_hat, A, b)
-            for _ in range(self._refine):
+            for k in range(self._refine):
                 A_k, b_k = self._rows_at(x, u)
                 if (A_k is A or np.array_equal(A_k, A)) and (b_k is b or np.array_equal(b_k, b)):
                     break  # the rows do not depend on where they are linearised
                 A, b = A_k, b_k
                 u, feasible, record = self._project(x, u_hat, A, b)
+                if k + 1 == self._refine:  # the last: report the condition where the action lands
+                    A, b = self._rows_at(x, u.astype(self._dtype).astype(np.float64))
+                    record = None
             u = u.astype(self._dtype)
             if record is None:
                 executed, c = u.astype(np.float64), clipped.tolist()

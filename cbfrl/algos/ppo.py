@@ -68,9 +68,10 @@ class Config:
     """Put the CBF filter on every executed input: its projection onto the CBF rows of the nominal
     model (Guided-PO always filters: the filter's correction is its u_CBF)."""
     filter_refine: int = 0
-    """JAX-native tasks: the filter linearises the rows again at the filtered input and projects
-    the proposal anew, this many times (for a condition that is not affine in u; rows at the
-    proposal alone can let such a condition break by their linearisation error)."""
+    """The filter linearises the rows again at the filtered input and projects the proposal anew,
+    up to this many times (for a condition that is not affine in u; rows at the proposal alone
+    can let such a condition break by their linearisation error). Recorded in ``policy.npz``, so
+    ``cbfrl eval`` deploys the same filter. On MuJoCo each refinement costs the rows' probes again."""
     shield_margin: float = 1e-4
     """The filter's rows are tightened by this much (in units of h): float32 rounding in the
     dynamics would otherwise let an input on the boundary land just outside."""

@@ -121,8 +121,6 @@ def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
 
 def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
-    if config.filter_refine:
-        raise ValueError("filter_refine is for JAX-native tasks: a host task's rows come from probes at the proposal")
     _host_kind(config, spec)
     envs, eval_envs = spec.make(config.n_envs), spec.make(config.eval_episodes)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
@@ -140,6 +138,18 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
 
         def choose(A, b):
             u, feasible[:] = _split(cbf_filter(u_pre, A, b), (d, None))
+            for _ in range(config.filter_refine):
+                # the rows again where the filtered input lands (a condition not affine in u), as
+                # the JAX driver's; the rollout keeps the rows at the proposal
+                again = [envs_.rows(i, u[i]) for i in range(len(envs_))]
+                A_k, b_k = (
+                    np.stack([r[0] for r in again]).astype(A.dtype),
+                    np.stack([r[1] for r in again]).astype(b.dtype),
+                )
+                if np.array_equal(A_k, A) and np.array_equal(b_k, b):
+                    break  # affine in u: the same rows wherever they are linearised
+                A, b = A_k, b_k
+                u, feasible[:] = _split(cbf_filter(u_pre, A, b), (d, None))
             return u
 
         u, out, A, b = envs_.step_all(u_pre, choose if config.filtered else None, rows=bool(m and rows))
