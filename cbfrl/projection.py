@@ -108,7 +108,8 @@ def project(
       u_hat: (..., d) the nominal (RL) actions û.
       A: (..., m, d) constraint rows; m may be 0.
       b: (..., m) right-hand sides; +inf leaves a row out.
-      lo, hi: (..., d), scalars or None (unbounded); ±inf leaves a bound out.
+      lo: (..., d), a scalar or None (unbounded below); −inf leaves a bound out.
+      hi: (..., d), a scalar or None (unbounded above); +inf leaves a bound out.
       solver: the general case's active-set solver: ``"auto"`` runs the C++ kernel on CPU where
         it builds and the JAX one elsewhere; ``"jax"`` always the JAX one (the same method).
 

@@ -48,10 +48,11 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
       state: ``env → state`` that ``rows`` / ``violation`` take.
       refine: at most this many re-linearisations at the filtered action (Box actions).
       margin: the rows' tightening ≥ 0 (Box actions).
-      Any of the three functions left out is taken from ``env.unwrapped`` when it provides
-      ``safety_rows``, ``action_violation`` or ``safety_state`` (as
-      :class:`cbfrl.envs.control.ControlEnv` does); without ``safety_state``, the state is the
-      latest observation.
+
+    Any of the three functions left out is taken from ``env.unwrapped`` when it provides
+    ``safety_rows``, ``action_violation`` or ``safety_state`` (as
+    :class:`cbfrl.envs.control.ControlEnv` does); without ``safety_state``, the state is the
+    latest observation.
 
     ``info`` gains ``correction`` (the filter's change of the action: ‖u − clip(û)‖, or 1.0 when a
     discrete action was replaced), ``clipped`` (‖clip(û) − û‖, what the box alone changed),
