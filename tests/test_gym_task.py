@@ -290,3 +290,33 @@ def test_drawing_a_gymnasium_env_needs_no_window_and_prints_nothing():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "(400, 600, 3)" and "XDG_RUNTIME_DIR" not in out.stderr, out.stderr
+
+
+def test_envs_in_their_own_processes_give_the_same_run(tmp_path):
+    """``env_processes``: the copies step in processes of their own, side by side, and the run is
+    the same one, byte for byte (rows and policy); a lambda cannot go to a new process and is
+    named as such."""
+    cfg = replace(PPO, n_envs=3)
+    flags = dict(spec="my_gym_env:spec", progress=False)
+    here = cbfrl.train("ppo", "my_gym_env:make", cfg, runs=tmp_path, name="here", **flags)
+    apart = cbfrl.train(
+        "ppo", "my_gym_env:make", replace(cfg, env_processes=True), runs=tmp_path, name="apart", **flags
+    )
+    for name in ("metrics.jsonl", "policy.npz"):
+        assert (here.dir / name).read_bytes() == (apart.dir / name).read_bytes(), name
+    task = GymTask(lambda: my_gym_env.make(), my_gym_env.spec, name="rover")
+    with pytest.raises(ValueError, match="envs in processes need a Gymnasium id or module-level functions"):
+        task.make(2, processes=True)
+    envs = GymTask(my_gym_env.make, my_gym_env.spec).make(2, processes=True)
+    assert [p.is_alive() for p in (e._process for e in envs.envs)] == [True, True]
+    local = GymTask(my_gym_env.make, my_gym_env.spec).make(2)
+    for e in (envs, local):
+        e.reset(0, 3), e.reset(1, 4)
+    u = np.array([[1.0], [-1.0]])
+    (_, out, A, b), (_, want, A_want, b_want) = envs.step_all(u), local.step_all(u)
+    assert A.shape == (2, 1, 1) and np.array_equal(A, A_want) and np.array_equal(b, b_want)
+    assert [(o.tolist(), r, t, c) for o, r, t, c in out] == [(o.tolist(), r, t, c) for o, r, t, c in want]
+    envs.close()
+    assert not any(e._process.is_alive() for e in envs.envs)
+    with pytest.raises(ValueError, match="env_processes is for a Gymnasium env with a spec"):
+        cbfrl.train("ppo", "CartPole-v1", replace(PPO, variant="penalized", env_processes=True), runs=tmp_path)

@@ -97,6 +97,10 @@ class Config:
     """Policy iterations (each n_steps × n_envs environment steps)."""
     n_envs: int = 8
     """Environments stepped side by side; each iteration collects n_envs × n_steps transitions."""
+    env_processes: bool = False
+    """A Gymnasium env with a spec: each of the n_envs copies (and the evaluation's) in its own
+    process, stepped side by side, for an env whose step costs a millisecond or more and a
+    machine with cores to spare (the same run either way; docs/benchmarks.md)."""
     n_steps: int = 128
     """Rollout length per env and iteration."""
     epochs: int = 10

@@ -32,6 +32,7 @@ import numpy as np
 from cbfrl import envs, metrics
 from cbfrl.algos import base, ppo, ppo_jax
 from cbfrl.envs.base import HostEnvs, HostTask, SafeTask
+from cbfrl.envs.gym_task import GymTask
 from cbfrl.policies import Policy, host_net
 
 Array = jax.Array
@@ -122,7 +123,13 @@ def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
 def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
     _host_kind(config, spec)
-    envs, eval_envs = spec.make(config.n_envs), spec.make(config.eval_episodes)
+    if config.env_processes and not isinstance(spec, GymTask):
+        raise ValueError(f"env_processes is for a Gymnasium env with a spec; task {spec.env_id!r} is not one")
+    if config.env_processes:
+        envs = spec.make(config.n_envs, processes=True)
+        eval_envs = spec.make(config.eval_episodes, processes=True)
+    else:
+        envs, eval_envs = spec.make(config.n_envs), spec.make(config.eval_episodes)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
     act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
@@ -286,6 +293,8 @@ def _init(config: ppo.Config, task: SafeTask | HostTask, key: Array):
 def _make_block(config: ppo.Config, task: SafeTask | HostTask) -> Callable:
     _kind(task)
     if isinstance(task, SafeTask):
+        if config.env_processes:
+            raise ValueError(f"env_processes is for a Gymnasium env with a spec; task {task.name!r} steps in JAX")
         return base.jit_block(ppo_jax.block)(config, task)
     return make_block(config, task)  # a host loop over the engine's envs around jitted act and update
 

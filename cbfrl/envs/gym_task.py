@@ -29,6 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cbfrl.envs.processes import RemoteEnv
 from cbfrl.wrappers import RowsFn, StateFn, ViolationFn
 
 
@@ -136,13 +137,16 @@ class GymTask:
             return 0
         return envs.rows(0, np.clip(np.zeros(envs.act_dim), envs.lo, envs.hi))[0].shape[0]
 
-    def make(self, n: int, render: bool = False) -> GymEnvs:
-        """``n`` fresh copies (drawing frames with ``render``)."""
-        return GymEnvs(self, n, render)
+    def make(self, n: int, render: bool = False, processes: bool = False) -> GymEnvs:
+        """``n`` fresh copies (drawing frames with ``render``; each in its own process with
+        ``processes``, see :mod:`cbfrl.envs.processes`)."""
+        return GymEnvs(self, n, render, processes)
 
 
 def _time_limit(env: gym.Env) -> int | None:
     """The steps of ``env``'s TimeLimit wrapper, else its registration's ``max_episode_steps``."""
+    if isinstance(env, RemoteEnv):
+        return env.max_episode_steps
     e = env
     while isinstance(e, gym.Wrapper):
         if isinstance(e, gym.wrappers.TimeLimit):
@@ -160,11 +164,17 @@ class GymEnvs:
     a new process) resets the copy from the seed that episode began with and returns its first
     observation, so a run is a function of its seed."""
 
-    def __init__(self, task: GymTask, n: int, render: bool = False):
+    def __init__(self, task: GymTask, n: int, render: bool = False, processes: bool = False):
         if not (isinstance(n, int) and n >= 1):
             raise ValueError(f"need n ≥ 1 envs, got {n!r}")
         self.task, self.spec = task, task.spec
-        self.envs = [task.build(render) for _ in range(n)]
+        self.remote = bool(processes)
+        if self.remote:
+            # (what a new process needs: the builder alone, and the spec's state function)
+            bare = GymTask(task.env, SafetySpec(), task.name)
+            self.envs = [RemoteEnv(bare.build, self.spec.state, render, task.env_id) for _ in range(n)]
+        else:
+            self.envs = [task.build(render) for _ in range(n)]
         env = self.envs[0]
         obs_space, space = env.observation_space, env.action_space
         if not isinstance(obs_space, gym.spaces.Box):
@@ -203,7 +213,10 @@ class GymEnvs:
     def _state(self, i: int) -> Any:
         if self._obs[i] is None:
             raise RuntimeError(f"copy {i} was stepped before its reset")
-        return self.spec.state(self.envs[i]) if self.spec.state is not None else np.asarray(self._obs[i])
+        if self.spec.state is None:
+            return np.asarray(self._obs[i])
+        # (a copy in its own process sent the state read after its last reset or step)
+        return self.envs[i].state if self.remote else self.spec.state(self.envs[i])
 
     def _flat(self, obs) -> np.ndarray:
         return np.asarray(obs, np.float32).reshape(self.obs_dim)
@@ -241,8 +254,12 @@ class GymEnvs:
         """``(observation, reward, terminated, cost)``. The drivers end an episode at the task's
         horizon themselves (a truncation, bootstrapped); one the env truncates before it ends as
         if terminated."""
-        action = int(u) if self.discrete else np.asarray(u, self._dtype)
-        out = self.envs[i].step(action)
+        return self._outcome(i, self.envs[i].step(self._action(u)))
+
+    def _action(self, u):
+        return int(u) if self.discrete else np.asarray(u, self._dtype)
+
+    def _outcome(self, i: int, out) -> tuple[np.ndarray, float, bool, float]:
         if len(out) == 6:  # Safety-Gymnasium: (obs, reward, cost, terminated, truncated, info)
             obs, reward, cost, terminated, truncated, _ = out
         else:
@@ -268,14 +285,28 @@ class GymEnvs:
             n = len(self)
             return (
                 clipped,
-                [self.step(i, clipped[i]) for i in range(n)],
+                self._step_each(clipped),
                 np.zeros((n, 0, self.act_dim)),
                 np.zeros((n, 0)),
             )
         linear = [self.rows(i, clipped[i]) for i in range(len(self))]
         A, b = np.stack([r[0] for r in linear]), np.stack([r[1] for r in linear])
         u = clipped if choose is None else np.asarray(choose(A, b), np.float64)
-        return u, [self.step(i, u[i]) for i in range(len(self))], A, b
+        return u, self._step_each(u), A, b
+
+    def _step_each(self, u: np.ndarray) -> list[tuple[np.ndarray, float, bool, float]]:
+        """Every copy stepped; copies in processes side by side (every action sent, then every
+        result read)."""
+        if not self.remote:
+            return [self.step(i, u[i]) for i in range(len(self))]
+        for i, env in enumerate(self.envs):
+            env.step_async(self._action(u[i]))
+        return [self._outcome(i, env.step_wait()) for i, env in enumerate(self.envs)]
+
+    def close(self) -> None:
+        """Close every copy (and end the processes of copies in processes)."""
+        for env in self.envs:
+            env.close()
 
     def snapshot(self, i: int) -> dict[str, np.ndarray]:
         """The token of copy i's episode, under the host drivers' carry names (a Gymnasium env's
