@@ -751,11 +751,20 @@ void InPlace(const Batch<T>& j, int64_t c, std::vector<T>& scratch_tol) {
 
 // The whole batch on the caller and `helpers` helpers started by `spawn(task)` (a pool's Schedule,
 // or detached threads): the caller returns when every chunk is done.
+//
+// Helpers join only a batch of at least kPerWorker problems per worker. Below that a helper's start
+// (a pool task or a thread) saves little on a quiet machine (the median call of 4096 problems took
+// the same time with one helper as without), and beside busy processes a helper, or the caller
+// waiting to be scheduled again after waking one, cost several times the whole solve
+// (docs/benchmarks.md). Whether other processes are busy cannot be told cheaply enough: XLA's own
+// pool threads spin after work, so the runnable count of /proc/loadavg counts them too.
+constexpr int64_t kPerWorker = 8192;
+
 template <typename T, typename Spawn>
 void SolveBatch(const Batch<T>& j, int64_t helpers, Spawn&& spawn) {
   const int64_t chunks = (j.B + kChunk - 1) / kChunk;
   auto shared = std::make_shared<Chunks>(chunks);
-  helpers = std::min<int64_t>(helpers, chunks - 1);
+  helpers = std::min<int64_t>({helpers, chunks - 1, j.B / kPerWorker - 1});
   for (int64_t h = 0; h < helpers; ++h) {
     spawn([shared, j]() {
       Helper<T> w(j);
