@@ -972,6 +972,31 @@ def _check_budget_flags(algo: str, flags: list[str]) -> None:
         raise ValueError(f"{algo} has no {asked}: its budget is --{budget.replace('_', '-')}{per}")
 
 
+def _fit_eval_every(algo: str, flags: list[str], console: Console) -> list[str]:
+    """A budget below the default evaluation interval, given without ``--eval-every``, evaluates
+    once at its end (``--iterations 1`` trains one iteration), said on the console; the flags
+    otherwise as given."""
+    budget, cfg = ALGORITHMS[algo].budget, ALGORITHMS[algo].config()
+    if not budget or not hasattr(cfg, "eval_every"):
+        return flags
+    name = "--" + budget.replace("_", "-")
+    given = {f.split("=")[0]: i for i, f in enumerate(flags)}
+    if name not in given or "--eval-every" in given:
+        return flags
+    i = given[name]
+    value = flags[i].split("=", 1)[1] if "=" in flags[i] else (flags[i + 1] if i + 1 < len(flags) else "")
+    try:
+        n = int(value)
+    except ValueError:
+        return flags  # (tyro names the bad value)
+    if 1 <= n < cfg.eval_every:
+        console.print(
+            f"cbfrl train: {name} {n} is below the default --eval-every {cfg.eval_every}: evaluating after {n}"
+        )
+        return [*flags, "--eval-every", str(n)]
+    return flags
+
+
 def main(argv: list[str]) -> int:
     # no rich markup: a message's square brackets ('cbfrl[tensorboard]', a run name 'my[run]',
     # an array [[nan, 1.0]]) are text, not style tags
@@ -990,7 +1015,8 @@ def main(argv: list[str]) -> int:
             )
             if argv and argv[0] in commands:  # one algorithm's flags: no suggestion from another's
                 _check_budget_flags(argv[0], argv[1:])
-                spec = tyro.cli(commands[argv[0]], args=argv[1:], prog=f"cbfrl train {argv[0]}")
+                flags = _fit_eval_every(argv[0], argv[1:], console)
+                spec = tyro.cli(commands[argv[0]], args=flags, prog=f"cbfrl train {argv[0]}")
             else:
                 spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train", description=about)
             d = execute(spec.run(), console=console)

@@ -347,3 +347,17 @@ def test_ppo_and_dqn_rows_hold_their_training_losses(tmp_path):
     d = runs.execute(runs.Run("dqn", "CartPole-v1", 0, cfg, tmp_path / "d"), progress=False)
     rows = runs.read_rows(d / "metrics.jsonl")
     assert all(r["loss/td"] > 0 for r in rows) and "safety/kl" not in rows[0]
+
+
+def test_a_budget_below_the_evaluation_interval_evaluates_once_at_its_end(tmp_path, capsys):
+    """``--episodes 5`` (``--iterations 1`` for PPO) under the default ``--eval-every`` trains that
+    budget and evaluates after it, saying so, instead of refusing the config; with
+    ``--eval-every`` given the config's own check stands."""
+    flags = ["qlearning", "--env", "MDP-1", "--runs", str(tmp_path)]
+    assert runs.main([*flags, "--episodes", "5"]) == 0
+    err = capsys.readouterr().err
+    assert "--episodes 5 is below the default --eval-every" in err
+    rows = runs.read_rows(tmp_path / "qlearning-MDP-1-projected-s0" / "metrics.jsonl")
+    assert len(rows) == 1
+    assert runs.main([*flags, "--episodes", "5", "--eval-every", "10", "--name", "x"]) == 2
+    assert "eval_every must be in [1, episodes = 5]" in capsys.readouterr().err
