@@ -113,7 +113,7 @@ def final(r: RunData, last: int) -> dict[str, float]:
 COLUMNS = {
     "ner": ("NER", "{:.3f}"),
     "eval_return": ("return", "{:.1f}"),
-    "cost": ("cost", "{:.1f}"),
+    "cost": ("training cost", "{:.1f}"),
     "spi": ("SPI", "{:.1f}"),
     "correction_rate": ("corr. rate", "{:.3f}"),
 }
@@ -171,7 +171,7 @@ def _same_steps(rs: list[RunData]) -> bool:
 
 CURVES = {
     "eval_return": "evaluation return",
-    "cost": "violations per block",
+    "cost": "training cost per block",
     "spi": "SPI",
     "correction_rate": "correction rate",
 }
@@ -189,7 +189,7 @@ def write_report(paths: list[Path], out: Path, last: int = 3) -> Path:
         "# cbfrl report",
         "",
         f"Runs under {', '.join(f'`{p}`' for p in paths)}: {len(data)}. Mean ± std over seeds; NER and return are",
-        f"each run's mean over its last {last} evaluations, cost is the violations during training, SPI and",
+        f"each run's mean over its last {last} evaluations; training cost (the steps with cost), SPI and",
         "the correction rate are over the whole of training.",
         "",
         "| algorithm | env | safety | runs | " + " | ".join(c[0] for c in COLUMNS.values()) + " |",

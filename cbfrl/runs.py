@@ -479,7 +479,7 @@ def _status(row_: dict, steps_per_s: float) -> str:
     """The progress bar's line after a block."""
     spi = "n/a" if row_["spi"] is None else f"{row_['spi']:.1f}"
     ret = f"{row_['eval_return']:.4g}"
-    return f"step {row_['step']}  {steps_per_s:,.0f} steps/s  return {ret}  cost {row_['cost']}  SPI {spi}"
+    return f"step {row_['step']}  {steps_per_s:,.0f} steps/s  return {ret}  training cost {row_['cost']}  SPI {spi}"
 
 
 PLAIN_EVERY = 10.0
@@ -1031,5 +1031,6 @@ def main(argv: list[str]) -> int:
         return 130
     last = read_rows(d / "metrics.jsonl")[-1]
     spi = "n/a" if last["spi"] is None else f"{last['spi']:.1f}"
-    print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, cost {last['cost']}, SPI {spi}")
+    cost = f"training cost {last['cost']} in the last block, evaluation cost {last['eval_cost']:.3g} per episode"
+    print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, {cost}, SPI {spi}")
     return 0

@@ -327,7 +327,7 @@ def test_rows_are_logged_to_tensorboard_and_wandb(tmp_path, monkeypatch):
 
 def test_the_progress_line_shows_speed_return_cost_and_spi():
     line = runs._status({"step": 5000, "eval_return": 123.456, "cost": 7, "spi": 95.25}, 1234.5)
-    assert line == "step 5000  1,234 steps/s  return 123.5  cost 7  SPI 95.2"
+    assert line == "step 5000  1,234 steps/s  return 123.5  training cost 7  SPI 95.2"
     assert "SPI n/a" in runs._status({"step": 1, "eval_return": 0.0, "cost": 0, "spi": None}, 1.0)
 
 
