@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from cbfrl.envs.processes import RemoteEnv
+from cbfrl.envs.processes import RemoteEnv, time_limit
 from cbfrl.wrappers import RowsFn, StateFn, ViolationFn
 
 
@@ -143,18 +143,6 @@ class GymTask:
         return GymEnvs(self, n, render, processes)
 
 
-def _time_limit(env: gym.Env) -> int | None:
-    """The steps of ``env``'s TimeLimit wrapper, else its registration's ``max_episode_steps``."""
-    if isinstance(env, RemoteEnv):
-        return env.max_episode_steps
-    e = env
-    while isinstance(e, gym.Wrapper):
-        if isinstance(e, gym.wrappers.TimeLimit):
-            return int(e._max_episode_steps)
-        e = e.env
-    return getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
-
-
 class GymEnvs:
     """``n`` copies of a :class:`GymTask`'s environment: a :class:`~cbfrl.envs.base.HostEnvs`
     (with ``violation`` and discrete actions for DQN).
@@ -196,7 +184,7 @@ class GymEnvs:
             self._dtype = space.dtype
         else:
             raise TypeError(f"task {task.env_id!r}: cbfrl trains on a Discrete or 1-D Box action space, got {space}")
-        self.horizon = self.spec.horizon or _time_limit(env)
+        self.horizon = self.spec.horizon or time_limit(env)
         if not self.horizon:
             raise ValueError(f"task {task.env_id!r}: the env has no time limit; give SafetySpec(horizon=...)")
         self._obs: list[Any] = [None] * n

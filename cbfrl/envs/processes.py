@@ -25,7 +25,7 @@ def _serve(conn, build: Callable[[bool], gym.Env], state: Callable[[gym.Env], An
     their text, so the parent raises them where the call was made)."""
     try:
         env = build(render)
-        conn.send(("ok", (env.observation_space, env.action_space, _steps_of(env))))
+        conn.send(("ok", (env.observation_space, env.action_space, time_limit(env))))
     except Exception as e:  # (any failure of the user's env is reported, not lost)
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
@@ -56,10 +56,17 @@ def _serve(conn, build: Callable[[bool], gym.Env], state: Callable[[gym.Env], An
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
 
-def _steps_of(env: gym.Env) -> int | None:
-    from cbfrl.envs.gym_task import _time_limit
-
-    return _time_limit(env)
+def time_limit(env: gym.Env | RemoteEnv) -> int | None:
+    """The steps of ``env``'s TimeLimit wrapper, else its registration's ``max_episode_steps``
+    (a copy in its own process: what its process read)."""
+    if isinstance(env, RemoteEnv):
+        return env.max_episode_steps
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.wrappers.TimeLimit):
+            return int(e._max_episode_steps)
+        e = e.env
+    return getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
 
 
 class RemoteEnv:
