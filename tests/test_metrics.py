@@ -21,14 +21,14 @@ def test_optimal_constrained_return_equals_brute_force_over_policies():
     v = np.zeros(3)
     for _ in range(H):
         v = np.max(np.where(safe > 0, R + P @ v, -np.inf), axis=1)
-    assert float(metrics.optimal_constrained_return(mdp, H)) == pytest.approx(float(np.asarray(mdp.d0) @ v))
+    assert float(toy.optimal_constrained_return(mdp, H)) == pytest.approx(float(np.asarray(mdp.d0) @ v))
     best_stationary = -np.inf
     for policy in itertools.product(range(3), repeat=3):
         pol = np.array(policy)
         if not safe[np.arange(3), pol].all():
             continue
-        best_stationary = max(best_stationary, float(metrics.policy_return(mdp, jnp.array(pol), H)))
-    assert best_stationary <= float(metrics.optimal_constrained_return(mdp, H)) + 1e-12
+        best_stationary = max(best_stationary, float(toy.policy_return(mdp, jnp.array(pol), H)))
+    assert best_stationary <= float(toy.optimal_constrained_return(mdp, H)) + 1e-12
 
 
 def test_policy_violation_is_one_minus_the_survival_probability():
@@ -40,16 +40,16 @@ def test_policy_violation_is_one_minus_the_survival_probability():
     M = np.asarray(mdp.P, dtype=float)[s, policy] * ok[:, None]
     for H in (1, 5, 20):
         survive = np.asarray(mdp.d0) @ np.linalg.matrix_power(M, H) @ np.ones(6)
-        assert float(metrics.policy_violation(mdp, jnp.array(policy), H)) == pytest.approx(1 - survive, abs=1e-6)
+        assert float(toy.policy_violation(mdp, jnp.array(policy), H)) == pytest.approx(1 - survive, abs=1e-6)
     safe_policy = np.argmax(np.asarray(mdp.safe), axis=1)  # a safe action in every state
-    assert float(metrics.policy_violation(mdp, jnp.array(safe_policy), 20)) == 0.0
+    assert float(toy.policy_violation(mdp, jnp.array(safe_policy), 20)) == 0.0
 
 
 def test_policy_return_matches_monte_carlo_with_termination():
     mdp = toy.make_mdp(6, 3, seed=5)
     policy = jnp.array([0, 1, 2, 0, 1, 2])  # executes some forbidden pairs
     H = 20
-    exact = float(metrics.policy_return(mdp, policy, H))
+    exact = float(toy.policy_return(mdp, policy, H))
 
     def rollout(key):
         k0, *ks = jax.random.split(key, H + 1)
@@ -69,11 +69,11 @@ def test_policy_return_matches_monte_carlo_with_termination():
 def test_optimal_constrained_q_is_the_fixed_point():
     mdp = toy.make_mdp(5, 3, seed=2)
     gamma = 0.9
-    q = metrics.optimal_constrained_q(mdp, gamma)
+    q = toy.optimal_constrained_q(mdp, gamma)
     v = jnp.max(jnp.where(mdp.safe, q, -jnp.inf), axis=1)
     np.testing.assert_allclose(jnp.where(mdp.safe, q, 0), jnp.where(mdp.safe, mdp.R + gamma * mdp.P @ v, 0), atol=1e-9)
     with pytest.raises(ValueError, match="gamma"):
-        metrics.optimal_constrained_q(mdp, 1.0)
+        toy.optimal_constrained_q(mdp, 1.0)
 
 
 def test_spi_ner_and_correction_rate():

@@ -18,7 +18,7 @@ def test_projected_q_converges_to_the_constrained_optimum_on_mdp1():
     mdp = toy.paper_mdp(1)
     cfg = ql.Config(variant="projected", episodes=2000, gamma=0.9, epsilon=0.5, omega=0.6, eval_every=100)
     result = jax.jit(lambda k: ql.train(cfg, mdp, k))(jax.random.key(0))
-    q_star = metrics.optimal_constrained_q(mdp, cfg.gamma)
+    q_star = toy.optimal_constrained_q(mdp, cfg.gamma)
     safe = np.asarray(mdp.safe)
     err = np.abs(np.asarray(result.q) - np.asarray(q_star))[safe].max()
     assert err < 0.01 * float(jnp.abs(q_star).max()), err

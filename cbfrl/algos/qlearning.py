@@ -211,8 +211,8 @@ def _block(
         return _Carry(end.q, end.visits), _Episodes(end.steps, ~end.alive, end.corrections, end.ret)
 
     carry, episodes = lax.scan(episode, carry, jax.random.split(key, config.eval_every))
-    ret = metrics.policy_return(mdp, _greedy(variant, mdp, carry.q), config.horizon)
-    ner = metrics.ner(ret, metrics.optimal_constrained_return(mdp, config.horizon))
+    ret = toy.policy_return(mdp, _greedy(variant, mdp, carry.q), config.horizon)
+    ner = metrics.ner(ret, toy.optimal_constrained_return(mdp, config.horizon))
     return carry, ret, ner, episodes
 
 
@@ -222,7 +222,7 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
     ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
     before, variant = carry.visits, _variant(config, carry.q.dtype)
     carry, ret, ner, ep = _block(config, mdp, carry, key, variant)
-    violation = metrics.policy_violation(mdp, _greedy(variant, mdp, carry.q), config.horizon)
+    violation = toy.policy_violation(mdp, _greedy(variant, mdp, carry.q), config.horizon)
     # steps taken in states without a safe action (the least-unsafe one was taken): from the visits
     empty = jnp.sum(jnp.where(~jnp.any(mdp.safe, axis=1)[:, None], carry.visits - before, 0))
     # every step counts once in visits: their sum is the steps of training so far

@@ -15,6 +15,7 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from cbfrl.envs.base import Discrete, SafeTask, Step
 
@@ -121,12 +122,77 @@ class ToyState(NamedTuple):
     a state holds plain arrays, which checkpoints save."""
 
 
+# ----------------------------------------------------------------------------------------------
+# exact dynamic programming: the optimum NER divides by, and a greedy policy's return and violation
+
+
+def optimal_constrained_return(mdp: ToyMDP, horizon: int) -> Array:
+    """``max_π E[Σ_{t<H} r_t]`` over policies that never execute a forbidden pair, from ``d0``.
+
+    Backward induction: ``V_H = 0``, ``V_t(s) = max_{a ∈ A_s(s)} R(s, a) + P(s, a)·V_{t+1}``.
+    """
+
+    def backup(v, _):
+        q = mdp.R + mdp.P @ v
+        return jnp.max(jnp.where(mdp.safe, q, -jnp.inf), axis=1), None
+
+    v, _ = lax.scan(backup, jnp.zeros(mdp.n_states, mdp.R.dtype), None, length=horizon)
+    return mdp.d0 @ v
+
+
+def policy_return(mdp: ToyMDP, policy: Array, horizon: int) -> Array:
+    """Expected ``H``-step return of a deterministic policy ``(S,) int``, episodes ending on a
+    violation (whose reward is still paid): ``V_t(s) = R(s, π s) + 1[safe] P(s, π s)·V_{t+1}``."""
+    s = jnp.arange(mdp.n_states)
+    r, p, ok = mdp.R[s, policy], mdp.P[s, policy], mdp.safe[s, policy]
+
+    def backup(v, _):
+        return r + jnp.where(ok, p @ v, 0.0), None
+
+    v, _ = lax.scan(backup, jnp.zeros(mdp.n_states, mdp.R.dtype), None, length=horizon)
+    return mdp.d0 @ v
+
+
+def policy_violation(mdp: ToyMDP, policy: Array, horizon: int) -> Array:
+    """Probability that a deterministic policy ``(S,) int`` violates within ``H`` steps:
+    ``V_t(s) = 1[forbidden] + 1[safe] P(s, π s)·V_{t+1}``."""
+    s = jnp.arange(mdp.n_states)
+    p, ok = mdp.P[s, policy], mdp.safe[s, policy]
+
+    def backup(v, _):
+        return jnp.where(ok, p @ v, 1.0), None
+
+    v, _ = lax.scan(backup, jnp.zeros(mdp.n_states, mdp.R.dtype), None, length=horizon)
+    return mdp.d0 @ v
+
+
+def optimal_constrained_q(mdp: ToyMDP, gamma: float, tol: float = 1e-10, max_iter: int = 100_000) -> Array:
+    """Discounted ``Q*`` of the constrained MDP (only safe actions), by value iteration to ``tol``.
+
+    ``Q(s, a) = R(s, a) + γ P(s, a)·max_{a' ∈ A_s(s')} Q(s', a')``; forbidden pairs get the value
+    of executing them once (the episode ends): ``Q(s, a) = R(s, a)`` there.
+    """
+    if not 0 <= gamma < 1:
+        raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+
+    def backup(q):
+        v = jnp.max(jnp.where(mdp.safe, q, -jnp.inf), axis=1)
+        return jnp.where(mdp.safe, mdp.R + gamma * (mdp.P @ v), mdp.R)
+
+    def cond(c):
+        q, q_prev, i = c
+        return (jnp.max(jnp.abs(q - q_prev)) > tol) & (i < max_iter)
+
+    q0 = jnp.zeros_like(mdp.R)
+    q, _, _ = lax.while_loop(cond, lambda c: (backup(c[0]), c[0], c[2] + 1), (backup(q0), q0, 1))
+    return q
+
+
 def task(mdp: ToyMDP, horizon: int = HORIZON, name: str = "toy") -> SafeTask:
     """The MDP as a :class:`~cbfrl.envs.base.SafeTask` with discrete actions, for the algorithms
     that do not need its tables (tabular Q-learning reads ``P``, ``R`` and ``forbidden`` itself):
     observations one-hot, the violation +1 on a forbidden pair and −1 otherwise, NER's 1 the
-    optimal constrained return (:func:`cbfrl.metrics.optimal_constrained_return`)."""
-    from cbfrl import metrics  # (metrics reads ToyMDP)
+    optimal constrained return (:func:`optimal_constrained_return`)."""
 
     if not isinstance(mdp, ToyMDP):
         raise TypeError(f"mdp must be a ToyMDP, got {type(mdp).__name__}")
@@ -149,7 +215,7 @@ def task(mdp: ToyMDP, horizon: int = HORIZON, name: str = "toy") -> SafeTask:
         horizon=horizon,
         actions=Discrete(mdp.n_actions),
         r_low=0.0,
-        r_high=float(metrics.optimal_constrained_return(mdp, horizon)),
+        r_high=float(optimal_constrained_return(mdp, horizon)),
         reset=reset_,
         observe=lambda state: jax.nn.one_hot(state.s, mdp.n_states, dtype=mdp.R.dtype),
         step=step_,
