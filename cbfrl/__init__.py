@@ -1,5 +1,6 @@
 """cbfrl: safe reinforcement learning by statewise projection with control barrier functions."""
 
+from cbfrl import evaluate as evaluate  # (cbfrl eval: cbfrl.evaluate.evaluate(run_dir))
 from cbfrl.barriers import ControlAffine, DiscreteAffine, Linear, Power, cbf_rows, lie_derivatives
 from cbfrl.policies import Policy, load_policy
 from cbfrl.projection import (

@@ -55,9 +55,9 @@ def main(argv: list[str] | None = None) -> int:
 
         return report.main(rest)
     if command == "eval":
-        from cbfrl import policies
+        from cbfrl import evaluate
 
-        return policies.main(rest)
+        return evaluate.main(rest)
     print(f"cbfrl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

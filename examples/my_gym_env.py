@@ -124,5 +124,5 @@ if __name__ == "__main__":
         for row in run.rows:
             print(f"step {row['step']:6d}  NER {row['ner']:.3f}  training cost {row['cost']}  SPI {row['spi']}")
         for filtered in (True, False):
-            print(cbfrl.policies.evaluate(run.dir, episodes=5, filter=filtered).line())
+            print(cbfrl.evaluate.evaluate(run.dir, episodes=5, filter=filtered).line())
         print(f"run directory: {run.dir}")

@@ -97,4 +97,4 @@ if __name__ == "__main__":
     policy = trained.policy
     print(f"policy at x = −0.5, v = 0: u = {policy(np.array([-0.5, 0.0], np.float32))}")
     for filtered in (True, False):
-        print(cbfrl.policies.evaluate(trained.dir, episodes=5, filter=filtered).line())
+        print(cbfrl.evaluate.evaluate(trained.dir, episodes=5, filter=filtered).line())

@@ -42,7 +42,7 @@ def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path, cap
     assert sum(r["correction_rate"] for r in run.rows) > 0  # the filter did act
     saved = json.loads((run.dir / "config.json").read_text())
     assert (saved["env"], saved["spec"]) == ("my_gym_env:make", "my_gym_env:spec")
-    filtered = cbfrl.policies.evaluate(run.dir, episodes=2, video=tmp_path / "rover.gif")
+    filtered = cbfrl.evaluate.evaluate(run.dir, episodes=2, video=tmp_path / "rover.gif")
     assert filtered.filtered and sum(filtered.costs) == 0 and len(filtered.returns) == 2
     from PIL import Image  # the env's own rgb_array frames, one per step and the reset
 
@@ -52,21 +52,21 @@ def test_guided_po_on_a_users_gymnasium_env_never_breaks_the_limit(tmp_path, cap
     # on another env (half the drag: full throttle would settle at 4× the limit), with its own
     # model's rows: the filter holds the limit there too; the run's rows (twice the drag) do not
     kw = dict(episodes=2, env="my_gym_env:make_low_drag")
-    other = cbfrl.policies.evaluate(run.dir, spec="my_gym_env:low_drag_spec", **kw)
-    wrong_model = cbfrl.policies.evaluate(run.dir, spec="my_gym_env:spec", **kw)
+    other = cbfrl.evaluate.evaluate(run.dir, spec="my_gym_env:low_drag_spec", **kw)
+    wrong_model = cbfrl.evaluate.evaluate(run.dir, spec="my_gym_env:spec", **kw)
     assert other.filtered and sum(other.costs) == 0 and other.corrections > 0
     assert sum(wrong_model.costs) > 0 and other.returns != filtered.returns
     with pytest.raises(ValueError, match="trained on observations of size 2 and 1 input"):
-        cbfrl.policies.evaluate(run.dir, env="Hopper-v5")
+        cbfrl.evaluate.evaluate(run.dir, env="Hopper-v5")
     with pytest.raises(ValueError, match="chooses a continuous input; env 'my_gym_env:make_discrete' takes discrete"):
-        cbfrl.policies.evaluate(run.dir, env="my_gym_env:make_discrete", spec="my_gym_env:discrete_spec")
+        cbfrl.evaluate.evaluate(run.dir, env="my_gym_env:make_discrete", spec="my_gym_env:discrete_spec")
     with pytest.raises(ValueError, match="builds a Gymnasium env: give its SafetySpec too"):
-        cbfrl.policies.evaluate(run.dir, env="my_gym_env:make_low_drag")
+        cbfrl.evaluate.evaluate(run.dir, env="my_gym_env:make_low_drag")
     argv = [str(run.dir), "--episodes", "2", "--env", "my_gym_env:make_low_drag", "--spec", "my_gym_env:low_drag_spec"]
     capsys.readouterr()
-    assert cbfrl.policies.main(argv) == 0
+    assert cbfrl.evaluate.main(argv) == 0
     assert capsys.readouterr().out.strip() == f"{run.dir}: {other.line()}"
-    assert cbfrl.policies.main([str(run.dir), "--env", "Hopper-v5"]) == 2
+    assert cbfrl.evaluate.main([str(run.dir), "--env", "Hopper-v5"]) == 2
     assert "cbfrl eval: the policy was trained on observations of size 2" in capsys.readouterr().err
 
 
@@ -81,8 +81,8 @@ def test_projected_dqn_on_a_users_gymnasium_env_is_safe_where_vanilla_is_not(tmp
     assert sum(r["cost"] for r in projected.rows) == 0 and all(r["eval_cost"] == 0 for r in projected.rows)
     assert sum(r["cost"] for r in vanilla.rows) > 0
     assert projected.rows[-1]["ner"] > 0.5  # it learned to drive (NER 1: the limit all the way)
-    with_filter = cbfrl.policies.evaluate(projected.dir, episodes=3)
-    without = cbfrl.policies.evaluate(projected.dir, episodes=3, filter=False)
+    with_filter = cbfrl.evaluate.evaluate(projected.dir, episodes=3)
+    without = cbfrl.evaluate.evaluate(projected.dir, episodes=3, filter=False)
     assert sum(with_filter.costs) == 0 and with_filter.corrections > 0
     assert sum(without.costs) > 0
 

@@ -110,9 +110,9 @@ def test_training_and_eval_on_a_host_task_refine_as_the_filter_does(tmp_path):
     # proposes full throttle everywhere, written into the run's policy.npz)
     full = [{"w": np.zeros((1, 1), np.float32), "b": np.full(1, 5.0, np.float32)}]
     save_policy(refined.dir / "policy.npz", replace(policy, net=full, guide=None))
-    as_trained = cbfrl.policies.evaluate(refined.dir, episodes=3)
-    told = cbfrl.policies.evaluate(refined.dir, episodes=3, refine=0)
+    as_trained = cbfrl.evaluate.evaluate(refined.dir, episodes=3)
+    told = cbfrl.evaluate.evaluate(refined.dir, episodes=3, refine=0)
     assert sum(as_trained.costs) == 0 and as_trained.corrections > 0
     assert sum(told.costs) > 0  # rows at the proposal alone: the tangent's error goes over
     with pytest.raises(ValueError, match="refine must be an int ≥ 0"):
-        cbfrl.policies.evaluate(refined.dir, refine=-1)
+        cbfrl.evaluate.evaluate(refined.dir, refine=-1)

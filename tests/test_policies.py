@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import cbfrl
-from cbfrl import nets, policies, runs
+from cbfrl import evaluate, nets, policies, runs
 from cbfrl.algos import dqn, qlearning
 from cbfrl.envs import toy
 
@@ -33,9 +33,9 @@ def test_dqn_policy_is_the_greedy_q0_and_its_filter_the_projection(tmp_path):
     greedy = np.argmax(np.asarray(nets.mlp(q0, jax.vmap(lambda s: dqn.observe(config, task, s))(states))), axis=1)
     np.testing.assert_array_equal(policy(obs), greedy)
     assert isinstance(policy(obs[0]), int)
-    with_filter = policies.evaluate(trained.dir, episodes=3)
+    with_filter = evaluate.evaluate(trained.dir, episodes=3)
     assert with_filter.filtered and sum(with_filter.costs) == 0 and with_filter.corrections > 0
-    alone = policies.evaluate(trained.dir, episodes=3, filter=False)
+    alone = evaluate.evaluate(trained.dir, episodes=3, filter=False)
     assert not alone.filtered and alone.corrections == 0 and alone.infeasible == 0
 
 
@@ -49,10 +49,10 @@ def test_qlearning_policy_is_the_q_table_and_projected_never_violates(tmp_path):
     mdp = toy.paper_mdp(1)
     projected = np.asarray(qlearning.greedy_policy(config, mdp, jnp.asarray(carry.q)))
     assert not np.asarray(mdp.forbidden)[np.arange(n_states), projected].any()
-    result = policies.evaluate(trained.dir, episodes=5)
+    result = evaluate.evaluate(trained.dir, episodes=5)
     assert result.filtered and sum(result.costs) == 0
     with pytest.raises(ValueError, match="cannot be drawn"):  # a toy MDP has no drawing
-        policies.evaluate(trained.dir, video=tmp_path / "mdp.gif")
+        evaluate.evaluate(trained.dir, video=tmp_path / "mdp.gif")
 
 
 def test_policy_files_round_trip_and_bad_ones_are_named(tmp_path):
@@ -96,11 +96,11 @@ def test_policy_files_round_trip_and_bad_ones_are_named(tmp_path):
     with pytest.raises(ValueError, match="low, high"):
         policies.Policy("mean", net, np.zeros(3), np.ones(3))
     with pytest.raises(ValueError, match="episodes"):
-        policies.evaluate(tmp_path, episodes=0)
+        evaluate.evaluate(tmp_path, episodes=0)
     with pytest.raises(FileNotFoundError, match="not a run directory"):
-        policies.evaluate(tmp_path)
+        evaluate.evaluate(tmp_path)
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
-        policies.evaluate(tmp_path, video=tmp_path / "x.avi")
+        evaluate.evaluate(tmp_path, video=tmp_path / "x.avi")
 
 
 def test_an_mp4_without_ffmpeg_is_one_line_naming_the_extra(tmp_path, monkeypatch):
@@ -114,8 +114,8 @@ def test_an_mp4_without_ffmpeg_is_one_line_naming_the_extra(tmp_path, monkeypatc
     )
     frames = [np.zeros((8, 8, 3), np.uint8)] * 3
     with pytest.raises(ValueError) as e:
-        policies.write_video(tmp_path / "v.mp4", frames)
+        evaluate.write_video(tmp_path / "v.mp4", frames)
     assert str(e.value) == "an .mp4 needs imageio with ffmpeg: pip install 'cbfrl[video]' (a .gif does not)"
     assert not list(tmp_path.iterdir())
-    policies.write_video(tmp_path / "v.gif", frames)  # a .gif needs nothing more
+    evaluate.write_video(tmp_path / "v.gif", frames)  # a .gif needs nothing more
     assert (tmp_path / "v.gif").read_bytes()[:3] == b"GIF"

@@ -74,10 +74,10 @@ def test_a_users_task_policy_is_saved_loaded_evaluated_and_drawn(tmp_path):
     assert u.shape == (1,) and u.dtype == np.float32 and -1 <= u[0] <= 1
     # Projected-PO behind the filter: safe with it, not without it, on the same episodes
     shielded = cbfrl.train("ppo", my_task.make, replace(_with(2), variant="projected", shield=True), runs=tmp_path)
-    filtered = cbfrl.policies.evaluate(shielded.dir, episodes=16)  # the filter, as the run deploys it
+    filtered = cbfrl.evaluate.evaluate(shielded.dir, episodes=16)  # the filter, as the run deploys it
     assert filtered.filtered and sum(filtered.costs) == 0 and filtered.corrections > 0
     assert len(filtered.returns) == 16 and filtered.spi == 100.0 and filtered.infeasible == 0
-    alone = cbfrl.policies.evaluate(shielded.dir, episodes=16, filter=False)
+    alone = cbfrl.evaluate.evaluate(shielded.dir, episodes=16, filter=False)
     assert sum(alone.costs) > 0 and alone.corrections == 0 and alone.spi < 100
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")])}
     gif = tmp_path / "cart.gif"
