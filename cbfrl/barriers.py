@@ -154,7 +154,7 @@ def cbf_rows(
         if not 0 < gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {gamma}")
 
-        def one(x, u_bar):
+        def one_step(x, u_bar):
             Gx = model.G(x)
             x_next = model.F(x) + Gx @ u_bar
             h_next, dh = h1(x_next), jax.jacfwd(h1)(x_next)
@@ -165,5 +165,5 @@ def cbf_rows(
         u_bar = jnp.zeros((d,), x.dtype) if u_nom is None else jnp.asarray(u_nom, x.dtype)
         if u_bar.shape[-1] != d:
             raise ValueError(f"u_nom must have shape (..., {d}), got {u_bar.shape}")
-        return _over_states(one, x, u_bar)
+        return _over_states(one_step, x, u_bar)
     raise TypeError(f"model must be ControlAffine or DiscreteAffine, got {type(model).__name__}")

@@ -126,7 +126,7 @@ def save_policy(path: Path | str, policy: Policy) -> None:
     for name, net in (("net", policy.net), ("guide", policy.guide or [])):
         for i, layer in enumerate(net):
             arrays[f"{name}/{i}/w"], arrays[f"{name}/{i}/b"] = layer["w"], layer["b"]
-    if policy.low is not None:
+    if policy.low is not None and policy.high is not None:
         arrays["low"], arrays["high"] = policy.low, policy.high
     header = {
         "format": POLICY_FORMAT,
@@ -139,7 +139,8 @@ def save_policy(path: Path | str, policy: Policy) -> None:
     }
     arrays["header"] = np.array(json.dumps(header))
     buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    # (numpy's stub types **arrays as its keyword options)
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
     records.write_atomic(Path(path), buf.getvalue())
 
 

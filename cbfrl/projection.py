@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import threading
 from functools import partial, reduce
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +53,10 @@ from cbfrl._active_set import _NATIVE_MAX_DIM, TOLERANCES, solve
 from cbfrl.cache import usable_cpus
 
 Array = jax.Array
+ArrayLike = jax.typing.ArrayLike
+"""What the public functions take: JAX or numpy arrays, scalars, nested sequences of numbers."""
+HostOrDevice = jax.Array | np.ndarray
+"""What a result holds: JAX arrays, or numpy arrays where the problem was solved on the host."""
 
 # Problems per chunk of a large batch: a batch that outgrows the cache costs more per problem
 # (docs/design.md), and each chunk gets its own early exit.
@@ -64,26 +68,26 @@ _INFEASIBLE_PENALTY = 1e6
 class Projection(NamedTuple):
     """Result of :func:`project`, batched like the input's leading dimensions."""
 
-    u: Array
+    u: HostOrDevice
     """(..., d) the projected action."""
-    correction: Array
+    correction: HostOrDevice
     """(...,) ‖u − û‖, how far the filter moved the action."""
-    violation: Array
+    violation: HostOrDevice
     """(...,) max_j (A u − b)_j⁺ at the returned u (0 when feasible, up to rounding)."""
-    feasible: Array
+    feasible: HostOrDevice
     """(...,) bool: the constraint set and the box have a common point."""
-    active: Array
+    active: HostOrDevice
     """(..., m) bool: rows of A that hold with equality at u (to ~1e4 ulps of the problem's scale)."""
 
 
 class DiscreteProjection(NamedTuple):
     """Result of :func:`safe_argmax`."""
 
-    action: Array
+    action: HostOrDevice
     """(...,) int: argmax of q over the safe actions (the least-unsafe action if none is safe)."""
-    feasible: Array
+    feasible: HostOrDevice
     """(...,) bool: at least one action was safe."""
-    corrected: Array
+    corrected: HostOrDevice
     """(...,) bool: the projected action differs from the unconstrained argmax."""
 
 
@@ -92,11 +96,11 @@ class DiscreteProjection(NamedTuple):
 
 
 def project(
-    u_hat: Array,
-    A: Array,
-    b: Array,
-    lo: Array | float | None = None,
-    hi: Array | float | None = None,
+    u_hat: ArrayLike,
+    A: ArrayLike,
+    b: ArrayLike,
+    lo: ArrayLike | None = None,
+    hi: ArrayLike | None = None,
     *,
     solver: Literal["auto", "jax"] = "auto",
 ) -> Projection:
@@ -282,9 +286,9 @@ def _project_one_host(u_hat, A, b, lo, hi, margin: float = 0.0) -> Projection | 
     # scalars as numpy scalars (immutable, a tenth of a 0-d array's cost)
     return Projection(
         u=out[:d].astype(dtype),
-        correction=dtype.type(out[d]),
-        violation=dtype.type(out[d + 1]),
-        feasible=np.True_,
+        correction=cast(np.ndarray, dtype.type(out[d])),
+        violation=cast(np.ndarray, dtype.type(out[d + 1])),
+        feasible=cast(np.ndarray, np.True_),
         active=out[d + 2 : d + 2 + m].astype(bool),
     )
 
@@ -476,39 +480,40 @@ def _one_daqp(u_hat, A, b, lo, hi) -> Projection | None:
         u=x.astype(dtype, copy=False),
         correction=np.asarray(math.sqrt(sum((p - q) ** 2 for p, q in zip(xl, ul, strict=True))), dtype),
         violation=np.asarray(max([0.0, *residual]), dtype),
-        feasible=np.asarray(True),
+        feasible=cast(np.ndarray, np.True_),
         active=np.array(
             [abs(r) <= tol * (1 + math.hypot(*row)) for r, row in zip(residual, A0.tolist(), strict=True)], bool
         ),
     )
 
 
-def project_halfspace(u_hat: Array, a: Array, b: Array) -> Array:
+def project_halfspace(u_hat: ArrayLike, a: ArrayLike, b: ArrayLike) -> Array:
     """``argmin_u ‖u − û‖² s.t. a·u ≤ b`` in closed form: ``û − max(0, a·û − b)/‖a‖² · a``.
 
     Shapes: ``u_hat, a: (..., d)``, ``b: (...)``. A zero ``a`` leaves û unchanged.
     """
+    u_hat, a = jnp.asarray(u_hat), jnp.asarray(a)
     excess = jnp.sum(a * u_hat, axis=-1) - b
     aa = jnp.sum(a * a, axis=-1)
     scale = jnp.where(aa > 0, jnp.maximum(excess, 0) / jnp.where(aa > 0, aa, 1), 0)
     return u_hat - scale[..., None] * a
 
 
-def project_box(u_hat: Array, lo: Array | float, hi: Array | float) -> Array:
+def project_box(u_hat: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> Array:
     """``argmin_u ‖u − û‖² s.t. lo ≤ u ≤ hi``: the clip, coordinate by coordinate."""
-    return jnp.clip(u_hat, lo, hi)
+    return jnp.clip(jnp.asarray(u_hat), jnp.asarray(lo), jnp.asarray(hi))
 
 
-def safe_mask(violation: Array, tol: float = 0.0) -> Array:
+def safe_mask(violation: ArrayLike, tol: float = 0.0) -> Array:
     """Safe set of a discrete action space: ``violation ≤ tol`` per action, (..., n) bool.
 
     ``violation`` is any measure of how far each action breaks the constraint (0 or less when it
     does not), e.g. ``(1 − γ) h(x) − h(x'(a))`` for the one-step discrete-time CBF condition.
     """
-    return violation <= tol
+    return jnp.asarray(violation) <= tol
 
 
-def safe_argmax(q: Array, safe: Array, violation: Array | None = None) -> DiscreteProjection:
+def safe_argmax(q: ArrayLike, safe: ArrayLike, violation: ArrayLike | None = None) -> DiscreteProjection:
     """Projected greedy action ``a⊥ = argmax_{a ∈ A_s} q(a)`` (§4.1, Theorem 1).
 
     Args:
@@ -638,7 +643,11 @@ def _project_flat(u_hat, A, b, lo, hi, boxed: bool, native: bool) -> Projection:
             x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, *x.shape[1:]))]) if pad else x
             return x.reshape(-1, CHUNK, *x.shape[1:])
 
-        parts = lax.map(lambda args: _project_chunk(*args, boxed, native), tuple(map(padded, (u_hat, A, b, lo, hi))))
+        def chunk(args):
+            u_c, A_c, b_c, lo_c, hi_c = args
+            return _project_chunk(u_c, A_c, b_c, lo_c, hi_c, boxed, native)
+
+        parts = lax.map(chunk, tuple(map(padded, (u_hat, A, b, lo, hi))))
         return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], parts)
     return _project_chunk(u_hat, A, b, lo, hi, boxed, native)
 

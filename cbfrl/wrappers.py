@@ -96,11 +96,11 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         else:
             raise TypeError(f"SafetyFilter supports Box and Discrete action spaces, got {type(space).__name__}")
         if state is None and hasattr(base, "safety_state"):
-            state = lambda e: e.unwrapped.safety_state()  # noqa: E731
+            state = lambda e: e.unwrapped.safety_state()  # type: ignore[attr-defined]  # noqa: E731
         self._rows, self._violation, self._state_fn, self._refine = rows, violation, state, refine
         self._tighten = float(margin)
         self._space, self._box = space, isinstance(space, gym.spaces.Box)
-        if self._box:
+        if isinstance(space, gym.spaces.Box):
             self._shape, self._dtype = space.shape, space.dtype
             self._lo, self._hi = space.low.astype(np.float64), space.high.astype(np.float64)
             # the rows' tightening per unit of ‖a‖₁ for the rounding of u to the space's dtype
@@ -125,6 +125,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return obs, info
 
     def _rows_at(self, x: Any, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._rows is None:  # (the constructor refuses a Box without rows)
+            raise RuntimeError("no rows function")
         A, b = self._rows(x, u)
         A, b = np.asarray(A, dtype=np.float64), np.asarray(b, dtype=np.float64)
         if A.ndim != 2 or A.shape[1] != u.shape[0] or b.shape != (A.shape[0],):

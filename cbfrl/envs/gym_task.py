@@ -157,6 +157,7 @@ class GymEnvs:
             raise ValueError(f"need n ≥ 1 envs, got {n!r}")
         self.task, self.spec = task, task.spec
         self.remote = bool(processes)
+        self.envs: list[Any]
         if self.remote:
             # (what a new process needs: the builder alone, and the spec's state function)
             bare = GymTask(task.env, SafetySpec(), task.name)
@@ -184,9 +185,10 @@ class GymEnvs:
             self._dtype = space.dtype
         else:
             raise TypeError(f"task {task.env_id!r}: cbfrl trains on a Discrete or 1-D Box action space, got {space}")
-        self.horizon = self.spec.horizon or time_limit(env)
-        if not self.horizon:
+        horizon = self.spec.horizon or time_limit(env)
+        if not horizon:
             raise ValueError(f"task {task.env_id!r}: the env has no time limit; give SafetySpec(horizon=...)")
+        self.horizon: int = int(horizon)
         self._obs: list[Any] = [None] * n
         self._t = [0] * n  # steps since the copy's reset
         # tokens of the episodes under way: the reset seed and this instance's count of resets, so

@@ -56,7 +56,7 @@ def _serve(conn, build: Callable[[bool], gym.Env], state: Callable[[gym.Env], An
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
 
-def time_limit(env: gym.Env | RemoteEnv) -> int | None:
+def time_limit(env: Any) -> int | None:
     """The steps of ``env``'s TimeLimit wrapper, else its registration's ``max_episode_steps``
     (a copy in its own process: what its process read)."""
     if isinstance(env, RemoteEnv):
