@@ -38,7 +38,7 @@ import threading
 import time
 import zipfile
 from collections.abc import Callable, Sequence
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass, replace
+from dataclasses import KW_ONLY, MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple, get_args, get_type_hints
 
@@ -209,6 +209,7 @@ class Run:
     config: Any
     """The algorithm's Config."""
     dir: Path
+    _: KW_ONLY  # (the rest by name: ten fields are not read right by position)
     checkpoint_every: int = 1
     """Evaluation blocks between checkpoints."""
     extended: tuple[int, ...] = ()
@@ -283,11 +284,11 @@ class Run:
             data["seed"],
             cls(**cfg),
             Path(dir),
-            data["checkpoint_every"],
-            extended,
-            bool(logging.get("tensorboard", False)),
-            str(logging.get("wandb", "")),
-            str(data.get("spec", "")),
+            checkpoint_every=data["checkpoint_every"],
+            extended=extended,
+            tensorboard=bool(logging.get("tensorboard", False)),
+            wandb=str(logging.get("wandb", "")),
+            spec=str(data.get("spec", "")),
         )
 
 
@@ -814,7 +815,8 @@ class _RunOptions:
         name = _folder_name(self.name or run_name(algorithm, self.env, config, self.seed))
         d = self.runs / name
         every = self.checkpoint_every
-        return Run(algorithm.name, self.env, self.seed, config, d, every, (), self.tensorboard, self.wandb, self.spec)
+        options = dict(checkpoint_every=every, tensorboard=self.tensorboard, wandb=self.wandb, spec=self.spec)
+        return Run(algorithm.name, self.env, self.seed, config, d, **options)
 
 
 def train_command(algorithm: base.Algorithm) -> type:
@@ -896,7 +898,8 @@ def train(
     env, spec = env_id(env), env_id(spec, "spec") if spec else ""
     config = algo.config() if config is None else config
     name = _folder_name(name or run_name(algo, env, config, seed))
-    run = Run(algo.name, env, seed, config, Path(runs) / name, checkpoint_every, (), tensorboard, wandb, spec)
+    options = dict(checkpoint_every=checkpoint_every, tensorboard=tensorboard, wandb=wandb, spec=spec)
+    run = Run(algo.name, env, seed, config, Path(runs) / name, **options)
     d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress, callbacks=callbacks)
     return Trained(d, read_rows(d / "metrics.jsonl"))
 

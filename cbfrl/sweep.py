@@ -155,7 +155,9 @@ class _Common:
                 config = runs.plain_config(algorithm, self.config, variant=variant)
                 for seed in self.seeds:
                     d = self.out / runs.run_name(algorithm, env, config, seed)
-                    run = runs.Run(algorithm.name, env, seed, config, d, self.checkpoint_every, spec=self.spec)
+                    run = runs.Run(
+                        algorithm.name, env, seed, config, d, checkpoint_every=self.checkpoint_every, spec=self.spec
+                    )
                     cells.append(run)
         return cells
 
