@@ -29,6 +29,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cbfrl import records
+from cbfrl.checks import check_literals
 
 POLICY_FORMAT = "cbfrl.policy"
 VERSION = 1
@@ -57,8 +58,7 @@ class Policy:
     (``filter``: whether it deploys the filter; ``margin``, ``refine``)."""
 
     def __post_init__(self):
-        if self.kind not in ("argmax", "mean"):
-            raise ValueError(f"kind must be 'argmax' or 'mean', got {self.kind!r}")
+        check_literals(self)
         if not self.net or any(set(layer) != {"w", "b"} for layer in self.net):
             raise ValueError("net must be a non-empty list of layers {'w', 'b'}")
         if self.kind == "mean" and (self.low is None or self.high is None):

@@ -38,6 +38,7 @@ from jax import lax
 
 from cbfrl import draws, metrics, nets
 from cbfrl.algos import base
+from cbfrl.checks import check_literals
 from cbfrl.envs import control
 from cbfrl.envs.base import Discrete, SafeTask, require
 from cbfrl.policies import Policy, host_net
@@ -138,16 +139,9 @@ class Config:
             ok = len(self.obs_box) % 2 == 0 and all(h > lo for lo, h in zip(low, high, strict=True))
             rules["obs_box"] = (ok, "the lows then the highs, each high > its low")
         base.check_config(self, rules)
-        if self.variant not in ("vanilla", "projected", "ensembled"):
-            raise ValueError(f"variant must be vanilla, projected or ensembled, got {self.variant!r}")
-        if self.ensemble_target not in ("min", "pair", "mean"):
-            raise ValueError(f"ensemble_target must be min, pair or mean, got {self.ensemble_target!r}")
-        if self.ensemble_select not in ("target", "online"):
-            raise ValueError(f"ensemble_select must be target or online, got {self.ensemble_select!r}")
+        check_literals(self)
         if self.variant == "ensembled" and self.ensemble_target == "pair" and self.ensemble < 2:
             raise ValueError(f"ensemble_target='pair' needs ensemble ≥ 2, got {self.ensemble}")
-        if self.safe_set not in ("model", "classifier"):
-            raise ValueError(f"safe_set must be model or classifier, got {self.safe_set!r}")
 
     @property
     def n_q(self) -> int:

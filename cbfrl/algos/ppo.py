@@ -48,6 +48,7 @@ from jax import lax
 
 from cbfrl import nets, safety
 from cbfrl.algos import base
+from cbfrl.checks import check_literals
 from cbfrl.projection import project
 
 Array = jax.Array
@@ -235,20 +236,7 @@ class Config:
                 "constraint_reach": (0 < self.constraint_reach <= 1, "in (0, 1]"),
             },
         )
-        if self.variant not in ("penalized", "projected", "guided", "lagrangian", "cpo", "pcpo"):
-            raise ValueError(
-                f"variant must be penalized, projected, guided, lagrangian, cpo or pcpo, got {self.variant!r}"
-            )
-        if self.condition not in ("margin", "violation"):
-            raise ValueError(f"condition must be margin or violation, got {self.condition!r}")
-        if self.condition_input not in ("executed", "mean"):
-            raise ValueError(f"condition_input must be executed or mean, got {self.condition_input!r}")
-        if self.lagrange_update not in ("adam", "pid"):
-            raise ValueError(f"lagrange_update must be adam or pid, got {self.lagrange_update!r}")
-        if self.metric not in ("kl", "l2"):
-            raise ValueError(f"metric must be kl or l2, got {self.metric!r}")
-        if self.guide_step not in ("projected", "reward"):
-            raise ValueError(f"guide_step must be projected or reward, got {self.guide_step!r}")
+        check_literals(self)
 
     @property
     def n_evals(self) -> int:

@@ -25,6 +25,7 @@ from jax import lax
 
 from cbfrl import draws, envs, metrics
 from cbfrl.algos import base
+from cbfrl.checks import check_literals
 from cbfrl.envs import toy
 from cbfrl.policies import Policy
 from cbfrl.projection import safe_argmax
@@ -73,10 +74,7 @@ class Config:
                 "eval_every": (1 <= self.eval_every <= self.episodes, f"in [1, episodes = {self.episodes}]"),
             },
         )
-        if self.variant not in ("vanilla", "penalized", "projected"):
-            raise ValueError(f"variant must be vanilla, penalized or projected, got {self.variant!r}")
-        if self.step_size not in ("visits", "constant"):
-            raise ValueError(f"step_size must be visits or constant, got {self.step_size!r}")
+        check_literals(self)
 
     @property
     def n_evals(self) -> int:

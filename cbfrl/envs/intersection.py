@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cbfrl.checks import check_literals
 from cbfrl.envs.base import Box, SafeTask, Step
 
 Array = jax.Array
@@ -115,6 +116,7 @@ class Scenario:
     hull, |u_y| ≤ τ_max sin ϕ_max (0 or 90: no such rows)."""
 
     def __post_init__(self):
+        check_literals(self)
         checks = {
             "n_others": self.n_others >= 1,
             "dt": self.dt > 0,
@@ -132,8 +134,6 @@ class Scenario:
             "yield_prob": 0 <= self.yield_prob <= 1,
             "obs_noise": self.obs_noise >= 0,
             "behaviour_noise": self.behaviour_noise >= 0,
-            "filter": self.filter in ("crossing", "oracle", "eq39"),
-            "filter_sees": self.filter_sees in ("state", "observation"),
             "zone_margin": self.zone_margin >= 0,
             "horizon_go": self.horizon_go >= 1,
             "go_candidates": self.go_candidates >= 2,

@@ -48,6 +48,7 @@ import mujoco.batch
 import numpy as np
 
 from cbfrl.cache import usable_cpus
+from cbfrl.checks import check_literals
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,7 @@ class Spec:
     horizon: int = 1000
 
     def __post_init__(self):
+        check_literals(self)
         checks = {
             "v_max": self.v_max > 0,
             "r_high": self.r_high > self.r_low,
@@ -93,7 +95,6 @@ class Spec:
             "margin": 0 <= self.margin < self.v_max * self.kappa,
             "facets": self.facets >= 3,
             "fd_step": 0 < self.fd_step <= 1,
-            "jacobian": self.jacobian in ("euler", "step"),
             "horizon": self.horizon >= 1,
         }
         bad = [name for name, ok in checks.items() if not ok]

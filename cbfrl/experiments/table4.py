@@ -39,6 +39,7 @@ from rich.table import Table
 
 from cbfrl import plots, records, stats, sweep
 from cbfrl.algos import ppo, ppo_jax
+from cbfrl.checks import check_literals
 from cbfrl.envs import intersection
 from cbfrl.experiments import BASELINES, LABELS, TUNING_SEEDS, Cells
 from cbfrl.experiments import PO_VARIANTS as VARIANTS
@@ -129,10 +130,7 @@ class Table4(Cells):
             raise ValueError(f"instances must be ≥ 1, got {self.instances}")
         if self.cases < len(NOISE):
             raise ValueError(f"cases must be ≥ {len(NOISE)} (one per noise type), got {self.cases}")
-        if self.filter not in ("crossing", "oracle", "eq39"):
-            raise ValueError(f"filter must be crossing, oracle or eq39, got {self.filter!r}")
-        if self.filter_sees not in ("state", "observation"):
-            raise ValueError(f"filter_sees must be state or observation, got {self.filter_sees!r}")
+        check_literals(self)
 
     @property
     def variants(self) -> tuple[str, ...]:
