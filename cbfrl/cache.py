@@ -48,8 +48,8 @@ def one_thread_schedule() -> bool:
     commands make it first; sweeps' workers inherit it).
 
     A DQN update is a chain of small kernels (a minibatch of 128 through 64-64 networks and Adam);
-    handed between the two cores of this machine, a 50k-step CartPole run's compiled program took
-    2.2-2.4 s, scheduled for one thread 1.43-1.52 s, to the same bits (docs/benchmarks.md). The
+    handed between two cores, a CartPole run's compiled program took half as long again as
+    scheduled for one thread, to the same bits (docs/benchmarks.md). The
     kernels and their arithmetic are the same: only the order of independent ones changes."""
     flags = os.environ.get("XLA_FLAGS", "")
     if SCHEDULE_FLAG in flags:

@@ -2,9 +2,8 @@
 
 ``jax.random`` hashes each entry's flat index with threefry. For a draw of shape ``(n₁, …, n_k)``
 it builds that index from k iotas in 64-bit arithmetic (two 32-bit halves), and on CPU the kernels
-of a multi-dimensional draw site compile at up to three times the cost of a flat one's: a
-``(12500, 4, 3)`` uniform compiled in 0.39 s, the same 150,000 numbers drawn flat and reshaped in
-0.14 s. The entries are the same numbers either way (entry ``i`` of the flat draw is entry
+of a multi-dimensional draw site compile at up to three times the cost of a flat one's
+(docs/design.md). The entries are the same numbers either way (entry ``i`` of the flat draw is entry
 ``unravel(i)`` of the shaped one; ``tests/test_draws.py`` checks both kinds here), so a run's
 random streams do not change. Normal draws stay with ``jax.random``: their inverse error function,
 fused into kernels of another shape, rounded differently in the last bit (a Hopper run changed).

@@ -135,7 +135,8 @@ def project(
     """
     if solver not in ("auto", "jax"):
         raise ValueError(f"solver must be 'auto' or 'jax', got {solver!r}")
-    # (numpy arrays tested first: isinstance against jax.Array costs 0.4 µs a call)
+    # (numpy arrays tested first: isinstance against jax.Array is the slower test, and this is
+    # the path of one problem at a time, where the call's overhead is the whole cost)
     nd = np.ndarray
     on_host = type(u_hat) is nd and type(A) is nd and type(b) is nd
     on_host = on_host and (lo is None or type(lo) in _HOST_BOUND) and (hi is None or type(hi) in _HOST_BOUND)
@@ -417,8 +418,8 @@ def _kernel_one(one, u_hat, A, b, lo, hi, margin: float, f32: bool) -> np.ndarra
 def _one_daqp(u_hat, A, b, lo, hi) -> Projection | None:
     """:func:`_project_one_host` by DAQP (an exact dual active-set method in C), where the kernel
     is not built. Written for the overhead of a call, the whole cost at these sizes: the checks
-    and the record run on Python floats (a numpy operation on a small array costs about 1 µs, a
-    Python float operation 30 ns), and only the product ``A u`` is left to numpy."""
+    and the record run on Python floats (a numpy operation on a small array costs some thirty
+    times a Python float operation), and only the product ``A u`` is left to numpy."""
     import daqp
 
     try:

@@ -1,8 +1,8 @@
 """A Gymnasium environment in a process of its own, for :class:`~cbfrl.envs.gym_task.GymEnvs`.
 
-A slow environment (one whose step costs more than a round trip through a pipe, about 0.1 ms)
-can step its copies side by side, each in its own process: :meth:`RemoteEnv.step_async` sends
-every copy its action before :meth:`RemoteEnv.step_wait` collects any result (as Gymnasium's
+A slow environment (one whose step costs more than a round trip through a pipe) can step its
+copies side by side, each in its own process: :meth:`RemoteEnv.step_async` sends every copy its
+action before :meth:`RemoteEnv.step_wait` collects any result (as Gymnasium's
 ``AsyncVectorEnv``, which cbfrl does not use because its copies reset together, where cbfrl's
 drivers reset one copy at a time from its own seed). The process is started by ``spawn`` (JAX is
 not fork-safe), so the function building the env and the spec's ``state`` function must be
