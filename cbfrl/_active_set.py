@@ -359,7 +359,7 @@ def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
     (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
     ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
 
-    Written for XLA on CPU (docs/design.md): the batch is the last, contiguous axis, so every
+    Written for XLA on CPU (docs/benchmarks.md): the batch is the last, contiguous axis, so every
     operation runs element-wise across it; sums and argmaxes over the short axes (2-36) are
     unrolled adds and selects, and row lookups are gathers. The iteration is cut into stages
     whose results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
@@ -370,7 +370,7 @@ def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
     _, d, B = C.shape
     dtype = C.dtype
     # the unconstrained minimiser with no active row (fewer steps than a start at the box
-    # solution, most of whose bounds are dropped again; docs/design.md)
+    # solution, most of whose bounds are dropped again; docs/benchmarks.md)
     u, used = u0, jnp.zeros((d, B), bool)
     N = G = jnp.zeros((d, d, B), dtype)
     b_act = lam = jnp.zeros((d, B), dtype)

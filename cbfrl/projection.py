@@ -59,7 +59,7 @@ HostOrDevice = jax.Array | np.ndarray
 """What a result holds: JAX arrays, or numpy arrays where the problem was solved on the host."""
 
 # Problems per chunk of a large batch: a batch that outgrows the cache costs more per problem
-# (docs/design.md), and each chunk gets its own early exit.
+# (docs/benchmarks.md), and each chunk gets its own early exit.
 CHUNK = 4096
 # The exact penalty of the infeasible fallback, relative to the problem's scale.
 _INFEASIBLE_PENALTY = 1e6

@@ -8,7 +8,7 @@
 // so both paths return the same point up to rounding. Written per problem (Solve), or for a few
 // problems side by side in the lanes of one vector with the same arithmetic (SolveLanes),
 // everything lives in registers and L1; XLA's batched form streams the whole batch's state
-// through memory at every step, which made it memory-bound on CPU (docs/design.md).
+// through memory at every step, which made it memory-bound on CPU (docs/benchmarks.md).
 //
 // An XLA FFI handler: the batch is cut into chunks that the caller and XLA's intra-op thread pool solve
 // (SolveBatch); and two host entries through ctypes, a batch (CbfrlProjectBatch) and one problem

@@ -61,7 +61,7 @@ class Config:
     """How the N target values at a⊥ combine (ensembled only): their mean, their min (the paper's
     eq 17), or the min of a pair drawn anew for every update (REDQ's in-target minimisation).
     The mean is the only one of the three that learned on all of Table 2's tasks (the min and the
-    pair learned nothing on Acrobot; docs/design.md)."""
+    pair learned nothing on Acrobot; docs/benchmarks.md)."""
     ensemble_select: Literal["target", "online"] = "target"
     """Which Q⁰ picks a⊥ at s' for the ensemble's target (ensembled only): its target network Q̄⁰,
     as Projected-DQN's target picks it (eq 17 with every Q_t read as its target network), or the

@@ -122,7 +122,7 @@ class Config:
     """Initial β of the adaptive KL penalty."""
     kl_coef_min: float = 0.05
     """β never falls below this: with β near zero the penalized objective has no trust region
-    left, and one update can move the policy arbitrarily far (docs/design.md)."""
+    left, and one update can move the policy arbitrarily far (docs/benchmarks.md)."""
     reward_scale: bool = False
     """Divide the learning reward by the running std of each env's discounted return, clipped to
     ±10 (Stable-Baselines3's ``VecNormalize(norm_reward=True)``): the critic then fits returns of
@@ -151,7 +151,7 @@ class Config:
     constraint_value: bool = True
     """Projected-PO: keep the condition's current value c in the linearised constraint (PCPO's
     form), so a violated condition is pulled back; False is the paper's eq (36) (c = 0), which
-    only stops it from falling further (measured far less safe; docs/design.md)."""
+    only stops it from falling further (measured far less safe; docs/benchmarks.md)."""
     constraint_reach: float = 1.0
     """Projected-PO with ``constraint_value``: the share, in (0, 1], of a step of KL δ that a
     violated condition may ask for (:func:`cbfrl.safety.projected_step`'s ``reach``): below 1
