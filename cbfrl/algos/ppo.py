@@ -37,8 +37,9 @@ running statistics; the value function is a separate MLP. A run of either driver
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.flatten_util
@@ -781,43 +782,113 @@ def _fit_cost_value(config: Config, learner: Learner, obs: Array, target: Array,
     )
 
 
+class _StepInput(NamedTuple):
+    """What a variant's policy step sees: the rollout, flat, after PPO's epochs (which fitted V,
+    and moved the policy in the PPO-step variants)."""
+
+    config: Config
+    learner: Learner
+    """The learner before the update."""
+    ro: Rollout
+    flat: Batch
+    cost_adv: Array | None
+    """The cost critic's GAE (the cost-critic variants; None otherwise)."""
+    lagrange: Array
+    """PPO-Lagrangian's multiplier after its step (the learner's otherwise)."""
+    lo: Array
+    hi: Array
+    key: Array
+
+
+def _ppo_step_done(x: _StepInput, params: Params) -> tuple[Params, Any, Any, StepStats]:
+    """Penalized-PO, PPO-Lagrangian: PPO's epochs moved the policy already (its KL is filled in
+    by :func:`update`; λ is the multiplier, 0 for Penalized-PO)."""
+    zero = jnp.zeros(())
+    lam = x.lagrange if x.config.variant == "lagrangian" else zero
+    step = StepStats(zero, lam, jnp.zeros((), jnp.int32), jnp.ones(()), zero, zero, zero)
+    return params, x.learner.guide, x.learner.guide_opt, step
+
+
+def _cbf_step(x: _StepInput, params: Params) -> tuple[Params, Any, Any, StepStats]:
+    """Projected-PO: the policy moves by eq (7)-(8), (36) on the rollout's CBF rows."""
+    c, n = x.learner, x.config.batch
+    A = x.ro.A.reshape(n, *x.ro.A.shape[2:])
+    b = x.ro.b.reshape(n, *x.ro.b.shape[2:])
+    offset = compensation(x.config, c, x.flat.obs)
+    policy, log_std, step = projected_policy_step(x.config, c.params, c.normalizer, x.flat, A, b, offset, x.lo, x.hi)
+    return params._replace(policy=policy, log_std=log_std), c.guide, c.guide_opt, step
+
+
+def _guided_step(x: _StepInput, params: Params) -> tuple[Params, Any, Any, StepStats]:
+    """Guided-PO: Projected-PO's step for the RL part, then φ fitted to its new target (eq 32)."""
+    params, _, _, step = _cbf_step(x, params)
+    c, n = x.learner, x.config.batch
+    guide, guide_opt = _fit_guide(x.config, c, x.flat.obs, x.ro.guide_target.reshape(n, -1), x.key)
+    phi = nets.mlp(guide, normalize(c.normalizer, x.flat.obs))
+    return params, guide, guide_opt, step._replace(guide_norm=jnp.mean(jnp.linalg.norm(phi, axis=-1)))
+
+
+def _cost_step(x: _StepInput, params: Params) -> tuple[Params, Any, Any, StepStats]:
+    """CPO, PCPO: one trust-region step on the linearised cost constraint ``c = J_c − d``."""
+    c, n = x.learner, x.config.batch
+    excess = jnp.mean(x.ro.cost) - x.config.cost_limit  # c = J_c − d, per step
+    assert x.cost_adv is not None  # (the cost-critic variants)
+    policy, log_std, step = cost_policy_step(x.config, c.params, c.normalizer, x.flat, x.cost_adv.reshape(n), excess)
+    return params._replace(policy=policy, log_std=log_std), c.guide, c.guide_opt, step
+
+
+POLICY_STEPS: dict[str, Callable[[_StepInput, Params], tuple[Params, Any, Any, StepStats]]] = {
+    "penalized": _ppo_step_done,
+    "lagrangian": _ppo_step_done,
+    "projected": _cbf_step,
+    "guided": _guided_step,
+    "cpo": _cost_step,
+    "pcpo": _cost_step,
+}
+"""Each variant's policy step after PPO's epochs: ``(params after the epochs) → (params, φ, φ's
+optimiser state, what the step measured)``."""
+
+
+def _learning_reward(config: Config, c: Learner, ro: Rollout) -> tuple[Array, Normalizer, Array]:
+    """The reward the critic learns (Penalized-PO's ``r − λ·cost``), scaled by the running
+    standard deviation of the discounted return where ``reward_scale``: ``(reward, return
+    statistics, running returns)`` after this rollout."""
+    reward = ro.reward - config.penalty * ro.cost if config.variant == "penalized" else ro.reward
+    if not config.reward_scale:
+        return reward, c.return_stats, c.return_acc
+    # scaled by the statistics before this rollout, which then join them (as the observations')
+    scale = jnp.sqrt(c.return_stats.var[0] + 1e-8)
+    return_acc, seen = discounted_returns(c.return_acc, reward, ro.done * 1.0, config.gamma)
+    return_stats = update_normalizer(c.return_stats, seen.reshape(-1, 1))
+    return jnp.clip(reward / scale, -10.0, 10.0), return_stats, return_acc
+
+
 def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) -> tuple[Learner, StepStats]:
     """One update of the variant from one rollout, the input box ``[lo, hi]`` given for the
-    condition's rows: ``(learner, what the update measured)``."""
+    condition's rows: ``(learner, what the update measured)``. PPO's epochs fit the value net
+    (and move the policy in the PPO-step variants), then the variant's :data:`POLICY_STEPS`."""
     k_upd, k_guide = jax.random.split(key)
     optimizer = _optimizer(config)
     c = learner
-    learn_reward = ro.reward - config.penalty * ro.cost if config.variant == "penalized" else ro.reward
-    return_stats, return_acc = c.return_stats, c.return_acc
-    if config.reward_scale:
-        # scaled by the statistics before this rollout, which then join them (as the observations')
-        scale = jnp.sqrt(c.return_stats.var[0] + 1e-8)
-        return_acc, seen = discounted_returns(c.return_acc, learn_reward, ro.done * 1.0, config.gamma)
-        return_stats = update_normalizer(c.return_stats, seen.reshape(-1, 1))
-        learn_reward = jnp.clip(learn_reward / scale, -10.0, 10.0)
+    learn_reward, return_stats, return_acc = _learning_reward(config, c, ro)
     values = _value(c.params, c.normalizer, ro.obs)
     next_values = _value(c.params, c.normalizer, ro.next_obs)
     adv = gae(learn_reward, values, next_values, ro.terminal * 1.0, ro.done * 1.0, config.gamma, config.gae_lambda)
     returns = adv + values
     n = config.batch
     lagrange, lagrange_opt = c.lagrange, c.lagrange_opt
+    cost_adv = cost_returns = None
+    if config.cost_critic:
+        cost_values = _cost_value(c, ro.obs)
+        next_cost_values = _cost_value(c, ro.next_obs)
+        cost_adv = gae(
+            ro.cost, cost_values, next_cost_values, ro.terminal * 1.0, ro.done * 1.0, config.gamma, config.gae_lambda
+        )
+        cost_returns = (cost_adv + cost_values).reshape(n)
     if config.variant == "lagrangian":
         # the multiplier first, on this rollout's cost per step (OmniSafe's order), then the
         # policy's advantage (Â_r − λ Â_c) / (1 + λ) with the cost critic's GAE
         lagrange, lagrange_opt = _lagrange_step(config, c, jnp.mean(ro.cost))
-    if config.cost_critic:
-        cost_values = _cost_value(c, ro.obs)
-        cost_adv = gae(
-            ro.cost,
-            cost_values,
-            _cost_value(c, ro.next_obs),
-            ro.terminal * 1.0,
-            ro.done * 1.0,
-            config.gamma,
-            config.gae_lambda,
-        )
-        cost_returns = (cost_adv + cost_values).reshape(n)
-    if config.variant == "lagrangian":
         adv = (adv - lagrange * cost_adv) / (1 + lagrange)
     batch = Batch(ro.obs, ro.action, ro.logp, ro.mean, adv, returns)
     flat = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), batch)
@@ -833,7 +904,7 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
 
     def loss_fn(params: Params, mb: Batch, beta):
         surrogate, v_loss, kl, entropy = parts(params, mb)
-        if not config.ppo_step:  # the policy moves by the projected step below; Adam fits V
+        if not config.ppo_step:  # the policy moves by the variant's own step; Adam fits V
             return config.value_coef * v_loss
         return surrogate + beta * kl + config.value_coef * v_loss - config.entropy_coef * entropy
 
@@ -849,33 +920,13 @@ def update(config: Config, learner: Learner, ro: Rollout, key: Array, lo, hi) ->
         return lax.scan(minibatch, carry, perm)[0], None
 
     (params, opt_state), _ = lax.scan(epoch, (c.params, c.opt_state), jax.random.split(k_upd, config.epochs))
-    guide, guide_opt = c.guide, c.guide_opt
     cost_value, cost_opt = c.cost_value, c.cost_opt
     if config.cost_critic:
+        assert cost_returns is not None
         cost_value, cost_opt = _fit_cost_value(config, c, flat.obs, cost_returns, jax.random.fold_in(k_guide, 1))
-    if config.variant in ("cpo", "pcpo"):
-        excess = jnp.mean(ro.cost) - config.cost_limit  # c = J_c − d, per step
-        policy, log_std, step = cost_policy_step(config, c.params, c.normalizer, flat, cost_adv.reshape(n), excess)
-        params = params._replace(policy=policy, log_std=log_std)
-    if config.cbf_step:
-        A = ro.A.reshape(n, *ro.A.shape[2:])
-        b = ro.b.reshape(n, *ro.b.shape[2:])
-        offset = compensation(config, c, flat.obs)
-        policy, log_std, step = projected_policy_step(
-            config, c.params, c.normalizer, flat, A, b, offset, jnp.asarray(lo), jnp.asarray(hi)
-        )
-        params = params._replace(policy=policy, log_std=log_std)
-    if config.variant == "guided":
-        target = ro.guide_target.reshape(n, -1)
-        guide, guide_opt = _fit_guide(config, c, flat.obs, target, k_guide)
+    x = _StepInput(config, c, ro, flat, cost_adv, lagrange, jnp.asarray(lo), jnp.asarray(hi), k_guide)
+    params, guide, guide_opt, step = POLICY_STEPS[config.variant](x, params)
     kl = jnp.mean(gaussian_kl(flat.mean, c.params.log_std, _policy(params, c.normalizer, flat.obs), params.log_std))
-    if config.ppo_step:
-        zero = jnp.zeros(())
-        lam = lagrange if config.variant == "lagrangian" else zero
-        step = StepStats(kl, lam, jnp.zeros((), jnp.int32), jnp.ones(()), zero, zero, zero)
-    if config.variant == "guided":
-        phi = nets.mlp(guide, normalize(c.normalizer, flat.obs))
-        step = step._replace(guide_norm=jnp.mean(jnp.linalg.norm(phi, axis=-1)))
     beta = jnp.where(
         kl > 1.5 * config.kl_target, c.kl_coef * 2, jnp.where(kl < config.kl_target / 1.5, c.kl_coef / 2, c.kl_coef)
     )
