@@ -28,7 +28,6 @@ import contextlib
 import functools
 import importlib
 import inspect
-import io
 import json
 import os
 import re
@@ -36,7 +35,6 @@ import signal
 import sys
 import threading
 import time
-import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import KW_ONLY, MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass, replace
 from pathlib import Path
@@ -48,11 +46,10 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from cbfrl import cache, policies, records
+from cbfrl import cache, checkpoints, policies, records
 from cbfrl.algos import base, dqn_host, ppo_host, qlearning
 
 RUN_FORMAT = "cbfrl.run"
-CHECKPOINT_FORMAT = "cbfrl.checkpoint"
 VERSION = 1
 
 ALGORITHMS: dict[str, base.Algorithm] = {
@@ -374,66 +371,6 @@ def _save_policy(run: Run, task: Any, carry, row_: dict) -> None:
     policies.save_policy(run.dir / "policy.npz", replace(p, info={**p.info, **info}))
 
 
-# ----------------------------------------------------------------------------------------------
-# checkpoints: npz of the carry's leaves by tree path, plus a JSON header; no pickle
-
-_CKPT = re.compile(r"block-(\d{6})\.npz$")
-
-
-def _leaves(tree) -> dict[str, Any]:
-    return {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
-
-
-def save_checkpoint(path: Path, carry, keys, done: int) -> None:
-    """The carry after ``done`` blocks and the block keys, atomically."""
-    header = {"format": CHECKPOINT_FORMAT, "version": VERSION, "blocks_done": done}
-    arrays = {f"carry{name}": np.asarray(leaf) for name, leaf in _leaves(carry).items()}
-    arrays["keys"] = np.asarray(jax.random.key_data(keys))
-    arrays["header"] = np.array(json.dumps(header))
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    records.write_atomic(path, buf.getvalue())
-
-
-def load_checkpoint(path: Path, template) -> tuple[Any, np.ndarray, dict]:
-    """``(carry, key data, header)`` from :func:`save_checkpoint`; the carry takes ``template``'s
-    structure, and every leaf must match its shape and dtype."""
-    with np.load(path, allow_pickle=False) as z:
-        header = json.loads(str(z["header"]))
-        if header.get("format") != CHECKPOINT_FORMAT or header.get("version") != VERSION:
-            raise ValueError(f"{path} is not a version-{VERSION} cbfrl checkpoint")
-        leaves = []
-        for name, like in _leaves(template).items():
-            if f"carry{name}" not in z:
-                raise ValueError(f"{path} lacks the carry leaf {name}: written by another config or version?")
-            x = z[f"carry{name}"]
-            if x.shape != like.shape or x.dtype != like.dtype:
-                raise ValueError(f"{path}: leaf {name} is {x.dtype}{x.shape}, the run needs {like.dtype}{like.shape}")
-            leaves.append(x)
-        keys = z["keys"]
-    return jax.tree.unflatten(jax.tree.structure(template), leaves), keys, header
-
-
-def _checkpoints(d: Path) -> list[Path]:
-    return sorted(p for p in (d / "checkpoints").glob("block-*.npz") if _CKPT.search(p.name))
-
-
-_UNREADABLE = (zipfile.BadZipFile, EOFError, OSError, json.JSONDecodeError, KeyError)
-"""What a truncated or corrupted checkpoint file raises when read (a mismatch of config or
-version is a ValueError, and is not a reason to fall back to an older one)."""
-
-
-def _latest_checkpoint(d: Path, template, console: Console) -> tuple[Any, np.ndarray, dict] | None:
-    """The newest readable checkpoint of run directory ``d``; an unreadable one is skipped with a
-    warning (the run then resumes from the one before and recomputes the blocks in between)."""
-    for path in reversed(_checkpoints(d)):
-        try:
-            return load_checkpoint(path, template)
-        except _UNREADABLE as e:
-            console.print(f"{path}: unreadable ({type(e).__name__}: {e}); trying the one before", soft_wrap=True)
-    return None
-
-
 class _Loggers:
     """TensorBoard and W&B beside ``metrics.jsonl``, each opened only when the run asks for it:
     every numeric column of a row is a scalar at the row's env step."""
@@ -616,7 +553,7 @@ def execute(
     # on leaves no half-made run directory behind
     prog = _program(run)
     carry, keys, done = prog.init, prog.keys, 0
-    loaded = _latest_checkpoint(d, prog.init, console) if resume else None
+    loaded = checkpoints.latest(d, prog.init, console) if resume else None
     if loaded is not None:
         carry, key_data, header = loaded
         # (an extended run has more keys than its checkpoints from before: they must lead them)
@@ -659,9 +596,9 @@ def execute(
             loggers.log(metrics_row, fps=rate)
             halt = [cb(dict(metrics_row)) for cb in callbacks].count(False) > 0  # (every one is called)
             if (i + 1) % run.checkpoint_every == 0 or i + 1 == len(keys) or stop.requested or halt:
-                save_checkpoint(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
+                checkpoints.save(d / "checkpoints" / f"block-{i + 1:06d}.npz", carry, keys, i + 1)
                 _save_policy(run, prog.task, carry, metrics_row)
-                for old in _checkpoints(d)[:-2]:
+                for old in checkpoints.listed(d)[:-2]:
                     old.unlink(missing_ok=True)
             bar.update(task_bar, completed=i + 1, last=_status(metrics_row, rate))
             lines.block_done(i, _status(metrics_row, rate))

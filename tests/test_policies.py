@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import cbfrl
-from cbfrl import evaluate, nets, policies, runs
+from cbfrl import checkpoints, evaluate, nets, policies, runs
 from cbfrl.algos import dqn, qlearning
 from cbfrl.envs import toy
 
@@ -18,7 +18,7 @@ def _carry(trained, algo: str, config, env: str):
     task = runs.make_task(algorithm, env)
     template = runs._host(algorithm.init(config, task, jax.random.key(0)))
     last = sorted((trained.dir / "checkpoints").glob("block-*.npz"))[-1]
-    return task, runs.load_checkpoint(last, template)[0]
+    return task, checkpoints.load(last, template)[0]
 
 
 def test_dqn_policy_is_the_greedy_q0_and_its_filter_the_projection(tmp_path):

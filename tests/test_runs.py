@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbfrl import report, runs, sweep
+from cbfrl import checkpoints, report, runs, sweep
 from cbfrl.__main__ import main
 from cbfrl.algos import dqn, ppo, qlearning
 from tests.processes import interrupt_after_rows, kill_after_rows
@@ -77,7 +77,7 @@ def test_resume_from_an_older_checkpoint_drops_and_recomputes_the_rows_after_it(
     run = replace(make(tmp_path), checkpoint_every=4)
     runs.execute(run, progress=False)
     full = (run.dir / "metrics.jsonl").read_text()
-    assert [p.name for p in runs._checkpoints(run.dir)] == ["block-000004.npz", "block-000006.npz"]
+    assert [p.name for p in checkpoints.listed(run.dir)] == ["block-000004.npz", "block-000006.npz"]
     # as if killed after writing row 5 and half of row 6, before the last checkpoint
     (run.dir / "checkpoints" / "block-000006.npz").unlink()
     (run.dir / "summary.json").unlink()
@@ -108,10 +108,10 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
     with pytest.raises(ValueError, match="does not know"):
         runs.Run.from_json({**data, "config": {**data["config"], "learning_rate_typo": 1}}, run.dir)
     # a checkpoint of one config does not load into another's carry
-    ckpt = runs._checkpoints(run.dir)[-1]
+    ckpt = checkpoints.listed(run.dir)[-1]
     other = runs._program(runs.Run("qlearning", "MDP-2", 0, run.config, tmp_path / "o")).init
     with pytest.raises(ValueError, match="leaf"):
-        runs.load_checkpoint(ckpt, other)
+        checkpoints.load(ckpt, other)
     with pytest.raises(ValueError, match="CartPole"):
         runs.Run("qlearning", "CartPole-v1", 0, run.config, tmp_path / "x")
     with pytest.raises(TypeError, match="Config"):
@@ -210,11 +210,11 @@ def test_ctrl_c_checkpoints_the_block_and_a_corrupt_checkpoint_falls_back(tmp_pa
     assert stopped.returncode == 130, err
     assert f"continue with `cbfrl train --resume {tmp_path / 'stopped'}`" in " ".join(err.split())
     done = len(runs.read_rows(rows))
-    assert 2 <= done < 12 and runs._checkpoints(tmp_path / "stopped")[-1].name == f"block-{done:06d}.npz"
+    assert 2 <= done < 12 and checkpoints.listed(tmp_path / "stopped")[-1].name == f"block-{done:06d}.npz"
     _, err = reference.communicate(timeout=300)
     assert reference.returncode == 0, err
 
-    ckpts = runs._checkpoints(tmp_path / "stopped")
+    ckpts = checkpoints.listed(tmp_path / "stopped")
     assert len(ckpts) == 2
     ckpts[-1].write_bytes(ckpts[-1].read_bytes()[:1000])  # torn
     resumed = subprocess.run(_cbfrl("train", "--resume", str(tmp_path / "stopped")), capture_output=True, text=True)

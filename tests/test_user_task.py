@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import cbfrl
-from cbfrl import runs
+from cbfrl import checkpoints, runs
 from cbfrl.algos import ppo
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -66,7 +66,7 @@ def test_a_users_task_policy_is_saved_loaded_evaluated_and_drawn(tmp_path):
     assert policy.kind == "mean" and policy.info["filter"] and policy.info["step"] == 2560
     algo, task = runs.ALGORITHMS["ppo"], my_task.make()
     template = runs._host(algo.init(SMALL, task, jax.random.key(0)))
-    carry, _, _ = runs.load_checkpoint(trained.dir / "checkpoints" / "block-000002.npz", template)
+    carry, _, _ = checkpoints.load(trained.dir / "checkpoints" / "block-000002.npz", template)
     obs = np.random.default_rng(0).uniform(-1, 1, size=(32, 2)).astype(np.float32)
     learner_u = ppo.act(_with(2), carry.learner, jnp.asarray(obs), jax.random.key(0), deterministic=True).u_pre
     np.testing.assert_allclose(policy.scores(obs), learner_u, atol=1e-5)
