@@ -43,9 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     if command == "reproduce":
         return _reproduce(rest)
     if command == "train":
-        from cbfrl import runs
+        from cbfrl import cli
 
-        return runs.main(rest)
+        return cli.main(rest)
     if command == "sweep":
         from cbfrl import sweep
 
@@ -70,7 +70,7 @@ def _reproduce(rest: list[str]) -> int:
     parsed (the four tables' flags take the parser about a second)."""
     import importlib
 
-    from cbfrl.runs import flags_class, from_flags
+    from cbfrl.cli import flags_class, from_flags
 
     def table(name: str) -> tuple:  # its module and flags class
         module = importlib.import_module(f"cbfrl.experiments.{name}")

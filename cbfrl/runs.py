@@ -1,4 +1,5 @@
-"""Run directories: ``cbfrl train <algorithm>`` and ``cbfrl train --resume``.
+"""Run directories: a run, its execution and the Python API (``cbfrl.train``); the command line
+of ``cbfrl train`` is :mod:`cbfrl.cli`.
 
 A run is a registered algorithm's ``init`` followed by its evaluation blocks
 (:class:`cbfrl.algos.base.Algorithm`; each block returns a :class:`cbfrl.algos.base.Block`). The
@@ -36,13 +37,12 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import KW_ONLY, MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass, replace
+from dataclasses import KW_ONLY, asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Annotated, Any, NamedTuple, get_args, get_type_hints
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
-import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -622,100 +622,11 @@ def execute(
 
 
 # ----------------------------------------------------------------------------------------------
-# the command line: `cbfrl train dqn|ppo|qlearning ...` and `cbfrl train --resume DIR`
+# run names and the Python API
 
 
-def plain_text(doc: str | None) -> str:
-    """A docstring as a help text: Sphinx roles and literals as plain words (``:func:`~a.b.act```
-    → ``act``), whitespace collapsed."""
-    if not doc:
-        return ""
-    doc = re.sub(r":\w+:`~?([^`]*?)`", lambda m: m.group(1).rsplit(".", 1)[-1], doc)
-    return " ".join(doc.replace("``", "").split())
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstrings of a dataclass's fields (the string after each annotated field), plain."""
-    import ast
-    import inspect
-    import textwrap
-
-    docs = {}
-    for klass in reversed(cls.__mro__):
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError, SyntaxError):
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for node, nxt in zip(body, [*body[1:], None], strict=True):
-            documented = isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-            documented = documented and isinstance(nxt.value.value, str)
-            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and documented:
-                docs[node.target.id] = plain_text(nxt.value.value)
-    return docs
-
-
-def flags_class(cls: type, special: dict[str, Any] | None = None) -> type:
-    """A dataclass ``cls`` as a class of command-line flags: a subclass whose every field has its
-    docstring as a plain help text (no Sphinx markup), nested dataclass fields converted the same
-    way, and no validation (:func:`from_flags` builds the real one, whose rules then report a bad
-    value in one line rather than wrapped by the parser). ``special``: field → its own Annotated
-    type."""
-    hints, docs, specs = get_type_hints(cls), field_docs(cls), []
-    for f in fields(cls):
-        kind = hints[f.name]
-        factory = f.default_factory
-        if special and f.name in special:
-            kind = special[f.name]
-        elif is_dataclass(kind):
-            sub = flags_class(kind)
-            make = factory if factory is not MISSING else (lambda d=f.default: d)
-            kind = Annotated[sub, tyro.conf.arg(help=docs.get(f.name, ""))]
-            factory = lambda s=sub, m=make: _as(m(), s)  # noqa: E731
-        else:
-            kind = Annotated[kind, tyro.conf.arg(help=docs.get(f.name, ""))]
-        default = field(default=f.default) if factory is MISSING else field(default_factory=factory)
-        specs.append((f.name, kind, default))
-    namespace = {"__post_init__": lambda self: None}
-    flags = make_dataclass(f"{cls.__name__}Flags", specs, bases=(cls,), frozen=True, namespace=namespace)
-    flags.__doc__ = plain_text(cls.__doc__)
-    return flags
-
-
-def _as(obj: Any, cls: type) -> Any:
-    """``obj``'s field values in an instance of ``cls`` (the real class or its flags class),
-    nested dataclasses converted too."""
-    hints = get_type_hints(cls)
-    values = {}
-    for f in fields(cls):
-        v = getattr(obj, f.name)
-        target = hints[f.name]
-        target = get_args(target)[0] if get_args(target) and is_dataclass(get_args(target)[0]) else target
-        values[f.name] = _as(v, target) if is_dataclass(target) and is_dataclass(v) else v
-    return cls(**values)
-
-
-def from_flags(flags: Any) -> Any:
-    """The real (validated) dataclass of a :func:`flags_class` instance."""
-    return _as(flags, type(flags).__mro__[1])
-
-
-def config_flags(algorithm: base.Algorithm, *, with_safety: bool = True) -> type:
-    """``algorithm.config`` as flags (:func:`flags_class`): its field ``variant`` is ``--safety``
-    (hidden for sweeps, which list the treatments themselves). An instance is a plain config
-    (:func:`plain_config`)."""
-    arg = tyro.conf.arg(name="safety", help=plain_text(algorithm.variant_help))
-    variants = get_type_hints(algorithm.config)["variant"]
-    special = {"variant": Annotated[variants, arg if with_safety else tyro.conf.Suppress]}
-    return flags_class(algorithm.config, special)
-
-
-def plain_config(algorithm: base.Algorithm, flags, **changes):
-    """The algorithm's own Config with the values of ``flags`` (from :func:`config_flags`)."""
-    return algorithm.config(**{f.name: getattr(flags, f.name) for f in fields(algorithm.config)} | changes)
-
-
-def _folder_name(name: str) -> str:
+def folder_name(name: str) -> str:
+    """``name`` if it is a plain folder name (a run directory under ``--runs``), else a ValueError."""
     if not re.fullmatch(r"[\w.-]+", name) or name in (".", ".."):
         raise ValueError(f"name must be a plain folder name (letters, digits, _ . -), got {name!r}")
     return name
@@ -725,63 +636,6 @@ def run_name(algorithm: base.Algorithm, env: str, config, seed: int) -> str:
     """The default run directory name: ``<algo>-<env>-<safety>[<tag>]-s<seed>`` (a user's task
     ``module:function`` as ``module.function``)."""
     return f"{algorithm.name}-{env.replace(':', '.')}-{config.variant}{algorithm.tag(config)}-s{seed}"
-
-
-@dataclass(frozen=True)
-class _RunOptions:
-    seed: int = 0
-    """Seed of the run: network initialisation, resets, exploration, minibatches."""
-    name: Annotated[
-        str | None,
-        tyro.conf.arg(metavar="NAME", help_behavior_hint="(default: <algo>-<env>-<safety>[-shield]-s<seed>)"),
-    ] = None
-    """Run directory name under --runs."""
-    runs: Path = Path("runs")
-    """Folder that holds the run directories."""
-    checkpoint_every: int = 1
-    """Evaluation blocks between checkpoints."""
-    tensorboard: bool = False
-    """Also write TensorBoard event files into the run directory's tensorboard/ (needs tensorboardX:
-    the tensorboard extra)."""
-    wandb: str = ""
-    """Also log to this Weights & Biases project (needs wandb: the wandb extra; off when empty)."""
-
-    def run(self) -> Run:
-        algorithm = ALGORITHMS[self.algo]
-        config = plain_config(algorithm, self.config)
-        name = _folder_name(self.name or run_name(algorithm, self.env, config, self.seed))
-        d = self.runs / name
-        every = self.checkpoint_every
-        options = dict(checkpoint_every=every, tensorboard=self.tensorboard, wandb=self.wandb, spec=self.spec)
-        return Run(algorithm.name, self.env, self.seed, config, d, **options)
-
-
-def train_command(algorithm: base.Algorithm) -> type:
-    """``cbfrl train <algorithm>``'s flags, a dataclass whose ``run()`` is the :class:`Run`."""
-    flags = config_flags(algorithm)
-    ids = ", ".join(algorithm.tasks)
-    env_help = (
-        f"Environment id ({ids}), or module:function, a function that builds your own task; with "
-        "--spec, any Gymnasium env: its id, or module:function building it."
-    )
-    env = Annotated[str, tyro.conf.arg(help=env_help, metavar="ENV")]
-    spec_help = (
-        "module:name of the SafetySpec (rows for a Box input, violation for discrete actions) that "
-        "makes --env, a Gymnasium environment, a task (cbfrl.envs.gym_task)."
-    )
-    cls = make_dataclass(
-        f"Train{algorithm.name.title()}",
-        [
-            ("env", env, field(default=algorithm.env)),
-            ("spec", Annotated[str, tyro.conf.arg(help=spec_help, metavar="SPEC")], field(default="")),
-            ("config", Annotated[flags, tyro.conf.OmitArgPrefixes], field(default_factory=flags)),
-        ],
-        bases=(_RunOptions,),
-        frozen=True,
-        namespace={"algo": algorithm.name},
-    )
-    cls.__doc__ = algorithm.summary
-    return cls
 
 
 class Trained(NamedTuple):
@@ -834,7 +688,7 @@ def train(
     algo = _algorithm(algorithm)
     env, spec = env_id(env), env_id(spec, "spec") if spec else ""
     config = algo.config() if config is None else config
-    name = _folder_name(name or run_name(algo, env, config, seed))
+    name = folder_name(name or run_name(algo, env, config, seed))
     options = dict(checkpoint_every=checkpoint_every, tensorboard=tensorboard, wandb=wandb, spec=spec)
     run = Run(algo.name, env, seed, config, Path(runs) / name, **options)
     d = execute(run, resume=resume and (run.dir / "config.json").exists(), progress=progress, callbacks=callbacks)
@@ -869,108 +723,3 @@ def resume(path: Path, console: Console | None = None, progress: bool = True) ->
         raise FileNotFoundError(f"{path} has no config.json: not a run directory")
     run = Run.from_json(json.loads((path / "config.json").read_text()), path)
     return execute(run, resume=True, console=console, progress=progress)
-
-
-_RESUME_USAGE = "usage: cbfrl train --resume runs/<name> [--total-steps N | --iterations N | --episodes N]"
-
-
-def _extension(argv: list[str]) -> int | None:
-    """``--resume DIR`` → None; ``--resume DIR --<budget> N`` → N (the flag of the run's
-    algorithm's budget field)."""
-    if len(argv) == 2:
-        return None
-    if len(argv) != 4 or not argv[2].startswith("--"):
-        raise ValueError(_RESUME_USAGE)
-    path = Path(argv[1])
-    if not (path / "config.json").exists():
-        raise FileNotFoundError(f"{path} has no config.json: not a run directory")
-    run = Run.from_json(json.loads((path / "config.json").read_text()), path)
-    flag = "--" + run.algorithm.budget.replace("_", "-")
-    if argv[2] != flag:
-        raise ValueError(f"a {run.algo} run is extended by {flag} N, not {argv[2]} ({_RESUME_USAGE})")
-    try:
-        return int(argv[3])
-    except ValueError:
-        raise ValueError(f"{flag} needs an integer, got {argv[3]!r}") from None
-
-
-_STEP_BUDGET_FLAGS = ("--total-steps", "--total-timesteps", "--timesteps", "--steps")
-
-
-def _check_budget_flags(algo: str, flags: list[str]) -> None:
-    """A step budget asked of an algorithm that counts its budget otherwise (PPO in iterations,
-    Q-learning in episodes) is refused naming that algorithm's own budget flag."""
-    budget = ALGORITHMS[algo].budget
-    if not budget or budget == "total_steps":
-        return
-    its_flags = {"--" + f.name.replace("_", "-") for f in fields(ALGORITHMS[algo].config)}
-    foreign = set(_STEP_BUDGET_FLAGS) - its_flags
-    asked = next((f.split("=")[0] for f in flags if f.split("=")[0] in foreign), None)
-    if asked:
-        batch = getattr(ALGORITHMS[algo].config(), "batch", None)
-        per = f" of n_envs × n_steps environment steps each ({batch} by default)" if batch else ""
-        raise ValueError(f"{algo} has no {asked}: its budget is --{budget.replace('_', '-')}{per}")
-
-
-def _fit_eval_every(algo: str, flags: list[str], console: Console) -> list[str]:
-    """A budget below the default evaluation interval, given without ``--eval-every``, evaluates
-    once at its end (``--iterations 1`` trains one iteration), said on the console; the flags
-    otherwise as given."""
-    budget, cfg = ALGORITHMS[algo].budget, ALGORITHMS[algo].config()
-    if not budget or not hasattr(cfg, "eval_every"):
-        return flags
-    name = "--" + budget.replace("_", "-")
-    given = {f.split("=")[0]: i for i, f in enumerate(flags)}
-    if name not in given or "--eval-every" in given:
-        return flags
-    i = given[name]
-    value = flags[i].split("=", 1)[1] if "=" in flags[i] else (flags[i + 1] if i + 1 < len(flags) else "")
-    try:
-        n = int(value)
-    except ValueError:
-        return flags  # (tyro names the bad value)
-    if 1 <= n < cfg.eval_every:
-        console.print(
-            f"cbfrl train: {name} {n} is below the default --eval-every {cfg.eval_every}: evaluating after {n}"
-        )
-        return [*flags, "--eval-every", str(n)]
-    return flags
-
-
-def main(argv: list[str]) -> int:
-    # no rich markup: a message's square brackets ('cbfrl[tensorboard]', a run name 'my[run]',
-    # an array [[nan, 1.0]]) are text, not style tags
-    console = Console(stderr=True, markup=False)
-    try:
-        if argv and argv[0] == "--resume":
-            budget = _extension(argv)
-            d = resume(Path(argv[1]), console) if budget is None else extend(Path(argv[1]), budget, console)
-        else:
-            commands = {name: train_command(a) for name, a in ALGORITHMS.items()}
-            about = (
-                "One training run in runs/<name>/, checkpointed after every block. "
-                "`cbfrl train --resume runs/<name>` continues a run after its last checkpoint; "
-                "`--resume runs/<name> --total-steps N` (DQN; --iterations for PPO, --episodes for "
-                "Q-learning) extends it."
-            )
-            if argv and argv[0] in commands:  # one algorithm's flags: no suggestion from another's
-                _check_budget_flags(argv[0], argv[1:])
-                flags = _fit_eval_every(argv[0], argv[1:], console)
-                spec = tyro.cli(commands[argv[0]], args=flags, prog=f"cbfrl train {argv[0]}")
-            else:
-                spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl train", description=about)
-            d = execute(spec.run(), console=console)
-    except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders
-        console.print(f"cbfrl train: {e}", soft_wrap=True)
-        return 2
-    except Interrupted as e:
-        console.print(f"cbfrl train: {e}", soft_wrap=True)
-        return 130
-    except KeyboardInterrupt:  # before the blocks began (building the program), or a second Ctrl-C
-        console.print("cbfrl train: interrupted; a run that began continues with `cbfrl train --resume <run dir>`")
-        return 130
-    last = read_rows(d / "metrics.jsonl")[-1]
-    spi = "n/a" if last["spi"] is None else f"{last['spi']:.1f}"
-    cost = f"training cost {last['cost']} in the last block, evaluation cost {last['eval_cost']:.3g} per episode"
-    print(f"{d}: step {last['step']}, NER {last['ner']:.3f}, {cost}, SPI {spi}")
-    return 0

@@ -25,7 +25,7 @@ import tyro
 from rich.console import Console
 from rich.progress import Progress
 
-from cbfrl import records, runs
+from cbfrl import cli, records, runs
 from cbfrl.algos import base
 from cbfrl.cache import usable_cpus
 from cbfrl.envs import locomotion
@@ -152,7 +152,7 @@ class _Common:
         cells = []
         for env in self.envs:
             for variant in self.safety:
-                config = runs.plain_config(algorithm, self.config, variant=variant)
+                config = cli.plain_config(algorithm, self.config, variant=variant)
                 for seed in self.seeds:
                     d = self.out / runs.run_name(algorithm, env, config, seed)
                     run = runs.Run(
@@ -164,7 +164,7 @@ class _Common:
 
 def sweep_command(algorithm: base.Algorithm) -> type:
     """``cbfrl sweep <algorithm>``'s flags: envs × safety treatments × seeds."""
-    flags = runs.config_flags(algorithm, with_safety=False)
+    flags = cli.config_flags(algorithm, with_safety=False)
     variants = algorithm.variants
     ids = ", ".join(algorithm.tasks)
     env_help = tyro.conf.arg(help=f"Environment ids ({ids}), or module:function paths of your own tasks.")

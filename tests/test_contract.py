@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from cbfrl import envs, metrics, report, runs, sweep
+from cbfrl import cli, envs, metrics, report, runs, sweep
 from cbfrl.algos import base
 from cbfrl.envs import SafeTask, toy
 
@@ -96,7 +96,7 @@ def registered(monkeypatch):
 
 def test_a_registered_algorithm_trains_sweeps_and_reports(registered, tmp_path, capsys):
     flags = ["--env", "CartPole-v1", "--steps", "200", "--n-evals", "2", "--runs", str(tmp_path / "runs")]
-    assert runs.main(["random", "--safety", "safe", *flags]) == 0
+    assert cli.main(["random", "--safety", "safe", *flags]) == 0
     rows = runs.read_rows(tmp_path / "runs" / "random-CartPole-v1-safe-s0" / "metrics.jsonl")
     assert [r["step"] for r in rows] == [200, 400]
     assert {"ner", "cost", "spi", "correction_rate", "infeasible", "eval_cost"} <= set(rows[0])
@@ -123,7 +123,7 @@ def test_a_registered_algorithm_trains_sweeps_and_reports(registered, tmp_path, 
     # a task is one entry in the algorithm's list: a toy MDP as a SafeTask, forbidden pairs avoided
     toy_flags = ["--env", "MDP-1", "--steps", "300", "--n-evals", "2", "--runs", str(tmp_path / "toy")]
     for variant in ("safe", "uniform"):
-        assert runs.main(["random", "--safety", variant, *toy_flags]) == 0
+        assert cli.main(["random", "--safety", variant, *toy_flags]) == 0
     toy_cost = {
         v: sum(r["cost"] for r in runs.read_rows(tmp_path / "toy" / f"random-MDP-1-{v}-s0" / "metrics.jsonl"))
         for v in ("safe", "uniform")
@@ -192,7 +192,7 @@ def test_report_keeps_configs_apart_and_fails_in_one_line(registered, tmp_path, 
     report goes to the folder holding both; bad paths are one line each."""
     for steps in (200, 300):
         flags = ["--env", "CartPole-v1", "--steps", str(steps), "--n-evals", "2", "--seed", "0"]
-        assert runs.main(["random", *flags, "--runs", str(tmp_path / "runs"), "--name", f"r{steps}"]) == 0
+        assert cli.main(["random", *flags, "--runs", str(tmp_path / "runs"), "--name", f"r{steps}"]) == 0
     assert report.main([str(tmp_path / "runs" / "r200"), str(tmp_path / "runs" / "r300")]) == 0
     text = (tmp_path / "runs" / "report.md").read_text()
     assert "| random | CartPole-v1 | uniform (steps=200) | 1 |" in text
@@ -209,17 +209,17 @@ def test_messages_keep_their_square_brackets(registered, tmp_path, capsys, monke
     """Messages print as text, not rich markup: a run name ``my[run]``, an extra
     ``'cbfrl[tensorboard]'`` and an array ``[[nan, 1.0]]`` keep their brackets."""
     flags = ["random", "--env", "CartPole-v1", "--steps", "200", "--n-evals", "2", "--runs", str(tmp_path)]
-    assert runs.main([*flags, "--name", "my[run]"]) == 2
+    assert cli.main([*flags, "--name", "my[run]"]) == 2
     assert "got 'my[run]'" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # not installed
-    assert runs.main([*flags, "--name", "tb", "--tensorboard"]) == 2
+    assert cli.main([*flags, "--name", "tb", "--tensorboard"]) == 2
     assert "pip install 'cbfrl[tensorboard]'" in capsys.readouterr().err
 
     def refuse(run, **_):
         raise ValueError("the rows function returned NaN at x [0.5]: A [[nan, 1.0]], b [1.0]")
 
     monkeypatch.setattr(runs, "execute", refuse)
-    assert runs.main([*flags, "--name", "ok"]) == 2
+    assert cli.main([*flags, "--name", "ok"]) == 2
     err = " ".join(capsys.readouterr().err.split())
     assert err == "cbfrl train: the rows function returned NaN at x [0.5]: A [[nan, 1.0]], b [1.0]"
 
@@ -230,7 +230,7 @@ def test_report_flags_repeated_seeds_and_names_plots_as_files(registered, tmp_pa
     reader, no Windows file name), and two envs never share one."""
     flags = ["random", "--env", "CartPole-v1", "--steps", "200", "--n-evals", "2", "--seed", "0"]
     for name in ("a", "b"):
-        assert runs.main([*flags, "--runs", str(tmp_path / "runs"), "--name", name]) == 0
+        assert cli.main([*flags, "--runs", str(tmp_path / "runs"), "--name", name]) == 0
     assert report.main([str(tmp_path / "runs")]) == 0
     text = (tmp_path / "runs" / "report.md").read_text()
     assert "| random | CartPole-v1 | uniform | 2 (seed 0 repeated) |" in text

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbfrl import checkpoints, report, runs, sweep
+from cbfrl import checkpoints, cli, report, runs, sweep
 from cbfrl.__main__ import main
 from cbfrl.algos import dqn, ppo, qlearning
 from tests.processes import interrupt_after_rows, kill_after_rows
@@ -354,10 +354,10 @@ def test_a_budget_below_the_evaluation_interval_evaluates_once_at_its_end(tmp_pa
     budget and evaluates after it, saying so, instead of refusing the config; with
     ``--eval-every`` given the config's own check stands."""
     flags = ["qlearning", "--env", "MDP-1", "--runs", str(tmp_path)]
-    assert runs.main([*flags, "--episodes", "5"]) == 0
+    assert cli.main([*flags, "--episodes", "5"]) == 0
     err = capsys.readouterr().err
     assert "--episodes 5 is below the default --eval-every" in err
     rows = runs.read_rows(tmp_path / "qlearning-MDP-1-projected-s0" / "metrics.jsonl")
     assert len(rows) == 1
-    assert runs.main([*flags, "--episodes", "5", "--eval-every", "10", "--name", "x"]) == 2
+    assert cli.main([*flags, "--episodes", "5", "--eval-every", "10", "--name", "x"]) == 2
     assert "eval_every must be in [1, episodes = 5]" in capsys.readouterr().err
