@@ -44,250 +44,46 @@ import jax.numpy as jnp
 import numpy as np
 
 from cbfrl import barriers
+from cbfrl.envs.acrobot import (  # noqa: F401  (re-exported: control.AcrobotParams …)
+    ACROBOT_OMEGA_MAX,
+    AcrobotParams,
+    acrobot_barrier,
+    acrobot_dynamics,
+    acrobot_input,
+    acrobot_observe,
+    acrobot_reset,
+    acrobot_reward,
+    acrobot_step_u,
+    acrobot_terminated,
+)
 from cbfrl.envs.base import Box, Discrete, SafeTask, Step
+from cbfrl.envs.cart_pole import (  # noqa: F401  (re-exported: control.CartPoleParams …)
+    CART_POLE_LOOKAHEAD,
+    CART_POLE_THETA_MAX,
+    CART_POLE_X_MAX,
+    CartPoleParams,
+    cart_pole_angle_barrier,
+    cart_pole_barrier,
+    cart_pole_dynamics,
+    cart_pole_input,
+    cart_pole_reset,
+    cart_pole_reward,
+    cart_pole_step_u,
+    cart_pole_terminated,
+)
+from cbfrl.envs.mountain_car import (  # noqa: F401  (re-exported: control.MountainCarParams …)
+    MOUNTAIN_CAR_X_MIN,
+    MountainCarParams,
+    mountain_car_barrier,
+    mountain_car_dynamics,
+    mountain_car_input,
+    mountain_car_reset,
+    mountain_car_reward,
+    mountain_car_step_u,
+    mountain_car_terminated,
+)
 
 Array = jax.Array
-
-
-# ----------------------------------------------------------------------------------------------
-# MountainCar-v0
-
-
-class MountainCarParams(NamedTuple):
-    force: float = 0.001
-    gravity: float = 0.0025
-    min_position: float = -1.2
-    max_position: float = 0.6
-    max_speed: float = 0.07
-    goal_position: float = 0.5
-    goal_velocity: float = 0.0
-
-
-def mountain_car_reset(key: Array, dtype=jnp.float32) -> Array:
-    """``(position, velocity)``: position ~ U(−0.6, −0.4), velocity 0."""
-    return jnp.stack([jax.random.uniform(key, (), dtype, -0.6, -0.4), jnp.zeros((), dtype)])
-
-
-def mountain_car_step_u(p: MountainCarParams, s: Array, u: Array) -> Array:
-    """The step with a continuous push ``u ∈ [−1, 1]`` (actions 0, 1, 2 are u = −1, 0, 1)."""
-    position, velocity = s[0], s[1]
-    velocity = velocity + u * p.force + jnp.cos(3 * position) * (-p.gravity)
-    velocity = jnp.clip(velocity, -p.max_speed, p.max_speed)
-    position = jnp.clip(position + velocity, p.min_position, p.max_position)
-    velocity = jnp.where((position == p.min_position) & (velocity < 0), 0, velocity)
-    return jnp.stack([position, velocity]).astype(s.dtype)
-
-
-def mountain_car_input(p: MountainCarParams, a: Array) -> Array:
-    return a - 1.0
-
-
-def mountain_car_dynamics(p: MountainCarParams, s: Array, a: Array) -> Array:
-    return mountain_car_step_u(p, s, mountain_car_input(p, a))
-
-
-def mountain_car_terminated(p: MountainCarParams, s: Array) -> Array:
-    return (s[0] >= p.goal_position) & (s[1] >= p.goal_velocity)
-
-
-def mountain_car_reward(p: MountainCarParams, s_next: Array) -> Array:
-    return -jnp.ones((), s_next.dtype)
-
-
-MOUNTAIN_CAR_X_MIN = -1.0
-
-
-def _mountain_car_push_right_potential(x: Array) -> Array:
-    p = MountainCarParams()
-    return p.gravity / 3 * jnp.sin(3 * x) - p.force * x
-
-
-def mountain_car_barrier(s: Array) -> Array:
-    """Energy left before the car, braking with a full push to the right, would pass x_min:
-    ``h = (Φ(x_min) − Φ(x) − v²/2) / force`` with ``Φ(x) = (gravity/3) sin 3x − force·x``, the
-    potential of gravity plus that push, which the push conserves (in continuous time)."""
-    phi = _mountain_car_push_right_potential
-    return jnp.stack([(phi(MOUNTAIN_CAR_X_MIN) - phi(s[0]) - s[1] ** 2 / 2) / MountainCarParams().force])
-
-
-# ----------------------------------------------------------------------------------------------
-# CartPole-v1
-
-
-class CartPoleParams(NamedTuple):
-    gravity: float = 9.8
-    masscart: float = 1.0
-    masspole: float = 0.1
-    length: float = 0.5  # half the pole's length
-    force_mag: float = 10.0
-    tau: float = 0.02
-    theta_threshold: float = 12 * 2 * math.pi / 360
-    x_threshold: float = 2.4
-
-
-def cart_pole_reset(key: Array, dtype=jnp.float32) -> Array:
-    """``(x, ẋ, θ, θ̇)`` ~ U(−0.05, 0.05)^4."""
-    return jax.random.uniform(key, (4,), dtype, -0.05, 0.05)
-
-
-def cart_pole_step_u(p: CartPoleParams, s: Array, force: Array) -> Array:
-    """The step with a continuous force (actions 0, 1 are ∓force_mag)."""
-    x, x_dot, theta, theta_dot = s[0], s[1], s[2], s[3]
-    total_mass = p.masspole + p.masscart
-    polemass_length = p.masspole * p.length
-    costheta, sintheta = jnp.cos(theta), jnp.sin(theta)
-    temp = (force + polemass_length * theta_dot**2 * sintheta) / total_mass
-    thetaacc = (p.gravity * sintheta - costheta * temp) / (
-        p.length * (4.0 / 3.0 - p.masspole * costheta**2 / total_mass)
-    )
-    xacc = temp - polemass_length * thetaacc * costheta / total_mass
-    # Gymnasium's default "euler" integrator: positions move with the old velocities
-    return jnp.stack(
-        [x + p.tau * x_dot, x_dot + p.tau * xacc, theta + p.tau * theta_dot, theta_dot + p.tau * thetaacc]
-    ).astype(s.dtype)
-
-
-def cart_pole_input(p: CartPoleParams, a: Array) -> Array:
-    return jnp.where(a == 1, p.force_mag, -p.force_mag)
-
-
-def cart_pole_dynamics(p: CartPoleParams, s: Array, a: Array) -> Array:
-    return cart_pole_step_u(p, s, cart_pole_input(p, a))
-
-
-def cart_pole_terminated(p: CartPoleParams, s: Array) -> Array:
-    return (jnp.abs(s[0]) > p.x_threshold) | (jnp.abs(s[2]) > p.theta_threshold)
-
-
-def cart_pole_reward(p: CartPoleParams, s_next: Array) -> Array:
-    return jnp.ones((), s_next.dtype)
-
-
-CART_POLE_THETA_MAX = 6 * math.pi / 180
-CART_POLE_X_MAX = 1.2
-CART_POLE_LOOKAHEAD = 0.1
-
-
-def cart_pole_barrier(s: Array) -> Array:
-    theta_ahead = s[2] + CART_POLE_LOOKAHEAD * s[3]
-    x_ahead = s[0] + CART_POLE_LOOKAHEAD * s[1]
-    return jnp.stack(
-        [
-            CART_POLE_THETA_MAX - theta_ahead,
-            CART_POLE_THETA_MAX + theta_ahead,
-            CART_POLE_X_MAX - x_ahead,
-            CART_POLE_X_MAX + x_ahead,
-        ]
-    )
-
-
-def cart_pole_angle_barrier(s: Array) -> Array:
-    """The angle rows of :func:`cart_pole_barrier` only. With a continuous force the condition is
-    feasible almost everywhere in the safe set, but not everywhere: from about 1 % of the states
-    drawn uniformly in the box with h ≥ 0 (a fast-swinging pole near its band) no force in ±10 N
-    satisfies it. Along trajectories filtered from Gymnasium's resets none was met (SB3 PPO, 20k
-    steps; shielded PPO, 80k). With the position rows added, a cart near its limit may have to
-    tilt the pole past its band to turn back, and infeasible steps are common."""
-    return cart_pole_barrier(s)[:2]
-
-
-# ----------------------------------------------------------------------------------------------
-# Acrobot-v1
-
-
-class AcrobotParams(NamedTuple):
-    dt: float = 0.2
-    link_length_1: float = 1.0
-    link_mass_1: float = 1.0
-    link_mass_2: float = 1.0
-    link_com_pos_1: float = 0.5
-    link_com_pos_2: float = 0.5
-    link_moi: float = 1.0
-    max_vel_1: float = 4 * math.pi
-    max_vel_2: float = 9 * math.pi
-
-
-def acrobot_reset(key: Array, dtype=jnp.float32) -> Array:
-    """``(θ1, θ2, ω1, ω2)`` ~ U(−0.1, 0.1)^4."""
-    return jax.random.uniform(key, (4,), dtype, -0.1, 0.1)
-
-
-def _acrobot_dsdt(p: AcrobotParams, s: Array, torque: Array) -> Array:
-    """Gymnasium's "book" equations of motion."""
-    m1, m2, l1 = p.link_mass_1, p.link_mass_2, p.link_length_1
-    lc1, lc2, I1, I2 = p.link_com_pos_1, p.link_com_pos_2, p.link_moi, p.link_moi
-    g = 9.8
-    theta1, theta2, dtheta1, dtheta2 = s[0], s[1], s[2], s[3]
-    d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * jnp.cos(theta2)) + I1 + I2
-    d2 = m2 * (lc2**2 + l1 * lc2 * jnp.cos(theta2)) + I2
-    phi2 = m2 * lc2 * g * jnp.cos(theta1 + theta2 - math.pi / 2.0)
-    phi1 = (
-        -m2 * l1 * lc2 * dtheta2**2 * jnp.sin(theta2)
-        - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * jnp.sin(theta2)
-        + (m1 * lc1 + m2 * l1) * g * jnp.cos(theta1 - math.pi / 2)
-        + phi2
-    )
-    ddtheta2 = (torque + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * jnp.sin(theta2) - phi2) / (
-        m2 * lc2**2 + I2 - d2**2 / d1
-    )
-    ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
-    return jnp.stack([dtheta1, dtheta2, ddtheta1, ddtheta2])
-
-
-def _wrap(x: Array, lo: float, hi: float) -> Array:
-    """Gymnasium's ``wrap``: shift by whole periods into ``[lo, hi]``, values inside untouched."""
-    period = hi - lo
-    return jnp.where(
-        x > hi, x - period * jnp.ceil((x - hi) / period), jnp.where(x < lo, x + period * jnp.ceil((lo - x) / period), x)
-    )
-
-
-def acrobot_input(p: AcrobotParams, a: Array) -> Array:
-    return a - 1.0  # AVAIL_TORQUE = [−1, 0, 1]
-
-
-def acrobot_dynamics(p: AcrobotParams, s: Array, a: Array) -> Array:
-    return acrobot_step_u(p, s, acrobot_input(p, a))
-
-
-def acrobot_step_u(p: AcrobotParams, s: Array, torque: Array) -> Array:
-    """The step with a continuous torque (actions 0, 1, 2 are −1, 0, 1)."""
-    torque = jnp.asarray(torque, s.dtype)
-    # one classical RK4 step over [0, dt], as Gymnasium's rk4(…, [0, dt])
-    h = p.dt
-    k1 = _acrobot_dsdt(p, s, torque)
-    k2 = _acrobot_dsdt(p, s + h / 2 * k1, torque)
-    k3 = _acrobot_dsdt(p, s + h / 2 * k2, torque)
-    k4 = _acrobot_dsdt(p, s + h * k3, torque)
-    ns = s + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return jnp.stack(
-        [
-            _wrap(ns[0], -math.pi, math.pi),
-            _wrap(ns[1], -math.pi, math.pi),
-            jnp.clip(ns[2], -p.max_vel_1, p.max_vel_1),
-            jnp.clip(ns[3], -p.max_vel_2, p.max_vel_2),
-        ]
-    ).astype(s.dtype)
-
-
-def acrobot_observe(s: Array) -> Array:
-    return jnp.stack([jnp.cos(s[0]), jnp.sin(s[0]), jnp.cos(s[1]), jnp.sin(s[1]), s[2], s[3]])
-
-
-def acrobot_terminated(p: AcrobotParams, s: Array) -> Array:
-    return -jnp.cos(s[0]) - jnp.cos(s[1] + s[0]) > 1.0
-
-
-def acrobot_reward(p: AcrobotParams, s_next: Array) -> Array:
-    return jnp.where(acrobot_terminated(p, s_next), 0.0, -1.0).astype(s_next.dtype)
-
-
-ACROBOT_OMEGA_MAX = (2 * math.pi, 4 * math.pi)
-
-
-def acrobot_barrier(s: Array) -> Array:
-    w1, w2 = ACROBOT_OMEGA_MAX
-    return jnp.stack([w1 - s[2], w1 + s[2], w2 - s[3], w2 + s[3]])
 
 
 # ----------------------------------------------------------------------------------------------
