@@ -294,7 +294,7 @@ def _project_one_host(u_hat, A, b, lo, hi, margin: float = 0.0) -> Projection | 
     )
 
 
-def _host_filter(u_hat, A, b, lo, hi, margin: float, f32: bool) -> tuple[np.ndarray, list[float]] | None:
+def host_filter(u_hat, A, b, lo, hi, margin: float, f32: bool) -> tuple[np.ndarray, list[float]] | None:
     """The safety filter's call at every step: ``(u, record)`` of :func:`_project_one_host` with
     the rows tightened by ``margin`` and, where the kernel is built, the filter's record of the
     executed action (u rounded to float32 when ``f32``) against the given rows: ``(max_j a_j·ũ −
