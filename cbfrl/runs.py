@@ -516,6 +516,39 @@ def _append_row(path: Path, row: dict) -> None:
         os.fsync(f.fileno())
 
 
+class RunInUse(ValueError):
+    """Another process holds the run directory (it is training it now)."""
+
+
+@contextlib.contextmanager
+def _held(d: Path):
+    """Hold run directory ``d`` for this process while the body runs: an exclusive ``flock`` on
+    ``d/.lock`` (released when the process ends, however it ends). Two processes running one run
+    directory would append the same blocks twice to ``metrics.jsonl``; the second is refused. No
+    lock where ``fcntl`` is missing (Windows)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / ".lock", "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            who = f.read().strip() or "another process"
+            raise RunInUse(f"{d} is being run by {who}; wait for it, or stop it first") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"process {os.getpid()}")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
 def execute(
     run: Run,
     *,
@@ -532,6 +565,21 @@ def execute(
     False stops the run there, checkpointed and resumable (Stable-Baselines3's rule)."""
     if not all(callable(cb) for cb in callbacks):
         raise TypeError(f"callbacks must be functions of a metrics row, got {list(callbacks)!r}")
+    d = Path(run.dir)
+    with contextlib.ExitStack() as stack:
+        held: list[bool] = []
+
+        def hold() -> None:  # (once: a fresh run's directory is made only once its task is built)
+            if not held:
+                stack.enter_context(_held(d))
+                held.append(True)
+
+        if d.exists():
+            hold()
+        return _execute(run, resume, console, progress, callbacks, hold)
+
+
+def _execute(run: Run, resume: bool, console, progress: bool, callbacks, hold: Callable[[], None]) -> Path:
     console = console or Console(stderr=True, markup=False)  # (paths and names print as they are)
     cache.one_thread_schedule()  # (counts only before the process's first computation)
     cache.enable()  # (a sweep's workers and Ray's start here)
@@ -563,6 +611,7 @@ def execute(
         done = header["blocks_done"]
         console.print(f"{d}: resuming after block {done} of {len(keys)}", soft_wrap=True)
     loggers = _Loggers(run)  # (a logger that is not installed is an error before anything is written)
+    hold()
     if not resume:
         records.write_atomic(config_path, (json.dumps(run.to_json(), indent=1) + "\n").encode())
     metrics_path = d / "metrics.jsonl"

@@ -361,3 +361,19 @@ def test_a_budget_below_the_evaluation_interval_evaluates_once_at_its_end(tmp_pa
     assert len(rows) == 1
     assert cli.main([*flags, "--episodes", "5", "--eval-every", "10", "--name", "x"]) == 2
     assert "eval_every must be in [1, episodes = 5]" in capsys.readouterr().err
+
+
+def test_a_run_directory_is_run_by_one_process_at_a_time(tmp_path):
+    """A second process that resumes a run directory while another runs it would append the same
+    blocks twice to ``metrics.jsonl``: it is refused, naming the process that holds it, and the
+    directory is as the first left it."""
+    run = _qrun(tmp_path)
+    runs.execute(replace(run, config=replace(run.config, episodes=20)), progress=False)  # a run to resume
+    d = run.dir
+    with runs._held(d):  # (the lock another process would hold: a separate open file)
+        before = (d / "metrics.jsonl").read_bytes()
+        with pytest.raises(runs.RunInUse, match=f"is being run by process {os.getpid()}"):
+            runs.execute(replace(run, config=replace(run.config, episodes=20)), resume=True, progress=False)
+        assert (d / "metrics.jsonl").read_bytes() == before
+    # released: the same call goes on (here: the run is already finished)
+    assert runs.execute(replace(run, config=replace(run.config, episodes=20)), resume=True, progress=False) == d
