@@ -127,7 +127,10 @@ def project(
         problem with such a value returns ``u``, ``correction`` and ``violation`` NaN and
         ``feasible`` False.
 
-    Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``.
+    Works in the input dtype (enable ``jax_enable_x64`` for float64) and inside ``jit``/``vmap``,
+    and is differentiable (``jax.grad``, ``jax.jvp``) in every argument: the derivative of the
+    KKT system at the solution's active set (one of the one-sided derivatives where that set is
+    degenerate; a zero tangent where the set is empty).
     A single problem given as numpy arrays (the path of a Gymnasium wrapper) is solved on the host
     in one call to the C++ kernel (DAQP where the kernel is not built), exact too, and its record
     holds numpy arrays; so is a float64 numpy batch where the kernel is built and JAX has float64
