@@ -124,11 +124,16 @@ class RemoteEnv:
         return self._answer()
 
     def close(self) -> None:
+        """End the env's process: asked to close its env, killed if it does not within 5 s (a step
+        that hangs, or a process whose answers were never read)."""
+        if self._conn.closed:
+            return
         if self._process.is_alive():
             try:
                 self._conn.send(("close", ()))
-                self._answer()
-            except (BrokenPipeError, EOFError, RuntimeError):
+                if self._conn.poll(5):
+                    self._conn.recv()
+            except (BrokenPipeError, EOFError, OSError):
                 pass
             self._process.join(timeout=5)
         if self._process.is_alive():
