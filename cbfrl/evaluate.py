@@ -160,7 +160,7 @@ def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, 
     import jax.numpy as jnp
 
     from cbfrl.envs.base import Box
-    from cbfrl.projection import project, safe_argmax
+    from cbfrl.projection import safe_argmax
 
     reset = jax.jit(lambda key: (s := task.reset(key), task.observe(s)))
     step = jax.jit(lambda s, a, t: (out := task.step(s, a, t), task.observe(out.state)))
@@ -181,10 +181,11 @@ def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, 
             u = np.clip(u_pre, lo, hi)
             if not filtered:
                 return u, False, False
-            res = None
-            for _ in range(1 + refine):
-                A, b = (np.asarray(x, np.float64) for x in rows(state, jnp.asarray(u if res is None else res.u)))
-                res = project(u, A, b - margin, lo, hi)  # (the clipped proposal, as ppo.filter_input)
+
+            def rows_at(v):
+                return tuple(np.asarray(x, np.float64) for x in rows(state, jnp.asarray(v)))
+
+            res = _filtered(u, *rows_at(u), rows_at, margin, lo, hi, refine)
             executed = np.asarray(res.u, np.float64)
             return executed, bool(np.abs(executed - u).max() > 1e-9), not bool(res.feasible)
         q = policy.scores(obs)
@@ -216,6 +217,22 @@ def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, 
     return episode
 
 
+def _filtered(u, A, b, rows_at, margin: float, lo, hi, refine: int):
+    """The training filter's input (``ppo.filter_input`` and its refinement): the clipped proposal
+    ``u`` projected onto ``A u ≤ b − margin`` in the box, the rows linearised again where it lands
+    (``rows_at``) up to ``refine`` times, stopping when they come back unchanged."""
+    from cbfrl.projection import project
+
+    res = project(u, A, b - margin, lo, hi)
+    for _ in range(refine):
+        A_k, b_k = rows_at(np.asarray(res.u, np.float64))
+        if np.array_equal(A_k, A) and np.array_equal(b_k, b):
+            break  # affine in u: the same rows wherever they are linearised
+        A, b = A_k, b_k
+        res = project(u, A, b - margin, lo, hi)
+    return res
+
+
 def _check_fits(policy: Policy, env: str, obs_dim: int, discrete: bool, outputs: int) -> None:
     """Refuse a task whose observations or actions are not the policy's, naming both."""
     kind = "discrete actions" if policy.kind == "argmax" else "a continuous input"
@@ -238,7 +255,6 @@ def _host_task_episodes(
     a spec); the filter projects onto the rows at the proposal, as the host driver does (a
     discrete action: a⊥ by the spec's violation, as DQN's)."""
     from cbfrl.envs.gym_task import GymTask
-    from cbfrl.projection import project
 
     envs = spec.make(1, render=draw) if isinstance(spec, GymTask) else spec.make(1)
     discrete = bool(getattr(envs, "discrete", False))
@@ -254,15 +270,10 @@ def _host_task_episodes(
         feasible = [True]
 
         def choose(A, b):
-            # the training filter's: the clipped proposal projected, the rows again where it lands
-            A, b = A[0], b[0]
-            res = project(np.clip(u_pre, lo, hi), A, b - margin, lo, hi)
-            for _ in range(refine):
-                A_k, b_k = (np.asarray(x, np.float64) for x in envs.rows(0, np.asarray(res.u, np.float64)))
-                if np.array_equal(A_k, A) and np.array_equal(b_k, b):
-                    break
-                A, b = A_k, b_k
-                res = project(np.clip(u_pre, lo, hi), A, b - margin, lo, hi)
+            def rows_at(v):
+                return tuple(np.asarray(x, np.float64) for x in envs.rows(0, v))
+
+            res = _filtered(np.clip(u_pre, lo, hi), A[0], b[0], rows_at, margin, lo, hi, refine)
             feasible[0] = bool(res.feasible)
             return np.asarray(res.u, np.float64)[None]
 
