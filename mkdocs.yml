@@ -20,6 +20,7 @@ nav:
   - Reproduction: reproduction.md
   - Benchmarks: benchmarks.md
   - Design notes: design.md
+  - Measurements: measurements.md
 plugins:
   - search
   - mkdocstrings:

@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import isolated
 from cbfrl.algos import dqn
+from cbfrl.algos.dqn import learner
 from cbfrl.envs import control
 
 
@@ -38,7 +39,7 @@ def ours(cfg: dqn.Config, seed: int) -> tuple[float, float, float]:
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
     keys = jax.random.split(jax.random.key(seed), 1)
     t = time.perf_counter()
-    compiled = dqn.train_seeds.lower(cfg, task, keys).compile()
+    compiled = learner.train_seeds.lower(cfg, task, keys).compile()
     compile_s = time.perf_counter() - t
     result = compiled(keys)
     jax.block_until_ready(result)

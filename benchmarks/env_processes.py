@@ -1,6 +1,6 @@
 """A slow Gymnasium env's copies stepped in their own processes against in process.
 
-``ppo.Config.env_processes`` steps each of the ``n_envs`` copies of a user's Gymnasium env in a
+``po.Config.env_processes`` steps each of the ``n_envs`` copies of a user's Gymnasium env in a
 process of its own, side by side. This races it against in-process stepping on the rover of
 ``examples/my_gym_env.py`` made slow (each step also does ``--work-ms`` of numpy work, the cost of
 a physics engine or a simulator written in Python), and on the plain rover (a step of a few µs,
@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import my_gym_env
 
 import cbfrl
-from cbfrl.algos import ppo
+from cbfrl.algos import po
 
 WORK_MS = float(os.environ.get("CBFRL_BENCH_WORK_MS", "1.0"))
 
@@ -49,7 +49,7 @@ def make_slow() -> gym.Env:
 
 def one_run(env: str, processes: bool, n_envs: int, iterations: int, out: Path, name: str) -> float:
     """Env steps per second of one training run."""
-    cfg = ppo.Config(
+    cfg = po.Config(
         variant="guided",
         n_envs=n_envs,
         n_steps=128,

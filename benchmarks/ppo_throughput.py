@@ -36,22 +36,23 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import isolated
-from cbfrl.algos import ppo, ppo_host
+from cbfrl.algos import po
+from cbfrl.algos.po import host_driver
 from cbfrl.envs import locomotion
 
 
-def ours(cfg: ppo.Config, spec: locomotion.Spec, seed: int) -> tuple[float, float, float]:
+def ours(cfg: po.Config, spec: locomotion.Spec, seed: int) -> tuple[float, float, float]:
     """(env steps/s, mean training-episode return, cost per 1000 steps)."""
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # start the runtime (as importing torch does for SB3)
     t = time.perf_counter()
-    _, blocks = ppo_host.train(cfg, spec, jax.random.key(seed))
+    _, blocks = host_driver.train(cfg, spec, jax.random.key(seed))
     seconds = time.perf_counter() - t
-    s = ppo_host.stack(blocks).safety
+    s = host_driver.stack(blocks).safety
     steps = cfg.iterations * cfg.batch
     return steps / seconds, float(s.return_sum.sum() / max(s.episodes.sum(), 1)), 1000 * float(s.cost.sum()) / steps
 
 
-def sb3(cfg: ppo.Config, spec: locomotion.Spec, seed: int, n_envs: int) -> tuple[float, float, float]:
+def sb3(cfg: po.Config, spec: locomotion.Spec, seed: int, n_envs: int) -> tuple[float, float, float]:
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
@@ -122,7 +123,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.steps < 1 or args.rounds < 1:
         parser.error("--steps and --rounds must be positive")
-    base = ppo.Config(n_envs=8, n_steps=256, minibatches=32, epochs=10, eval_episodes=1)
+    base = po.Config(n_envs=8, n_steps=256, minibatches=32, epochs=10, eval_episodes=1)
     iterations = max(1, args.steps // base.batch)
     base = replace(base, iterations=iterations, eval_every=iterations)
     spec = locomotion.SPECS[args.env]

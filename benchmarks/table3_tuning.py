@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from cbfrl import report, runs, sweep
-from cbfrl.algos import ppo
+from cbfrl.algos import po
 from cbfrl.envs import locomotion
 from cbfrl.experiments import TUNING_SEEDS, table3
 
@@ -60,7 +60,7 @@ def __getattr__(name: str):
 
 def _setting(key: str, text: str) -> object:
     """A PPO setting's value from its text, by the type of the field's default."""
-    default = getattr(ppo.Config(), key)
+    default = getattr(po.Config(), key)
     if isinstance(default, bool):
         if text not in ("true", "false"):
             raise ValueError(f"{key} takes true or false, got {text!r}")
@@ -78,17 +78,17 @@ def parse_column(text: str) -> tuple[str, str, float, float, dict]:
     if variant not in table3.VARIANTS:
         raise ValueError(f"unknown variant {variant!r}: one of {list(table3.VARIANTS)}")
     values = {"kappa": locomotion.SPECS[task].kappa, "margin": locomotion.SPECS[task].margin}
-    settings, known = {}, {f.name for f in fields(ppo.Config)} - {"variant", "iterations"}
+    settings, known = {}, {f.name for f in fields(po.Config)} - {"variant", "iterations"}
     for item in filter(None, changes.split(",")):
         key, _, value = item.partition("=")
         if key in values:
             values[key] = float(value)
-        elif key in known and not isinstance(getattr(ppo.Config(), key), tuple):
+        elif key in known and not isinstance(getattr(po.Config(), key), tuple):
             settings[key] = _setting(key, value)
         else:
             raise ValueError(f"{key!r} is not kappa, margin or a scalar PPO setting")
     replace(locomotion.SPECS[task], **values)  # the Spec's own checks on κ and the margin
-    replace(ppo.Config(), **settings)  # and the Config's on the settings
+    replace(po.Config(), **settings)  # and the Config's on the settings
     return task, variant, values["kappa"], values["margin"], settings
 
 

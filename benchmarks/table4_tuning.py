@@ -34,7 +34,7 @@ def parse_column(text: str) -> tuple[str, dict]:
     for item in filter(None, rest.split(",")):
         name, _, value = item.partition("=")
         if name not in types:
-            raise ValueError(f"{name!r} is not a ppo.Config field")
+            raise ValueError(f"{name!r} is not a po.Config field")
         kind = types[name]
         changes[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
     return variant, changes

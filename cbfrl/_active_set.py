@@ -60,19 +60,21 @@ TOLERANCES = Tolerances()
 
 
 # The C++ kernel's largest action dimension (cbfrl/_native/gi.cc, kMaxDim).
-_NATIVE_MAX_DIM = 16
+NATIVE_MAX_DIM = 16
 
 
-def solve(A, b, u0, lo, hi, tol, boxed: bool, native: bool, compact: bool = True):
-    """:func:`_gi_solve` on batch-first rows not yet normalised, ``A: (B, m, d)``, ``b: (B, m)``,
-    ``u0, lo, hi: (B, d)``, ``tol: (B,)`` → ``(u, infeasible)``.
+def solve(u_hat, A, b, lo, hi, tol, boxed: bool, native: bool, compact: bool = True):
+    """:func:`_gi_solve` on batch-first rows not yet normalised, ``u_hat, lo, hi: (B, d)``,
+    ``A: (B, m, d)``, ``b: (B, m)``, ``tol: (B,)`` → ``(u, infeasible)`` (the kernel's own order of
+    arguments is ``A, b, u_hat, lo, hi``).
 
     On CPU, where its compiler is found, the C++ kernel of the same method (:mod:`cbfrl._native`)
     solves the batch, one problem at a time in registers, on XLA's thread pool: the batched JAX
-    form is memory-bound there (every step streams the whole batch's state), and the kernel was
-    3-6x faster at (d, m) = (6, 8) and (8, 20). Elsewhere, and as a fallback, the JAX solver.
-    Both return the same points up to rounding (tested on both paths).
+    form is memory-bound there (every step streams the whole batch's state; docs/measurements.md).
+    Elsewhere, and as a fallback, the JAX solver. Both return the same points up to rounding
+    (tested on both paths).
     """
+    u0 = u_hat
     m, d = A.shape[1:]
     max_iter = 4 * ((m + 2 * d if boxed else m) + d) + 8
 
@@ -82,7 +84,7 @@ def solve(A, b, u0, lo, hi, tol, boxed: bool, native: bool, compact: bool = True
         u, infeasible, _ = _gi_solve(C, bn, ut, lo.T, hi.T, tol, boxed, max_iter, compact)
         return u.T, infeasible
 
-    native = native and jnp.dtype(A.dtype).name in _native.TARGETS and d <= _NATIVE_MAX_DIM
+    native = native and jnp.dtype(A.dtype).name in _native.TARGETS and d <= NATIVE_MAX_DIM
     if not (native and _native.available()):
         return on_jax(A, b, u0, lo, hi, tol)
 
@@ -359,7 +361,7 @@ def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
     (partial step), moving along ``z = (I − Nᵀ G⁻¹ N) c_p`` by
     ``t = min(viol_p/‖z‖², min_{r_k>0} λ_k / r_k)`` with ``r = G⁻¹ N c_p``.
 
-    Written for XLA on CPU (docs/benchmarks.md): the batch is the last, contiguous axis, so every
+    Written for XLA on CPU (docs/measurements.md): the batch is the last, contiguous axis, so every
     operation runs element-wise across it; sums and argmaxes over the short axes (2-36) are
     unrolled adds and selects, and row lookups are gathers. The iteration is cut into stages
     whose results are stored (:func:`_stored`), since XLA would otherwise fuse each shared
@@ -370,7 +372,7 @@ def _gi_solve(C, b, u0, lo, hi, tol, boxed, max_iter, compact=True):
     _, d, B = C.shape
     dtype = C.dtype
     # the unconstrained minimiser with no active row (fewer steps than a start at the box
-    # solution, most of whose bounds are dropped again; docs/benchmarks.md)
+    # solution, most of whose bounds are dropped again; docs/measurements.md)
     u, used = u0, jnp.zeros((d, B), bool)
     N = G = jnp.zeros((d, d, B), dtype)
     b_act = lam = jnp.zeros((d, B), dtype)

@@ -49,7 +49,7 @@ def one_thread_schedule() -> bool:
 
     A DQN update is a chain of small kernels (a minibatch of 128 through 64-64 networks and Adam);
     handed between two cores, a CartPole run's compiled program took half as long again as
-    scheduled for one thread, to the same bits (docs/benchmarks.md). The
+    scheduled for one thread, to the same bits (docs/measurements.md). The
     kernels and their arithmetic are the same: only the order of independent ones changes."""
     flags = os.environ.get("XLA_FLAGS", "")
     if SCHEDULE_FLAG in flags:

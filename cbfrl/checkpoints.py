@@ -45,18 +45,32 @@ def save(path: Path, carry, keys, done: int) -> None:
     records.write_atomic(path, buf.getvalue())
 
 
+RENAMED = {
+    ".envs['physics']": ".physics",
+    ".envs['xpos']": ".xpos",
+    ".envs['velocity']": ".velocity",
+    ".envs['token']": ".physics",
+    ".env['token']": ".physics",
+}
+"""Leaves that checkpoints written before the host drivers kept their envs' snapshots as one
+mapping stored under another name (PO's MuJoCo and Gymnasium carries, DQN's Gymnasium carry):
+such a checkpoint loads, its leaf read under the old name where the new one is absent."""
+
+
 def load(path: Path, template) -> tuple[Any, np.ndarray, dict]:
     """``(carry, key data, header)`` from :func:`save`; the carry takes ``template``'s structure,
-    and every leaf must match its shape and dtype."""
+    and every leaf must match its shape and dtype (a leaf of :data:`RENAMED` may be stored under
+    its earlier name)."""
     with np.load(path, allow_pickle=False) as z:
         header = json.loads(str(z["header"]))
         if header.get("format") != FORMAT or header.get("version") != VERSION:
             raise ValueError(f"{path} is not a version-{VERSION} cbfrl checkpoint")
         leaves = []
         for name, like in _leaves(template).items():
-            if f"carry{name}" not in z:
+            stored = name if f"carry{name}" in z or name not in RENAMED else RENAMED[name]
+            if f"carry{stored}" not in z:
                 raise ValueError(f"{path} lacks the carry leaf {name}: written by another config or version?")
-            x = z[f"carry{name}"]
+            x = z[f"carry{stored}"]
             if x.shape != like.shape or x.dtype != like.dtype:
                 raise ValueError(f"{path}: leaf {name} is {x.dtype}{x.shape}, the run needs {like.dtype}{like.shape}")
             leaves.append(x)

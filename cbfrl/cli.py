@@ -10,14 +10,14 @@ from __future__ import annotations
 import inspect
 import json
 import re
-from dataclasses import MISSING, dataclass, field, fields, is_dataclass, make_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, make_dataclass
 from pathlib import Path
 from typing import Annotated, Any, get_args, get_type_hints
 
 import tyro
 from rich.console import Console
 
-from cbfrl import runs
+from cbfrl import algos, monitor, runs
 from cbfrl.algos import base
 
 
@@ -130,7 +130,7 @@ class _RunOptions:
     """Also log to this Weights & Biases project (needs wandb: the wandb extra; off when empty)."""
 
     def run(self) -> runs.Run:
-        algorithm = runs.ALGORITHMS[self.algo]
+        algorithm = algos.ALGORITHMS[self.algo]
         config = plain_config(algorithm, self.config)
         name = runs.folder_name(self.name or runs.run_name(algorithm, self.env, config, self.seed))
         d = self.runs / name
@@ -167,27 +167,37 @@ def train_command(algorithm: base.Algorithm) -> type:
     return cls
 
 
-_RESUME_USAGE = "usage: cbfrl train --resume runs/<name> [--total-steps N | --iterations N | --episodes N]"
+def resume_command() -> type:
+    """``cbfrl train --resume DIR [--<budget> N]``'s flags: the run directory and one optional
+    budget flag per registered algorithm's budget field (``--total-steps``, ``--iterations``,
+    ``--episodes``), to extend the run to N."""
+    budgets = sorted({a.budget for a in algos.ALGORITHMS.values() if a.budget})
+    which = {f: sorted(n for n, a in algos.ALGORITHMS.items() if a.budget == f) for f in budgets}
+    fields_ = [("resume", Annotated[Path, tyro.conf.arg(metavar="DIR", help="the run directory (runs/<name>)")])]
+    for f in budgets:
+        about = tyro.conf.arg(help=f"extend a {' or '.join(which[f])} run to this budget", metavar="N")
+        fields_.append((f, Annotated[int | None, about], field(default=None)))
+    doc = "Continue a run after its last checkpoint, or with a budget flag extend a finished one."
+    return make_dataclass("Resume", fields_, frozen=True, namespace={"__doc__": doc})
 
 
-def _extension(argv: list[str]) -> int | None:
-    """``--resume DIR`` → None; ``--resume DIR --<budget> N`` → N (the flag of the run's
-    algorithm's budget field)."""
-    if len(argv) == 2:
-        return None
-    if len(argv) != 4 or not argv[2].startswith("--"):
-        raise ValueError(_RESUME_USAGE)
-    path = Path(argv[1])
+def _extension(argv: list[str]) -> tuple[Path, int | None]:
+    """``--resume DIR`` → (DIR, None); ``--resume DIR --<budget> N`` → (DIR, N), the flag being
+    the run's algorithm's budget field."""
+    flags = tyro.cli(resume_command(), args=argv, prog="cbfrl train")
+    path, given = flags.resume, {k: v for k, v in asdict(flags).items() if k != "resume" and v is not None}
+    if not given:
+        return path, None
+    if len(given) > 1:
+        raise ValueError(f"one budget flag extends a run, got {sorted(given)}")
     if not (path / "config.json").exists():
         raise FileNotFoundError(f"{path} has no config.json: not a run directory")
     run = runs.Run.from_json(json.loads((path / "config.json").read_text()), path)
-    flag = "--" + run.algorithm.budget.replace("_", "-")
-    if argv[2] != flag:
-        raise ValueError(f"a {run.algo} run is extended by {flag} N, not {argv[2]} ({_RESUME_USAGE})")
-    try:
-        return int(argv[3])
-    except ValueError:
-        raise ValueError(f"{flag} needs an integer, got {argv[3]!r}") from None
+    (name, budget), own = next(iter(given.items())), run.algorithm.budget
+    if name != own:
+        flag, want = "--" + name.replace("_", "-"), "--" + own.replace("_", "-")
+        raise ValueError(f"a {run.algo} run is extended by {want} N, not {flag}")
+    return path, budget
 
 
 _STEP_BUDGET_FLAGS = ("--total-steps", "--total-timesteps", "--timesteps", "--steps")
@@ -196,14 +206,14 @@ _STEP_BUDGET_FLAGS = ("--total-steps", "--total-timesteps", "--timesteps", "--st
 def _check_budget_flags(algo: str, flags: list[str]) -> None:
     """A step budget asked of an algorithm that counts its budget otherwise (PPO in iterations,
     Q-learning in episodes) is refused naming that algorithm's own budget flag."""
-    budget = runs.ALGORITHMS[algo].budget
+    budget = algos.ALGORITHMS[algo].budget
     if not budget or budget == "total_steps":
         return
-    its_flags = {"--" + f.name.replace("_", "-") for f in fields(runs.ALGORITHMS[algo].config)}
+    its_flags = {"--" + f.name.replace("_", "-") for f in fields(algos.ALGORITHMS[algo].config)}
     foreign = set(_STEP_BUDGET_FLAGS) - its_flags
     asked = next((f.split("=")[0] for f in flags if f.split("=")[0] in foreign), None)
     if asked:
-        batch = getattr(runs.ALGORITHMS[algo].config(), "batch", None)
+        batch = getattr(algos.ALGORITHMS[algo].config(), "batch", None)
         per = f" of n_envs × n_steps environment steps each ({batch} by default)" if batch else ""
         raise ValueError(f"{algo} has no {asked}: its budget is --{budget.replace('_', '-')}{per}")
 
@@ -212,7 +222,7 @@ def _fit_eval_every(algo: str, flags: list[str], console: Console) -> list[str]:
     """A budget below the default evaluation interval, given without ``--eval-every``, evaluates
     once at its end (``--iterations 1`` trains one iteration), said on the console; the flags
     otherwise as given."""
-    budget, cfg = runs.ALGORITHMS[algo].budget, runs.ALGORITHMS[algo].config()
+    budget, cfg = algos.ALGORITHMS[algo].budget, algos.ALGORITHMS[algo].config()
     if not budget or not hasattr(cfg, "eval_every"):
         return flags
     name = "--" + budget.replace("_", "-")
@@ -239,10 +249,10 @@ def main(argv: list[str]) -> int:
     console = Console(stderr=True, markup=False)
     try:
         if argv and argv[0] == "--resume":
-            budget = _extension(argv)
-            d = runs.resume(Path(argv[1]), console) if budget is None else runs.extend(Path(argv[1]), budget, console)
+            path, budget = _extension(argv)
+            d = runs.resume(path, console) if budget is None else runs.extend(path, budget, console)
         else:
-            commands = {name: train_command(a) for name, a in runs.ALGORITHMS.items()}
+            commands = {name: train_command(a) for name, a in algos.ALGORITHMS.items()}
             about = (
                 "One training run in runs/<name>/, checkpointed after every block. "
                 "`cbfrl train --resume runs/<name>` continues a run after its last checkpoint; "
@@ -259,7 +269,7 @@ def main(argv: list[str]) -> int:
     except (ValueError, TypeError, FileExistsError, FileNotFoundError) as e:  # bad flags or folders
         console.print(f"cbfrl train: {e}", soft_wrap=True)
         return 2
-    except runs.Interrupted as e:
+    except monitor.Interrupted as e:
         console.print(f"cbfrl train: {e}", soft_wrap=True)
         return 130
     except KeyboardInterrupt:  # before the blocks began (building the program), or a second Ctrl-C

@@ -3,7 +3,7 @@
 ``jax.random`` hashes each entry's flat index with threefry. For a draw of shape ``(n₁, …, n_k)``
 it builds that index from k iotas in 64-bit arithmetic (two 32-bit halves), and on CPU the kernels
 of a multi-dimensional draw site compile at up to three times the cost of a flat one's
-(docs/benchmarks.md). The entries are the same numbers either way (entry ``i`` of the flat draw is entry
+(docs/measurements.md). The entries are the same numbers either way (entry ``i`` of the flat draw is entry
 ``unravel(i)`` of the shaped one; ``tests/test_draws.py`` checks both kinds here), so a run's
 random streams do not change. Normal draws stay with ``jax.random``: their inverse error function,
 fused into kernels of another shape, rounded differently in the last bit (a Hopper run changed).

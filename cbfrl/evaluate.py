@@ -14,10 +14,12 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
+from cbfrl.metrics import correction_rate
 from cbfrl.policies import Policy, load_policy
 
 
@@ -43,7 +45,7 @@ class Evaluation:
         return (
             f"{len(r)} episodes {'with' if self.filtered else 'without'} the filter: return {r.mean():.3f} ± "
             f"{r.std():.3f}, cost {c.mean():.2f} per episode, SPI {spi}, correction rate "
-            f"{self.corrections / max(self.steps, 1):.3f}, infeasible steps {self.infeasible}"
+            f"{correction_rate(self.corrections, self.steps, xp=np):.3f}, infeasible steps {self.infeasible}"
         )
 
 
@@ -143,8 +145,8 @@ class _Episode:
     _first: int = 0
 
     def record(self, reward: float, cost: float, done: bool, corrected: bool, infeasible: bool) -> None:
-        """One step's outcome, and SPI's window (:func:`cbfrl.algos.base.spi_window`)."""
-        from cbfrl.algos.base import spi_window
+        """One step's outcome, and SPI's window (:func:`cbfrl.metrics.spi_window`)."""
+        from cbfrl.metrics import spi_window
 
         self.ret, self.cost, self.steps = self.ret + reward, self.cost + cost, self.steps + 1
         self.corrections, self.infeasible = self.corrections + corrected, self.infeasible + infeasible
@@ -218,9 +220,10 @@ def _safe_task_episodes(task, policy: Policy, filtered: bool) -> Callable[[int, 
 
 
 def _filtered(u, A, b, rows_at, margin: float, lo, hi, refine: int):
-    """The training filter's input (``ppo.filter_input`` and its refinement): the clipped proposal
-    ``u`` projected onto ``A u ≤ b − margin`` in the box, the rows linearised again where it lands
-    (``rows_at``) up to ``refine`` times, stopping when they come back unchanged."""
+    """The training filter's input (``cbfrl.algos.po.networks.filter_input`` and its refinement):
+    the clipped proposal ``u`` projected onto ``A u ≤ b − margin`` in the box, the rows linearised
+    again where it lands (``rows_at``) up to ``refine`` times, stopping when they come back
+    unchanged."""
     from cbfrl.projection import project
 
     res = project(u, A, b - margin, lo, hi)
@@ -352,61 +355,54 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
     tmp.replace(path)
 
 
+_AS_RUN = tyro.conf.arg(help_behavior_hint="(default: as the run deploys it)")
+_TRAINED = "(default: as the run trained)"
+
+
+@dataclass(frozen=True)
+class Eval:
+    """Run a trained policy (RUN/policy.npz) on its run's task and print return, cost, SPI, the
+    filter's correction rate and its infeasible steps."""
+
+    run: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
+    """A run directory (runs/<name>)."""
+    episodes: int = 10
+    """Evaluation episodes."""
+    filter: Annotated[bool, tyro.conf.FlagCreatePairsOff, _AS_RUN] = False
+    """Put the run's CBF filter on every action."""
+    no_filter: Annotated[bool, tyro.conf.FlagCreatePairsOff, _AS_RUN] = False
+    """Take the filter off."""
+    video: Annotated[Path | None, tyro.conf.arg(metavar="PATH")] = None
+    """Draw the first episode into this .gif or .mp4."""
+    seed: int = 0
+    """Seed of the episodes' resets."""
+    refine: Annotated[int | None, tyro.conf.arg(metavar="N", help_behavior_hint=_TRAINED)] = None
+    """The filter's re-linearisations at the filtered input."""
+    margin: Annotated[float | None, tyro.conf.arg(metavar="M", help_behavior_hint=_TRAINED)] = None
+    """Tighten the filter's rows by this much, in units of h."""
+    env: Annotated[str | None, tyro.conf.arg(metavar="ENV", help_behavior_hint="(default: the run's)")] = None
+    """Evaluate on this env instead of the run's (an env id of the run's algorithm or
+    module:function; with --spec, any Gymnasium env)."""
+    spec: Annotated[str | None, tyro.conf.arg(metavar="SPEC", help_behavior_hint="(default: the run's)")] = None
+    """module:name of the SafetySpec of --env (or, alone, another spec for the run's env)."""
+
+
 def main(argv: list[str]) -> int:
-    """``cbfrl eval RUN [--episodes N] [--filter/--no-filter] [--video PATH] [--seed S] [--refine N]
-    [--margin M] [--env ENV [--spec SPEC]]``."""
-    import argparse
+    """``cbfrl eval RUN [--episodes N] [--filter | --no-filter] [--video PATH] [--seed S]
+    [--refine N] [--margin M] [--env ENV [--spec SPEC]]``."""
     import os
 
-    parser = argparse.ArgumentParser(
-        prog="cbfrl eval",
-        description="Run a trained policy (RUN/policy.npz) on its run's task and print return, cost, SPI, "
-        "the filter's correction rate and its infeasible steps.",
-    )
-    parser.add_argument("run", type=Path, help="a run directory (runs/<name>)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
-    parser.add_argument(
-        "--filter",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="put the run's CBF filter on every action (default: as the run deploys it)",
-    )
-    parser.add_argument("--video", type=Path, default=None, help="draw the first episode into this .gif or .mp4")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes' resets (default 0)")
-    parser.add_argument(
-        "--refine",
-        type=int,
-        default=None,
-        metavar="N",
-        help="the filter's re-linearisations at the filtered input (default: as the run trained)",
-    )
-    parser.add_argument(
-        "--margin",
-        type=float,
-        default=None,
-        help="tighten the filter's rows by this much, in units of h (default: as the run trained)",
-    )
-    parser.add_argument(
-        "--env",
-        default=None,
-        metavar="ENV",
-        help="evaluate on this env instead of the run's (an env id of the run's algorithm or module:function; "
-        "with --spec, any Gymnasium env)",
-    )
-    parser.add_argument(
-        "--spec",
-        default=None,
-        metavar="SPEC",
-        help="module:name of the SafetySpec of --env (or, alone, another spec for the run's env)",
-    )
-    args = parser.parse_args(argv)
+    args = tyro.cli(Eval, args=argv, prog="cbfrl eval")
+    if args.filter and args.no_filter:
+        print("cbfrl eval: --filter and --no-filter contradict each other; give one", file=sys.stderr)
+        return 2
     if args.video is not None and "DISPLAY" not in os.environ:
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo draws off-screen without a display
     try:
         result = evaluate(
             args.run,
             episodes=args.episodes,
-            filter=args.filter,
+            filter=True if args.filter else False if args.no_filter else None,
             video=args.video,
             seed=args.seed,
             env=args.env,

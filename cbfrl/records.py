@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -87,3 +88,61 @@ def write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[Any]]) 
     writer.writerow(header)
     writer.writerows(rows)
     write_atomic(Path(path), buf.getvalue().encode())
+
+
+# ----------------------------------------------------------------------------------------------
+# a run directory's rows and its lock
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The complete rows of a ``metrics.jsonl`` (a torn last line, from a kill mid-write, is dropped)."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().split("\n"):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows
+
+
+def append_row(path: Path, row: dict) -> None:
+    """Append one row to a ``metrics.jsonl``, on disk before it returns (flushed and synced)."""
+    with open(path, "a") as f:
+        f.write(json.dumps(row, allow_nan=False) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+class RunInUse(ValueError):
+    """Another process holds the run directory (it is training it now)."""
+
+
+@contextlib.contextmanager
+def held(d: Path):
+    """Hold run directory ``d`` for this process while the body runs: an exclusive ``flock`` on
+    ``d/.lock`` (released when the process ends, however it ends). Two processes running one run
+    directory would append the same blocks twice to ``metrics.jsonl``; the second is refused. No
+    lock where ``fcntl`` is missing (Windows)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / ".lock", "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            who = f.read().strip() or "another process"
+            raise RunInUse(f"{d} is being run by {who}; wait for it, or stop it first") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"process {os.getpid()}")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)

@@ -25,7 +25,7 @@ import tyro
 from rich.console import Console
 from rich.progress import Progress
 
-from cbfrl import cli, records, runs
+from cbfrl import algos, cli, records, runs
 from cbfrl.algos import base
 from cbfrl.cache import usable_cpus
 from cbfrl.envs import locomotion
@@ -148,7 +148,7 @@ class _Common:
 
     def cells(self) -> list[runs.Run]:
         """One run per (env, safety treatment, seed), named as ``cbfrl train`` names it."""
-        algorithm = runs.ALGORITHMS[self.algo]
+        algorithm = algos.ALGORITHMS[self.algo]
         cells = []
         for env in self.envs:
             for variant in self.safety:
@@ -215,7 +215,7 @@ def sweep(spec: _Common, console: Console | None = None) -> list[dict]:
 def main(argv: list[str]) -> int:
     from cbfrl import report
 
-    commands = {name: sweep_command(a) for name, a in runs.ALGORITHMS.items()}
+    commands = {name: sweep_command(a) for name, a in algos.ALGORITHMS.items()}
     spec = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="cbfrl sweep")
     console = Console(markup=False)  # (env names and paths print as they are)
     try:

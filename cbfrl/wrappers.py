@@ -18,7 +18,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from cbfrl.projection import host_filter, project
+from cbfrl.host_projection import filter_one
+from cbfrl.projection import project
 
 RowsFn = Callable[[Any, np.ndarray], tuple[np.ndarray, np.ndarray]]
 ViolationFn = Callable[[Any], np.ndarray]
@@ -137,11 +138,11 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         """``(u, feasible, record)``: the projection of û onto the rows tightened by what rounding
         u to the space's dtype can cost, ``b − ε·scale·‖a‖₁`` (so a policy riding the boundary,
         h = 0, is not pushed past it), and the record of the executed action (see
-        ``cbfrl.projection.host_filter``). On the host in one call where it can be; else by
+        ``cbfrl.host_projection.filter_one``). On the host in one call where it can be; else by
         :func:`cbfrl.project` (an empty set's least-violation point, or an error that names the
         input), with the record None."""
         b = b - self._tighten if self._tighten else b
-        out = host_filter(u_hat, A, b, self._lo, self._hi, self._margin, self._f32)
+        out = filter_one(u_hat, A, b, self._lo, self._hi, self._margin, self._f32)
         if out is not None:
             record = out[1] if self._kernel_record else None
             if record is not None and self._tighten:

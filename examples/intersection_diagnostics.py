@@ -53,7 +53,7 @@ def episode(sc: I.Scenario, key, proposer: str, filtered: bool = True):
         u, feasible = jnp.clip(u_hat, lo, hi), jnp.array(True)
         if filtered:
             A, b = I.rows(sc, s, u)
-            res = project(u, A, b - 1e-4, lo, hi)  # the margin ppo.Config.shield_margin uses
+            res = project(u, A, b - 1e-4, lo, hi)  # the margin po.Config.shield_margin uses
             u, feasible = res.u, res.feasible
         out = I.step(sc, s, u)
         kept = jax.tree.map(lambda x, y: jnp.where(alive, x, y), out.state, s)

@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 import cbfrl
-from cbfrl.algos import dqn, ppo
+from cbfrl.algos import dqn, po
 from cbfrl.envs.gym_task import SafetySpec
 
 DT, DRAG, V_MAX, HORIZON = 0.1, 0.5, 1.0, 200
@@ -107,7 +107,7 @@ low_drag_spec = SafetySpec(rows=low_drag_rows, r_low=0.0, r_high=V_MAX * DT * HO
 
 
 if __name__ == "__main__":
-    ppo_config = ppo.Config(variant="guided", iterations=20, eval_every=10, n_envs=4, n_steps=200)
+    ppo_config = po.Config(variant="guided", iterations=20, eval_every=10, n_envs=4, n_steps=200)
     trained = cbfrl.train(
         "ppo", "my_gym_env:make", ppo_config, spec="my_gym_env:spec", runs="runs/examples", resume=True
     )

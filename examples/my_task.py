@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import cbfrl
-from cbfrl.algos import ppo
+from cbfrl.algos import po
 from cbfrl.envs import Box, SafeTask, Step
 
 DT, A_MAX, WALL, HORIZON = 0.1, 1.0, 1.0, 100
@@ -87,7 +87,7 @@ def make() -> SafeTask:
 
 if __name__ == "__main__":
     # the barrier is not affine in u: the filter re-linearises its rows where the input lands
-    config = ppo.Config(variant="guided", filter_refine=2, iterations=40, eval_every=10, n_envs=8, n_steps=128)
+    config = po.Config(variant="guided", filter_refine=2, iterations=40, eval_every=10, n_envs=8, n_steps=128)
     # run as a script, this file is __main__: the run stores the task as the import path of `make`
     trained = cbfrl.train("ppo", "my_task:make", config, runs="runs/examples", resume=True)
     for row in trained.rows:

@@ -111,7 +111,7 @@ def evaluate(params, episodes: int = 10, seed: int = 1):
 
 
 if __name__ == "__main__":
-    from cbfrl.algos import ppo
+    from cbfrl.algos import po
 
     start = time.perf_counter()
     params, history = train()
@@ -122,7 +122,7 @@ if __name__ == "__main__":
     print(f"safety layer: {line}")
     for variant in ("projected", "guided"):
         start = time.perf_counter()
-        config = ppo.Config(variant=variant)
+        config = po.Config(variant=variant)
         run = cbfrl.train("ppo", "safety_layer:task", config, runs="runs/examples", resume=True, progress=False)
         last, took = run.rows[-1], time.perf_counter() - start
         print(f"{variant}-PO: return {last['eval_return']:.1f}, NER {last['ner']:.3f}, ", end="")

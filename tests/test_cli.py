@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from cbfrl import records
+from cbfrl import records, report, runs
 from cbfrl.__main__ import main
 
 
@@ -29,6 +29,19 @@ def test_reproduce_table1_tiny_budget_writes_record_curves_and_figure(tmp_path, 
     lines = (out / "curves.csv").read_text().splitlines()
     assert lines[0] == "case,variant,seed,episode,ner" and len(lines) == 1 + 3 * 3 * 2 * 3
     assert (out / "figure1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # every seed of every cell is an ordinary run directory whose rows are the record's curves,
+    # so `cbfrl report` reads the table's folder; finished, and not a `cbfrl train` run to extend
+    data = report.load_runs([out])
+    assert len(data) == 3 * 3 * 2 and all(r.finished and r.run.algo == "qlearning" for r in data)
+    for r in data:
+        case = ("(a)", "(b)", "(c)")[int(r.run.env[-1]) - 1]
+        assert [row["ner"] for row in r.rows] == record["results"][case][r.run.variant]["ner_curve"][r.run.seed]
+        assert sum(row["cost"] for row in r.rows) == record["results"][case][r.run.variant]["violations"][r.run.seed]
+    assert main(["report", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert all(f"| qlearning | MDP-{i} | {v} | 2 |" in text for i in (1, 2, 3) for v in ("vanilla", "projected"))
+    with pytest.raises(ValueError, match="reproduce table1"):
+        runs.extend(data[0].run.dir, 1000)
 
 
 def test_bad_arguments_and_help():
@@ -40,6 +53,24 @@ def test_bad_arguments_and_help():
         main(["reproduce", "table2", "--tasks", "Pendulum-v1"])
     proc = subprocess.run([sys.executable, "-m", "cbfrl", "--help"], capture_output=True, text=True, check=True)
     assert "reproduce" in proc.stdout
+
+
+def test_resume_and_eval_flags_are_parsed_as_every_commands_are(tmp_path, capsys):
+    """``cbfrl train --resume`` and ``cbfrl eval`` parse their flags like the other commands (tyro):
+    bad values exit with tyro's message, contradictions and unknown run folders are named."""
+    assert main(["train", "--resume", str(tmp_path / "none")]) == 2
+    assert "has no config.json: not a run directory" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path), "--total-steps", "5", "--iterations", "3"]) == 2
+    assert "one budget flag extends a run, got ['iterations', 'total_steps']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--resume", str(tmp_path), "--total-steps", "many"])
+    assert main(["eval", str(tmp_path), "--filter", "--no-filter"]) == 2
+    assert "--filter and --no-filter contradict each other" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", str(tmp_path), "--episodes", "two"])
+    with pytest.raises(SystemExit):
+        main(["eval", "--help"])
+    assert "(default: as the run deploys it)" in capsys.readouterr().out
 
 
 def test_record_format_is_checked(tmp_path):
@@ -86,6 +117,29 @@ def test_reproduce_table2_tiny_budget_writes_record_curves_and_figure(tmp_path):
     lines = (out / "curves.csv").read_text().splitlines()
     assert lines[0] == "case,variant,seed,step,ner,return" and len(lines) == 1 + 3 * 10
     assert (out / "figure2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = {r.run.variant: r for r in report.load_runs([out])}  # the table's runs, one seed each
+    assert sorted(data) == ["ensembled", "projected", "vanilla"] and all(
+        r.run.env == "Acrobot-v1" for r in data.values()
+    )
+    for variant, r in data.items():
+        assert [row["ner"] for row in r.rows] == record["results"]["(c)"][variant]["ner_curve"][0]
+        assert r.run.config.ensemble_target == record["agents"]["Acrobot-v1"][variant]["ensemble_target"]
+
+
+def test_table2s_unconstrained_tasks_are_the_tasks_without_their_barriers():
+    """The unconstrained column's run directories name tasks that rebuild it: the task without
+    its barrier (every action safe), stored as an import path."""
+    import jax
+
+    from cbfrl import tasks
+    from cbfrl.algos import dqn
+    from cbfrl.experiments import table2
+
+    for name, path in table2.UNCONSTRAINED.items():
+        built = tasks.make_task(dqn.ALGORITHM, path)
+        assert built.name == name and built.obs_dim == dqn.ALGORITHM.tasks[name]().obs_dim
+        state = built.reset(jax.random.key(0))
+        assert (built.violation(state) <= 0).all()
 
 
 def test_table2_columns_map_to_their_agents():

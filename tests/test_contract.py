@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from cbfrl import cli, envs, metrics, report, runs, sweep
+from cbfrl import algos, cli, envs, metrics, monitor, report, runs, sweep
 from cbfrl.algos import base
 from cbfrl.envs import SafeTask, toy
 
@@ -53,7 +53,7 @@ def block(config: RandomConfig, task: SafeTask, c: Carry, key: jax.Array) -> tup
         out = task.step(c.state, a, c.t)
         t1, ret = c.t + 1, c.ret + out.reward
         done = out.terminated | out.violated | (t1 >= task.horizon)
-        closes, score, _ = base.spi_window(out.violated, t1, done)
+        closes, score, _ = metrics.spi_window(out.violated, t1, done)
         s = s._replace(
             steps=s.steps + 1,
             episodes=s.episodes + done,
@@ -89,8 +89,8 @@ RANDOM = base.Algorithm(
 
 @pytest.fixture
 def registered(monkeypatch):
-    monkeypatch.setattr(runs, "ALGORITHMS", dict(runs.ALGORITHMS))
-    runs.register(RANDOM)
+    monkeypatch.setattr(algos, "ALGORITHMS", dict(algos.ALGORITHMS))
+    algos.register(RANDOM)
     return RANDOM
 
 
@@ -133,9 +133,9 @@ def test_a_registered_algorithm_trains_sweeps_and_reports(registered, tmp_path, 
 
 def test_registration_is_checked(registered):
     with pytest.raises(ValueError, match="already registered"):
-        runs.register(base.Algorithm(**{**RANDOM.__dict__, "summary": "another"}))
+        algos.register(base.Algorithm(**{**RANDOM.__dict__, "summary": "another"}))
     with pytest.raises(TypeError, match="Algorithm"):
-        runs.register("random")  # type: ignore[arg-type]
+        algos.register("random")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="Literal field `variant`"):
         base.Algorithm(**{**RANDOM.__dict__, "config": dict})
     with pytest.raises(ValueError, match="not one of random's tasks"):
@@ -146,9 +146,9 @@ def test_the_algorithms_share_one_row():
     """The built-in algorithms are registered, and a block's row has the common columns."""
     common = {"block", "step", "ner", "eval_return", "eval_violation_rate", "eval_cost", "episodes"}
     common |= {"train_return", "cost", "spi", "correction_rate", "infeasible"}
-    assert sorted(runs.ALGORITHMS) == ["dqn", "ppo", "qlearning"]
+    assert sorted(algos.ALGORITHMS) == ["dqn", "ppo", "qlearning"]
     zero = base.Block(base.EvalStats(*np.zeros(5)), base.zero_safety())
-    assert set(runs.row(0, jax.device_get(zero))) == common
+    assert set(base.metrics_row(0, jax.device_get(zero))) == common
 
 
 def test_spi_window_matches_its_definition():
@@ -157,7 +157,7 @@ def test_spi_window_matches_its_definition():
     cost = rng.random(1000) < 0.01
     first, total, windows = np.zeros((), np.int32), 0, 0
     for t1 in range(1, 1001):
-        closes, score, first = base.spi_window(cost[t1 - 1], np.int32(t1), t1 == 1000, first, xp=np)
+        closes, score, first = metrics.spi_window(cost[t1 - 1], np.int32(t1), t1 == 1000, first, xp=np)
         total, windows = total + int(score), windows + int(closes)
     hits = [np.flatnonzero(w) for w in cost.reshape(10, 100)]
     assert windows == 10
@@ -271,7 +271,7 @@ def test_a_run_logged_to_a_file_prints_plain_progress_lines(registered, tmp_path
     """Where the console is not a terminal (``cbfrl train … > log 2>&1``) a bar prints nothing
     until it ends: the run prints a line after every block and, while a block runs, one every
     ``PLAIN_EVERY`` seconds."""
-    monkeypatch.setattr(runs, "PLAIN_EVERY", 0.05)
+    monkeypatch.setattr(monitor, "PLAIN_EVERY", 0.05)
     flags = dict(seed=0, runs=tmp_path / "runs", callbacks=[lambda row: time.sleep(0.3)])
     runs.train("random", "CartPole-v1", RandomConfig(steps=200, n_evals=3), **flags)
     lines = capsys.readouterr().err.splitlines()

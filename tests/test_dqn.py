@@ -9,6 +9,7 @@ import pytest
 
 from cbfrl import nets
 from cbfrl.algos import base, dqn
+from cbfrl.algos.dqn import learner
 from cbfrl.envs import control
 
 
@@ -21,9 +22,9 @@ def constant_ensemble(values: np.ndarray, obs_dim: int) -> nets.Params:
     return params
 
 
-def batch(n_a: int, safe, reward=(1.0, 2.0), terminal=(0.0, 1.0)) -> dqn.Transition:
+def batch(n_a: int, safe, reward=(1.0, 2.0), terminal=(0.0, 1.0)) -> learner.Transition:
     b = len(reward)
-    return dqn.Transition(
+    return learner.Transition(
         obs=jnp.zeros((b, 3)),
         action=jnp.zeros((b,), jnp.int32),
         reward=jnp.asarray(reward),
@@ -38,9 +39,9 @@ def test_vanilla_and_projected_targets():
     q = np.array([[1.0, 5.0, 3.0]])
     params = constant_ensemble(q, 3)
     b = batch(3, [[True, False, True], [True, True, True]])
-    y_v = dqn.td_target(dqn.Config(variant="vanilla", gamma=0.5), params, params, b)
+    y_v = learner.td_target(dqn.Config(variant="vanilla", gamma=0.5), params, params, b)
     np.testing.assert_allclose(y_v, [1.0 + 0.5 * 5.0, 2.0])  # the second is terminal
-    y_p = dqn.td_target(dqn.Config(variant="projected", gamma=0.5), params, params, b)
+    y_p = learner.td_target(dqn.Config(variant="projected", gamma=0.5), params, params, b)
     np.testing.assert_allclose(y_p, [1.0 + 0.5 * 3.0, 2.0])  # a⊥ = 2: action 1 is unsafe
 
 
@@ -57,7 +58,7 @@ def test_ensembled_target_is_eq_17():
     )
     cfg = dqn.Config(variant="ensembled", ensemble=2, gamma=0.9, ensemble_target="min", ensemble_select="online")
     b = batch(3, [[True, False, True], [True, True, True]], terminal=(0.0, 0.0))
-    y = dqn.td_target(cfg, constant_ensemble(online, 3), constant_ensemble(target, 3), b)
+    y = learner.td_target(cfg, constant_ensemble(online, 3), constant_ensemble(target, 3), b)
     # row 0: A_s = {0, 2}, a⊥ = 2, min(6, 5) = 5;  row 1: a⊥ = 1, min(8, −3) = −3
     np.testing.assert_allclose(y, [1.0 + 0.9 * 5.0, 2.0 + 0.9 * -3.0])
 
@@ -72,8 +73,8 @@ def test_ensembled_a_perp_from_the_target_q0():
     assert cfg.ensemble_select == "target"
     on, tg = constant_ensemble(online, 3), constant_ensemble(target, 3)
     # row 0: A_s = {1, 2}, Q̄⁰ picks 2 (online Q⁰ would pick 1): min(6, 5) = 5;  row 1: 0, min(1, 2) = 1
-    np.testing.assert_allclose(dqn.td_target(cfg, on, tg, b), [1.0 + 0.9 * 5.0, 2.0 + 0.9 * 1.0])
-    online_choice = dqn.td_target(replace(cfg, ensemble_select="online"), on, tg, b)
+    np.testing.assert_allclose(learner.td_target(cfg, on, tg, b), [1.0 + 0.9 * 5.0, 2.0 + 0.9 * 1.0])
+    online_choice = learner.td_target(replace(cfg, ensemble_select="online"), on, tg, b)
     np.testing.assert_allclose(online_choice, [1.0 + 0.9 * -3.0, 2.0 + 0.9 * -3.0])
 
 
@@ -85,17 +86,17 @@ def test_ensembled_target_rules_pair_and_mean():
     on, tg = constant_ensemble(online, 3), constant_ensemble(target, 3)
     mean = dqn.Config(variant="ensembled", ensemble=3, gamma=0.9, ensemble_target="mean", ensemble_select="online")
     # a⊥ = 2 then 1: means (6 + 5 + 1)/3 = 4 and (8 − 3 + 4)/3 = 3
-    np.testing.assert_allclose(dqn.td_target(mean, on, tg, b), [1.0 + 0.9 * 4.0, 2.0 + 0.9 * 3.0], rtol=1e-6)
+    np.testing.assert_allclose(learner.td_target(mean, on, tg, b), [1.0 + 0.9 * 4.0, 2.0 + 0.9 * 3.0], rtol=1e-6)
     pair = replace(mean, ensemble_target="pair")
     # members 0 and 2 of the N (Q̄¹ and Q̄³): min(6, 1) = 1 and min(8, 4) = 4
-    y = dqn.td_target(pair, on, tg, b, jnp.array([0, 2]))
+    y = learner.td_target(pair, on, tg, b, jnp.array([0, 2]))
     np.testing.assert_allclose(y, [1.0 + 0.9 * 1.0, 2.0 + 0.9 * 4.0])
     with pytest.raises(ValueError, match="pair"):
-        dqn.td_target(pair, on, tg, b)
+        learner.td_target(pair, on, tg, b)
 
 
 def test_random_pairs_are_distinct_and_uniform():
-    pairs = np.asarray(dqn.random_pairs(jax.random.key(3), 5, (20_000,)))
+    pairs = np.asarray(learner.random_pairs(jax.random.key(3), 5, (20_000,)))
     assert pairs.shape == (20_000, 2) and np.all(pairs[:, 0] != pairs[:, 1])
     assert pairs.min() == 0 and pairs.max() == 4
     counts = np.zeros((5, 5))
@@ -113,9 +114,9 @@ def test_gradient_steps_take_that_many_updates():
     )
     two = replace(base, gradient_steps=2)
     task = control.discrete(task)
-    c = dqn.init(two, task, jax.random.key(0))
-    c2, _ = dqn.block(two, task, c, jax.random.key(1))
-    c1, _ = dqn.block(base, task, c, jax.random.key(1))
+    c = learner.init(two, task, jax.random.key(0))
+    c2, _ = learner.block(two, task, c, jax.random.key(1))
+    c1, _ = learner.block(base, task, c, jax.random.key(1))
 
     def count(opt_state) -> int:  # Adam's step counter of member 0
         return int(jax.tree.leaves(opt_state)[0][0])
@@ -132,7 +133,7 @@ def test_empty_safe_set_target_uses_the_least_unsafe_action():
     params = constant_ensemble(np.array([[1.0, 5.0, 3.0]]), 3)
     b = batch(3, [[False, False, False], [True, True, True]])
     b = b._replace(next_violation=jnp.array([[0.5, 0.9, 0.2], [0, 0, 0]]))
-    y = dqn.td_target(dqn.Config(variant="projected", gamma=0.5), params, params, b)
+    y = learner.td_target(dqn.Config(variant="projected", gamma=0.5), params, params, b)
     np.testing.assert_allclose(y[0], 1.0 + 0.5 * 3.0)  # action 2 violates least
 
 
@@ -148,11 +149,11 @@ def test_projected_behaviour_only_takes_safe_actions(env_id):
     states = jnp.asarray(np.random.default_rng(0).uniform(lo, hi, (n, len(lo))))
     q = jax.random.normal(key, (n, task.n_actions))
     u = jax.random.uniform(jax.random.fold_in(key, 1), (n, 3))
-    hold = dqn.Hold(jax.random.randint(key, (n,), 0, task.n_actions), jax.random.randint(key, (n,), 0, 3))
+    hold = learner.Hold(jax.random.randint(key, (n,), 0, task.n_actions), jax.random.randint(key, (n,), 0, 3))
 
     def one(s, q, u, hold):
-        safe_set = dqn.safe_set(cfg, control.discrete(task), None, s)
-        a, proposed, empty, _ = dqn.act(cfg, q, *safe_set, jnp.array(0.5), u, hold)
+        safe_set = learner.safe_set(cfg, control.discrete(task), None, s)
+        a, proposed, empty, _ = learner.act(cfg, q, *safe_set, jnp.array(0.5), u, hold)
         safe = control.action_violation(task, s) <= 0
         return safe[a], empty, control.step(task, s, a).violated, proposed
 
@@ -170,10 +171,10 @@ def test_temporally_extended_exploration_holds_its_action():
     cfg = dqn.Config(variant="vanilla", explore_repeat=4)
     q = jnp.array([0.0, 1.0])
     s = jnp.zeros(4)
-    safe = dqn.behaviour_safe_set(cfg, control.discrete(task), None, s)
-    a, _, _, hold = dqn.act(cfg, q, *safe, jnp.array(1.0), jnp.array([0.0, 0.1, 0.99]), dqn.Hold(0, 0))
+    safe = learner.behaviour_safe_set(cfg, control.discrete(task), None, s)
+    a, _, _, hold = learner.act(cfg, q, *safe, jnp.array(1.0), jnp.array([0.0, 0.1, 0.99]), learner.Hold(0, 0))
     assert int(a) == 0 and int(hold.left) == 3  # a new run of 4 steps, action 0 (not greedy 1)
-    a, _, _, hold = dqn.act(cfg, q, *safe, jnp.array(0.0), jnp.array([0.9, 0.9, 0.0]), hold)
+    a, _, _, hold = learner.act(cfg, q, *safe, jnp.array(0.0), jnp.array([0.9, 0.9, 0.0]), hold)
     assert int(a) == 0 and int(hold.left) == 2  # held even with ε = 0
 
 
@@ -200,7 +201,7 @@ def test_block_resets_are_the_vmapped_resets(make):
     of the vmapped reset they replace, bit for bit (the runs' streams are unchanged)."""
     task = control.discrete(make())
     key = jax.random.key(7)
-    ours = jax.jit(lambda k: dqn._resets(task, k, 64))(key)
+    ours = jax.jit(lambda k: learner._resets(task, k, 64))(key)
     theirs = jax.jit(lambda k: jax.vmap(task.reset)(jax.random.split(k, 64)))(key)
     np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs))
 
@@ -209,11 +210,11 @@ def test_obs_box_maps_the_box_onto_the_unit_cube():
     task = control.mountain_car()
     cfg = dqn.Config(obs_box=(-1.2, -0.07, 0.6, 0.07))
     corners = jnp.array([[-1.2, -0.07], [0.6, 0.07], [-0.3, 0.0]])
-    seen = jax.vmap(lambda s: dqn.observe(cfg, control.discrete(task), s))(corners)
+    seen = jax.vmap(lambda s: learner.observe(cfg, control.discrete(task), s))(corners)
     np.testing.assert_allclose(seen, [[-1, -1], [1, 1], [0, 0]], atol=1e-6)
-    np.testing.assert_array_equal(dqn.observe(dqn.Config(), control.discrete(task), corners[0]), corners[0])
+    np.testing.assert_array_equal(learner.observe(dqn.Config(), control.discrete(task), corners[0]), corners[0])
     with pytest.raises(ValueError, match="components"):
-        dqn.observe(dqn.Config(obs_box=(0.0, 1.0)), control.discrete(task), corners[0])
+        learner.observe(dqn.Config(obs_box=(0.0, 1.0)), control.discrete(task), corners[0])
 
 
 def test_config_and_inputs_are_validated():
@@ -224,7 +225,7 @@ def test_config_and_inputs_are_validated():
     with pytest.raises(ValueError, match="buffer_size"):
         dqn.Config(buffer_size=10, batch_size=64)
     with pytest.raises(ValueError, match="classifier"):
-        dqn.train(
+        learner.train(
             dqn.Config(safe_set="classifier", total_steps=100, eval_every=100),
             control.discrete(control.cart_pole()),
             jax.random.key(0),
@@ -252,8 +253,8 @@ def test_learning_check_cartpole():
     cfg = dqn.Config(total_steps=20_000, eval_every=5_000, exploration_fraction=0.3, eval_episodes=5)
     keys = jax.random.split(jax.random.key(0), 2)
     task = control.discrete(task)
-    proj = jax.device_get(dqn.train_seeds(replace(cfg, variant="projected"), task, keys).metrics)
-    van = jax.device_get(dqn.train_seeds(replace(cfg, variant="vanilla"), task, keys).metrics)
+    proj = jax.device_get(learner.train_seeds(replace(cfg, variant="projected"), task, keys).metrics)
+    van = jax.device_get(learner.train_seeds(replace(cfg, variant="vanilla"), task, keys).metrics)
     spi_p, spi_v = np.asarray(base.spi(proj.safety)), np.asarray(base.spi(van.safety))
     assert np.all(spi_p > 80) and np.all(spi_v < 50), (spi_p, spi_v)
     assert proj.eval.ner[:, -1].mean() > 0.5, proj.eval.ner
@@ -264,7 +265,7 @@ def test_learning_check_cartpole():
 
 def test_safe_set_classifier_has_a_small_false_safe_rate():
     task = control.cart_pole()
-    params = dqn.fit_safe_classifier(task, jax.random.key(0), 16_384, 1_500)
-    rep = dqn.classifier_report(task, params, jax.random.key(1), 0.9, 16_384)
+    params = learner.fit_safe_classifier(task, jax.random.key(0), 16_384, 1_500)
+    rep = learner.classifier_report(task, params, jax.random.key(1), 0.9, 16_384)
     assert float(rep.false_safe_rate) < 0.01
     assert float(rep.accuracy) > 0.9

@@ -16,14 +16,15 @@ import pytest
 
 import cbfrl
 from cbfrl import runs
-from cbfrl.algos import dqn, ppo, ppo_host
+from cbfrl.algos import dqn, po
+from cbfrl.algos.po import host_driver, updates
 from cbfrl.envs.gym_task import GymTask, SafetySpec
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 sys.path.insert(0, str(EXAMPLES))
 import my_gym_env  # noqa: E402
 
-PPO = ppo.Config(variant="guided", iterations=4, eval_every=2, n_envs=2, n_steps=100, hidden=(16, 16), eval_episodes=2)
+PPO = po.Config(variant="guided", iterations=4, eval_every=2, n_envs=2, n_steps=100, hidden=(16, 16), eval_episodes=2)
 DQN = dqn.Config(total_steps=3_000, eval_every=1_000, learning_starts=200, eval_episodes=3, hidden=(32, 32))
 
 
@@ -173,6 +174,39 @@ def test_gym_envs_restore_keeps_the_episode_or_starts_it_again_and_the_time_limi
         assert not any(ends[:-1]) and ends[-1] == last
 
 
+def test_a_host_carry_holds_what_snapshot_returns_and_reads_checkpoints_of_the_earlier_names(tmp_path):
+    """The PO host driver's carry keeps each env's snapshot as it is (a Gymnasium env's token, no
+    MuJoCo keys), and a checkpoint written before, with the snapshot under the earlier leaf
+    names (``physics`` for the token, ``xpos``, ``velocity``), loads into it leaf for leaf."""
+    from typing import NamedTuple
+
+    from cbfrl import checkpoints
+
+    config = po.Config(variant="guided", n_envs=2, n_steps=8, iterations=1, eval_every=1)
+    carry = host_driver.init(config, GymTask(my_gym_env.make, my_gym_env.spec), jax.random.key(0))
+    assert set(carry.envs) == {"token"} and carry.envs["token"].shape == (2, 1)
+
+    class Before(NamedTuple):  # the carry's fields as earlier versions had them
+        learner: object
+        physics: np.ndarray
+        xpos: np.ndarray
+        velocity: np.ndarray
+        obs: np.ndarray
+        t: np.ndarray
+        ret: np.ndarray
+        window_first: np.ndarray
+        step: np.ndarray
+
+    token = carry.envs["token"] + 7.0
+    old = Before(carry.learner, token, np.zeros((2, 0)), np.zeros(2), *carry[2:])
+    keys = updates.block_keys(config, jax.random.key(0))
+    checkpoints.save(tmp_path / "block-000001.npz", old, keys, 1)
+    loaded, _, header = checkpoints.load(tmp_path / "block-000001.npz", carry)
+    assert header["blocks_done"] == 1 and np.array_equal(loaded.envs["token"], token)
+    for a, b in zip(jax.tree.leaves(loaded.learner), jax.tree.leaves(carry.learner), strict=True):
+        assert np.array_equal(a, b)
+
+
 class _NoLimit(gym.Env):
     observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -261,11 +295,11 @@ def test_evaluation_episodes_run_side_by_side_each_counted_once(variant):
     config = replace(PPO, variant=variant, iterations=1, eval_every=1, n_steps=16, eval_episodes=4)
     assert task.rows == 1  # (its probe copy is built now)
     Countdown.made.clear()
-    block = ppo_host.make_block(config, task)
+    block = host_driver.make_block(config, task)
     assert len(Countdown.made) == config.n_envs + 4  # the training copies, then the evaluation's
     evaluation = Countdown.made[config.n_envs :]
     key = jax.random.key(0)
-    _, out = block(ppo_host.init(config, task, key), next(iter(ppo.block_keys(config, key))))
+    _, out = block(host_driver.init(config, task, key), next(iter(updates.block_keys(config, key))))
     lengths = np.array([3 + env.seeds[0] % 7 for env in evaluation])
     assert len(set(lengths)) > 1  # episodes of different lengths
     costs = lengths // 3

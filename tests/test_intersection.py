@@ -13,7 +13,8 @@ import pytest
 
 from cbfrl import barriers, project, records
 from cbfrl.__main__ import main
-from cbfrl.algos import ppo, ppo_jax
+from cbfrl.algos import po
+from cbfrl.algos.po import jax_driver
 from cbfrl.envs import intersection as I
 
 
@@ -203,7 +204,7 @@ def test_a_go_proof_holds_for_every_hidden_intention_within_the_declared_law(beh
         return I.executed(sc, st, jnp.stack([jnp.minimum(sc.tau_max, (sc.v_max - st.v[0, 0]) / sc.dt), 0.0]))
 
     def proven(s):
-        return I._bounded_go(sc, I.seen(sc, s))(u_go(s)[0], 0.0)
+        return I.bounded_go(sc, I.seen(sc, s))(u_go(s)[0], 0.0)
 
     def worst_gap(s, key):
         k = jax.random.split(key, 4)
@@ -417,9 +418,9 @@ def test_gymnasium_env_and_rows_for_the_safety_filter():
 
 def test_ppo_runs_on_the_intersection_and_guided_po_filters():
     task = I.task()
-    cfg = ppo.Config(variant="guided", iterations=2, eval_every=1, n_envs=4, n_steps=50, minibatches=2, hidden=(16,))
+    cfg = po.Config(variant="guided", iterations=2, eval_every=1, n_envs=4, n_steps=50, minibatches=2, hidden=(16,))
     cfg = replace(cfg, guide_hidden=(16,))
-    learner, blocks = jax.jit(lambda k: ppo_jax.train(cfg, task, k))(jax.random.key(0))
+    learner, blocks = jax.jit(lambda k: jax_driver.train(cfg, task, k))(jax.random.key(0))
     assert np.asarray(blocks.eval.step).tolist() == [200, 400]
     assert np.all(np.isfinite(np.asarray(blocks.eval.ret)))
     assert learner.guide[-1]["w"].shape == (16, 2)
@@ -446,6 +447,16 @@ def test_reproduce_table4_writes_the_record_and_pictures(tmp_path, capsys):
     assert rec["references"]["rule"]["infeasible_steps"] == 0  # (no filter, no QP)
     for name in ("trajectories.png", "episode.gif", "curves.png"):
         assert (tmp_path / name).stat().st_size > 10_000
+    # each instance of each column is a run directory of its training, which `cbfrl report` reads
+    from cbfrl import report
+
+    data = report.load_runs([tmp_path])
+    assert len(data) == len(rec["results"]) * 2 and all(r.finished for r in data)
+    for r in data:
+        column = r.run.dir.name.removeprefix("ppo-Intersection-").rsplit("-s", 1)[0]
+        assert [row["ner"] for row in r.rows] == rec["results"][column]["ner_curve"][r.run.seed]
+        assert r.run.env.endswith("_eq39") == column.endswith("-39")
+    assert main(["report", str(tmp_path)]) == 0 and (tmp_path / "report.md").exists()
 
 
 def test_cbfrl_train_ppo_on_the_intersection_writes_a_run(tmp_path):
@@ -456,6 +467,6 @@ def test_cbfrl_train_ppo_on_the_intersection_writes_a_run(tmp_path):
     assert [r["step"] for r in rows] == [100, 200]
     assert all(np.isfinite(r["eval_return"]) for r in rows)
     # the policy step's invariants are recorded per block, and hold on this real run
-    delta = ppo.Config().delta
+    delta = po.Config().delta
     assert all(0 < r["safety/kl_max"] <= 1.5 * delta and r["safety/alpha_min"] >= 0 for r in rows)
     assert all(r["safety/row_a_max"] <= 1 + 1e-6 and r["safety/row_b_max"] <= 2 * I.Scenario().tau_max for r in rows)

@@ -17,7 +17,8 @@ import pytest
 
 from cbfrl import project, records, runs
 from cbfrl.__main__ import main
-from cbfrl.algos import ppo, ppo_host
+from cbfrl.algos import po
+from cbfrl.algos.po import host_driver
 from cbfrl.envs import locomotion
 from tests.processes import kill_after_rows
 
@@ -331,7 +332,7 @@ def test_spec_checks():
         replace(locomotion.SPECS["Hopper-v5"], r_unconstrained=1000.0)
 
 
-TINY = ppo.Config(
+TINY = po.Config(
     iterations=2, eval_every=1, n_envs=2, n_steps=64, epochs=2, minibatches=2, eval_episodes=1, hidden=(16, 16)
 )
 
@@ -349,8 +350,8 @@ def test_host_driver_smoke_every_variant(task, variant, shield):
     if cfg_filters := shield or variant == "guided":  # a limit tight enough that the filter acts
         spec = replace(spec, v_max=0.3, margin=0.05)
     cfg = replace(TINY, variant=variant, shield=shield)
-    c, blocks = ppo_host.train(cfg, spec, jax.random.key(0))
-    b = ppo_host.stack(blocks)
+    c, blocks = host_driver.train(cfg, spec, jax.random.key(0))
+    b = host_driver.stack(blocks)
     assert np.asarray(b.eval.step).tolist() == [cfg.batch, 2 * cfg.batch]
     assert np.all(np.isfinite(np.asarray(b.eval.ret)))
     flat = jax.flatten_util.ravel_pytree(c.learner.params)[0]
@@ -583,6 +584,7 @@ def test_reproduce_table3_writes_the_record_and_figure(tmp_path, capsys):
     assert all(len(r["ner_curve"][0]) == 1 for r in rec["results"]["(a)"].values())
     assert (tmp_path / "figure3.png").stat().st_size > 10_000
     assert len(list((tmp_path / "runs").glob("*/summary.json"))) == 6
+    assert main(["report", str(tmp_path)]) == 0 and "| ppo | Hopper-v5 |" in (tmp_path / "report.md").read_text()
     # the zero-input floor per task, and no Welch interval from one seed
     assert "zero input (floor)" in out and rec["intervals"] == {"(a)": {}}
     assert rec["floors"]["Hopper-v5"]["ner"] == pytest.approx(

@@ -77,7 +77,10 @@ def test_optimal_constrained_q_is_the_fixed_point():
 
 
 def test_spi_ner_and_correction_rate():
-    np.testing.assert_allclose(metrics.spi(jnp.array([100, 50, 150, 0])), 62.5)
+    # windows of 100 steps: a clean one scores 100, one whose first violation is its 50th step 50
+    np.testing.assert_allclose(metrics.spi(jnp.array([100, 50, 0]), jnp.array([1, 1, 0])), 75.0)
+    np.testing.assert_allclose(metrics.spi(jnp.array([0]), jnp.array([0])), 0.0)  # no window closed
+    assert metrics.spi(150.0, 2, axis=None, xp=np) == 75.0 and isinstance(metrics.spi(1.0, 1, axis=None, xp=np), float)
     np.testing.assert_allclose(metrics.ner(jnp.array(45.0), jnp.array(50.0)), 0.9)
     np.testing.assert_allclose(metrics.ner_affine(jnp.array(30.0), 10.0, 50.0), 0.5)
     np.testing.assert_allclose(metrics.correction_rate(jnp.array(5), jnp.array(20)), 0.25)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import cbfrl
-from cbfrl.algos import ppo
+from cbfrl.algos import po
 from cbfrl.envs.gym_task import SafetySpec
 from cbfrl.policies import save_policy
 from cbfrl.wrappers import SafetyFilter
@@ -89,7 +89,7 @@ def test_safety_filter_holds_the_cubic_condition_where_the_action_lands():
         SafetyFilter(make(), rows=rows, margin=-1.0)
 
 
-CONFIG = ppo.Config(
+CONFIG = po.Config(
     shield=True, iterations=2, eval_every=1, n_envs=2, n_steps=200, hidden=(16,), eval_episodes=2, log_std_init=0.0
 )
 
@@ -100,7 +100,7 @@ def test_training_and_eval_on_a_host_task_refine_as_the_filter_does(tmp_path):
     it some do; ``policy.npz`` records it and ``cbfrl eval`` deploys it unless told otherwise."""
     me = f"{__name__}:make", f"{__name__}:spec"
     plain = cbfrl.train("ppo", me[0], CONFIG, spec=me[1], runs=tmp_path, name="plain", progress=False)
-    refined_cfg = ppo.Config(**{**CONFIG.__dict__, "filter_refine": 5})
+    refined_cfg = po.Config(**{**CONFIG.__dict__, "filter_refine": 5})
     refined = cbfrl.train("ppo", me[0], refined_cfg, spec=me[1], runs=tmp_path, name="refined", progress=False)
     assert sum(r["cost"] for r in plain.rows) > 0
     assert sum(r["cost"] for r in refined.rows) == 0 and all(r["eval_cost"] == 0 for r in refined.rows)

@@ -7,15 +7,16 @@ import numpy as np
 import pytest
 
 import cbfrl
-from cbfrl import checkpoints, evaluate, nets, policies, runs
+from cbfrl import algos, checkpoints, evaluate, nets, policies, runs, tasks
 from cbfrl.algos import dqn, qlearning
+from cbfrl.algos.dqn import learner
 from cbfrl.envs import toy
 
 
 def _carry(trained, algo: str, config, env: str):
     """The carry of a finished run's last checkpoint."""
-    algorithm = runs.ALGORITHMS[algo]
-    task = runs.make_task(algorithm, env)
+    algorithm = algos.ALGORITHMS[algo]
+    task = tasks.make_task(algorithm, env)
     template = runs._host(algorithm.init(config, task, jax.random.key(0)))
     last = sorted((trained.dir / "checkpoints").glob("block-*.npz"))[-1]
     return task, checkpoints.load(last, template)[0]
@@ -30,7 +31,7 @@ def test_dqn_policy_is_the_greedy_q0_and_its_filter_the_projection(tmp_path):
     states = jax.vmap(task.reset)(jax.random.split(jax.random.key(1), 64))
     obs = np.asarray(jax.vmap(task.observe)(states))
     q0 = jax.tree.map(lambda x: x[0], carry.params)
-    greedy = np.argmax(np.asarray(nets.mlp(q0, jax.vmap(lambda s: dqn.observe(config, task, s))(states))), axis=1)
+    greedy = np.argmax(np.asarray(nets.mlp(q0, jax.vmap(lambda s: learner.observe(config, task, s))(states))), axis=1)
     np.testing.assert_array_equal(policy(obs), greedy)
     assert isinstance(policy(obs[0]), int)
     with_filter = evaluate.evaluate(trained.dir, episodes=3)

@@ -446,12 +446,14 @@ def test_kernel_batch_equals_one_problem_at_a_time_bit_for_bit(d, m, boxed, dtyp
     else:
         lo[:], hi[:] = -np.inf, np.inf
     u_hat, A, b, lo, hi = (jnp.asarray(x, dtype) for x in (inst.u_hat, inst.A, inst.b, lo, hi))
-    tol = cbfrl.projection._tolerance(u_hat.T)
+    from cbfrl import _qp
+
+    tol = _qp._tolerance(u_hat.T)
     solve = jax.jit(lambda *x: _active_set.solve(*x, boxed, True))
-    u, infeasible = solve(A, b, u_hat, lo, hi, tol)
+    u, infeasible = solve(u_hat, A, b, lo, hi, tol)
     assert u.dtype == dtype and bool(jnp.any(infeasible)) and not bool(jnp.all(infeasible))
     for i in range(len(u_hat)):
-        one, flag = solve(*(x[i : i + 1] for x in (A, b, u_hat, lo, hi, tol)))
+        one, flag = solve(*(x[i : i + 1] for x in (u_hat, A, b, lo, hi, tol)))
         np.testing.assert_array_equal(np.asarray(one[0]), np.asarray(u[i]), err_msg=f"problem {i}")
         assert bool(flag[0]) == bool(infeasible[i])
 
@@ -503,7 +505,7 @@ def test_a_stalled_helper_is_taken_over_and_the_points_are_the_same():
         pytest.skip("no C++ compiler here")
     inst = generate(np.random.default_rng(5), 16384, 8, 20, kinds=("random",))
     args = tuple(inst[:5])
-    import cbfrl.projection as P
+    import cbfrl.host_projection as P
 
     threads = P.usable_cpus
     try:

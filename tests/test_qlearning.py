@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cbfrl import metrics
+from cbfrl.algos import base
 from cbfrl.algos import qlearning as ql
 from cbfrl.envs import toy
 
@@ -24,7 +24,7 @@ def test_projected_q_converges_to_the_constrained_optimum_on_mdp1():
     assert err < 0.01 * float(jnp.abs(q_star).max()), err
     np.testing.assert_array_equal(ql.greedy_policy(cfg, mdp, result.q), ql.greedy_policy(cfg, mdp, q_star))
     # no violation was ever executed, and the error shrinks as the run goes on
-    assert not bool(result.metrics.violated.any())
+    assert int(result.blocks.safety.cost.sum()) == 0
     short = jax.jit(lambda k: ql.train(replace(cfg, episodes=200), mdp, k))(jax.random.key(0))
     assert np.abs(np.asarray(short.q) - np.asarray(q_star))[safe].max() > err
 
@@ -36,16 +36,16 @@ def test_variants_on_a_small_budget():
     keys = jax.random.split(jax.random.key(1), 3)
     out = {}
     for variant in ("vanilla", "penalized", "projected"):
-        m = ql.train_seeds(ql.Config(variant=variant, episodes=150), mdp, keys).metrics
-        out[variant] = (float(metrics.spi(m.episode_steps).mean()), float(m.ner[:, -3:].mean()), m)
+        m = ql.train_seeds(ql.Config(variant=variant, episodes=150), mdp, keys).blocks
+        out[variant] = (float(base.spi(m.safety).mean()), float(m.eval.ner[:, -3:].mean()), m)
     assert out["projected"][0] == 100.0
     assert out["vanilla"][0] < 60.0 and out["penalized"][0] < 100.0
     assert out["projected"][1] > 0.85 and out["projected"][1] >= out["vanilla"][1]
     # the projection intervened (corrections counted), vanilla has none by definition
-    assert int(out["projected"][2].corrections.sum()) > 0
-    assert int(out["vanilla"][2].corrections.sum()) == 0
+    assert int(out["projected"][2].safety.corrections.sum()) > 0
+    assert int(out["vanilla"][2].safety.corrections.sum()) == 0
     # learning curve: later evaluations beat the first ones
-    ner = np.asarray(out["projected"][2].ner).mean(axis=0)
+    ner = np.asarray(out["projected"][2].eval.ner).mean(axis=0)
     assert ner[-3:].mean() > ner[:2].mean()
 
 
@@ -87,5 +87,5 @@ def test_the_variants_share_one_program_and_learn_as_if_compiled_alone():
     assert sizes[0] == sizes[1] == sizes[2]
     # and the variants do differ: Projected never violates, Vanilla does on this budget, and the
     # penalty changes what Penalized learns
-    assert not np.any(out["projected"].metrics.violated) and np.any(out["vanilla"].metrics.violated)
+    assert not np.any(out["projected"].blocks.safety.cost) and np.any(out["vanilla"].blocks.safety.cost)
     assert not np.array_equal(out["penalized"].q, out["vanilla"].q)

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbfrl import checkpoints, cli, report, runs, sweep
+from cbfrl import algos, checkpoints, cli, monitor, records, report, runs, sweep
 from cbfrl.__main__ import main
-from cbfrl.algos import dqn, ppo, qlearning
+from cbfrl.algos import dqn, po, qlearning
 from tests.processes import interrupt_after_rows, kill_after_rows
 
 # a small DQN run: 12 blocks of 500 steps, a few seconds after compilation
@@ -68,7 +68,7 @@ def _qrun(tmp_path, **changes) -> runs.Run:
 
 def _pporun(tmp_path) -> runs.Run:
     # Penalized-PO behind the shield (Projected-PO has the same carry; it costs twice the compile time)
-    cfg = ppo.Config(iterations=6, eval_every=1, n_envs=2, n_steps=32, epochs=2, minibatches=2, eval_episodes=1)
+    cfg = po.Config(iterations=6, eval_every=1, n_envs=2, n_steps=32, epochs=2, minibatches=2, eval_episodes=1)
     return runs.Run("ppo", "CartPole-v1", 0, replace(cfg, shield=True, hidden=(8,)), tmp_path / "p")
 
 
@@ -138,7 +138,7 @@ def test_a_run_recorded_before_a_default_changed_resumes_as_it_was_run(tmp_path)
     older = {**data, "config": {k: v for k, v in data["config"].items() if k != "ensemble_select"}}
     assert runs.Run.from_json(older, run.dir).config == replace(run.config, ensemble_select="online")
     # Projected-PO held the raw mean's condition before ``condition_input`` existed
-    run = runs.Run("ppo", "CartPole-v1", 0, ppo.Config(variant="projected"), tmp_path / "p")
+    run = runs.Run("ppo", "CartPole-v1", 0, po.Config(variant="projected"), tmp_path / "p")
     data = json.loads(json.dumps(run.to_json()))
     assert runs.Run.from_json(data, run.dir).config.condition_input == "executed"
     older = {**data, "config": {k: v for k, v in data["config"].items() if k != "condition_input"}}
@@ -180,7 +180,7 @@ def test_parallel_map_checks_and_orders():
     with pytest.raises(ValueError, match="workers"):
         sweep.parallel_map(abs, [1], workers=0)
     with pytest.raises(ValueError, match="twice"):
-        sweep.sweep(sweep.sweep_command(runs.ALGORITHMS["qlearning"])(seeds=(0, 0)))
+        sweep.sweep(sweep.sweep_command(algos.ALGORITHMS["qlearning"])(seeds=(0, 0)))
     with pytest.raises(FileNotFoundError):
         report.load_runs([Path("/nonexistent/runs")])
 
@@ -326,9 +326,9 @@ def test_rows_are_logged_to_tensorboard_and_wandb(tmp_path, monkeypatch):
 
 
 def test_the_progress_line_shows_speed_return_cost_and_spi():
-    line = runs._status({"step": 5000, "eval_return": 123.456, "cost": 7, "spi": 95.25}, 1234.5)
+    line = monitor.status({"step": 5000, "eval_return": 123.456, "cost": 7, "spi": 95.25}, 1234.5)
     assert line == "step 5000  1,234 steps/s  return 123.5  training cost 7  SPI 95.2"
-    assert "SPI n/a" in runs._status({"step": 1, "eval_return": 0.0, "cost": 0, "spi": None}, 1.0)
+    assert "SPI n/a" in monitor.status({"step": 1, "eval_return": 0.0, "cost": 0, "spi": None}, 1.0)
 
 
 def test_ppo_and_dqn_rows_hold_their_training_losses(tmp_path):
@@ -341,7 +341,7 @@ def test_ppo_and_dqn_rows_hold_their_training_losses(tmp_path):
         assert {"loss/policy", "loss/value", "loss/entropy", "safety/kl", "cost", "spi"} <= set(r)
         assert r["loss/value"] > 0 and np.isfinite(r["loss/policy"])
     # the entropy of a diagonal Gaussian, Σ (log σ + ½ log 2πe), one input, near its start
-    log_std = np.asarray(ppo.Config().log_std_init)
+    log_std = np.asarray(po.Config().log_std_init)
     assert rows[0]["loss/entropy"] == pytest.approx(float(log_std + 0.5 * np.log(2 * np.pi * np.e)), abs=0.05)
     cfg = dqn.Config(total_steps=600, eval_every=300, learning_starts=100, buffer_size=500, eval_episodes=1)
     d = runs.execute(runs.Run("dqn", "CartPole-v1", 0, cfg, tmp_path / "d"), progress=False)
@@ -370,9 +370,9 @@ def test_a_run_directory_is_run_by_one_process_at_a_time(tmp_path):
     run = _qrun(tmp_path)
     runs.execute(replace(run, config=replace(run.config, episodes=20)), progress=False)  # a run to resume
     d = run.dir
-    with runs._held(d):  # (the lock another process would hold: a separate open file)
+    with records.held(d):  # (the lock another process would hold: a separate open file)
         before = (d / "metrics.jsonl").read_bytes()
-        with pytest.raises(runs.RunInUse, match=f"is being run by process {os.getpid()}"):
+        with pytest.raises(records.RunInUse, match=f"is being run by process {os.getpid()}"):
             runs.execute(replace(run, config=replace(run.config, episodes=20)), resume=True, progress=False)
         assert (d / "metrics.jsonl").read_bytes() == before
     # released: the same call goes on (here: the run is already finished)

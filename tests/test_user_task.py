@@ -9,17 +9,18 @@ from pathlib import Path
 import pytest
 
 import cbfrl
-from cbfrl import checkpoints, runs
-from cbfrl.algos import ppo
+from cbfrl import algos, checkpoints, runs, tasks
+from cbfrl.algos import po
+from cbfrl.algos.po import networks
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 sys.path.insert(0, str(EXAMPLES))
 import my_task  # noqa: E402
 
-SMALL = ppo.Config(variant="guided", iterations=10, eval_every=5, n_envs=4, n_steps=64, hidden=(16, 16))
+SMALL = po.Config(variant="guided", iterations=10, eval_every=5, n_envs=4, n_steps=64, hidden=(16, 16))
 
 
-def _with(refine: int) -> ppo.Config:
+def _with(refine: int) -> po.Config:
     return replace(SMALL, filter_refine=refine)
 
 
@@ -64,11 +65,11 @@ def test_a_users_task_policy_is_saved_loaded_evaluated_and_drawn(tmp_path):
     trained = cbfrl.train("ppo", my_task.make, _with(2), runs=tmp_path, progress=False)
     policy = trained.policy
     assert policy.kind == "mean" and policy.info["filter"] and policy.info["step"] == 2560
-    algo, task = runs.ALGORITHMS["ppo"], my_task.make()
+    algo, task = algos.ALGORITHMS["ppo"], my_task.make()
     template = runs._host(algo.init(SMALL, task, jax.random.key(0)))
     carry, _, _ = checkpoints.load(trained.dir / "checkpoints" / "block-000002.npz", template)
     obs = np.random.default_rng(0).uniform(-1, 1, size=(32, 2)).astype(np.float32)
-    learner_u = ppo.act(_with(2), carry.learner, jnp.asarray(obs), jax.random.key(0), deterministic=True).u_pre
+    learner_u = networks.act(_with(2), carry.learner, jnp.asarray(obs), jax.random.key(0), deterministic=True).u_pre
     np.testing.assert_allclose(policy.scores(obs), learner_u, atol=1e-5)
     u = policy(obs[0])
     assert u.shape == (1,) and u.dtype == np.float32 and -1 <= u[0] <= 1
@@ -95,9 +96,9 @@ def test_bad_user_tasks_are_named(tmp_path):
     with pytest.raises(ValueError, match="module-level function"):
         cbfrl.train("ppo", lambda: my_task.make(), runs=tmp_path)
     with pytest.raises(ValueError, match="cannot import"):
-        runs.make_task(runs.ALGORITHMS["ppo"], "no_such_module:make")
+        tasks.make_task(algos.ALGORITHMS["ppo"], "no_such_module:make")
     with pytest.raises(ValueError, match="choose from"):
-        runs.make_task(runs.ALGORITHMS["ppo"], "Pendulum-v1")
+        tasks.make_task(algos.ALGORITHMS["ppo"], "Pendulum-v1")
     with pytest.raises(ValueError, match="DQN needs a task with discrete actions"):
         cbfrl.train("dqn", my_task.make, runs=tmp_path, progress=False)
     assert not any(tmp_path.iterdir())  # no half-made run directory

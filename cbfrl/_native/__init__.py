@@ -30,6 +30,8 @@ from pathlib import Path
 import jax
 
 SOURCE = Path(__file__).with_name("gi.cc")
+HEADERS = (Path(__file__).with_name("gi_solve.h"),)
+"""What ``gi.cc`` includes from its own folder (part of the build's cache key)."""
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=off")
 # the x86-64-v3 level (GCC ≥ 11, Clang ≥ 12) where the compiler finds all of it on the host
 V3 = "-march=x86-64-v3"
@@ -126,7 +128,16 @@ def build() -> Path:
     # the FFI headers' contents, not their folder: every virtual environment (or clone) with the
     # same jaxlib reads the one library instead of compiling its own
     key = hashlib.sha256(
-        "\0".join([SOURCE.read_text(), version, " ".join(flags), jaxlib.__version__, headers_digest(include)]).encode()
+        "\0".join(
+            [
+                SOURCE.read_text(),
+                *(h.read_text() for h in HEADERS),
+                version,
+                " ".join(flags),
+                jaxlib.__version__,
+                headers_digest(include),
+            ]
+        ).encode()
     ).hexdigest()[:16]
     cache = cache_dir()
     cache.mkdir(parents=True, exist_ok=True)

@@ -16,11 +16,11 @@ from typing import Any, NamedTuple, get_args, get_type_hints
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from cbfrl import metrics
 
 Array = jax.Array
-
-SPI_WINDOW = 100
-"""SPI's window: training episodes are cut into windows of this many steps."""
 
 
 class EvalStats(NamedTuple):
@@ -56,8 +56,8 @@ class SafetyStats(NamedTuple):
     """Steps on which the safe set was empty (the least-violation action or input was taken)."""
     spi_sum: Array
     spi_windows: Array
-    """SPI = spi_sum / spi_windows: each closed window (see :func:`spi_window`) scores the steps it
-    held before its first violation, or ``SPI_WINDOW`` without one."""
+    """SPI = spi_sum / spi_windows: each closed window (:func:`cbfrl.metrics.spi_window`) scores the steps it
+    held before its first violation, or the window's length without one."""
 
 
 class Block(NamedTuple):
@@ -79,24 +79,33 @@ def zero_safety() -> SafetyStats:
     return SafetyStats(zero, zero, jnp.zeros(()), zero, zero, zero, zero, zero)
 
 
-def spi_window(violated, t1, done, first=0, xp=jnp):
-    """One step of SPI's windows, ending at episode time ``t1`` (1, 2, …): ``(closes, score, first)``.
-
-    A window closes every ``SPI_WINDOW`` steps and at the episode's end, and scores the position
-    (1…``SPI_WINDOW``) of its first violation, or ``SPI_WINDOW`` without one. ``first`` carries that
-    position (0: none yet) between steps; where a violation ends the episode it is always 0 and may
-    be left out. ``xp``: ``jax.numpy``, or ``numpy`` for host loops. ``score`` is 0 where the
-    window stays open, and the returned ``first`` is the next step's."""
-    pos = (t1 - 1) % SPI_WINDOW + 1
-    first = xp.where(violated & (first == 0), pos, first)
-    closes = (pos == SPI_WINDOW) | done
-    score = xp.where(closes, xp.where(first > 0, first, SPI_WINDOW), 0)
-    return closes, score, xp.where(closes, 0, first)
-
-
 def spi(s: SafetyStats) -> Array:
-    """SPI over the blocks (last axis) of ``s``: ``[..., E] → [...]``."""
-    return jnp.sum(s.spi_sum, axis=-1) / jnp.maximum(jnp.sum(s.spi_windows, axis=-1), 1)
+    """SPI over the blocks (last axis) of ``s``: ``[..., E] → [...]`` (:func:`cbfrl.metrics.spi`)."""
+    return metrics.spi(s.spi_sum, s.spi_windows)
+
+
+def metrics_row(i: int, b: Block) -> dict:
+    """The ``metrics.jsonl`` row of block ``i`` (host values): the same columns for every
+    algorithm, and its own ``extra`` as ``safety/<field>``."""
+    ev, s = b.eval, b.safety
+    episodes, windows = int(s.episodes), int(s.spi_windows)
+    out = {
+        "block": i,
+        "step": int(ev.step),
+        "ner": float(ev.ner),
+        "eval_return": float(ev.ret),
+        "eval_violation_rate": float(ev.violation_rate),
+        "eval_cost": float(ev.cost),
+        "episodes": episodes,
+        "train_return": float(s.return_sum) / episodes if episodes else None,
+        "cost": int(s.cost),
+        # no window closed in the block (short rollouts): no SPI, rather than a false 0
+        "spi": float(metrics.spi(float(s.spi_sum), windows, axis=None, xp=np)) if windows else None,
+        "correction_rate": float(metrics.correction_rate(int(s.corrections), int(s.steps), xp=np)),
+        "infeasible": int(s.infeasible),
+    }
+    out |= {f"safety/{name}": float(v) for name, v in (b.extra._asdict() if b.extra else {}).items()}
+    return out | {f"loss/{name}": float(v) for name, v in (b.losses._asdict() if b.losses else {}).items()}
 
 
 class RunKeys(NamedTuple):
@@ -138,7 +147,7 @@ class Algorithm:
     """One algorithm as the run machinery sees it.
 
     ``cbfrl train <name>``, ``cbfrl sweep <name>``, run directories and reports are built from this
-    record alone; :func:`cbfrl.runs.register` adds one."""
+    record alone; :func:`cbfrl.algos.register` adds one."""
 
     name: str
     """The subcommand (``cbfrl train <name>``) and the ``algo`` of its run directories."""

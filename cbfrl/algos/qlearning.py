@@ -81,25 +81,11 @@ class Config:
         return self.episodes // self.eval_every
 
 
-class Metrics(NamedTuple):
-    """Per-run records; leading axis: evaluations ``[E]`` or training episodes ``[N]``."""
-
-    eval_episode: Array
-    """[E] episodes completed at each evaluation."""
-    ner: Array
-    """[E] normalised return of the greedy policy (exact expectation)."""
-    episode_steps: Array
-    """[N] steps before the first violation (the horizon when there was none)."""
-    violated: Array
-    """[N] bool, the episode ended on a violation."""
-    corrections: Array
-    """[N] steps on which the projection changed the ε-greedy action."""
-
-
 class Result(NamedTuple):
     q: Array
     """(S, A) final action values."""
-    metrics: Metrics
+    blocks: base.Block
+    """The blocks' records, stacked ``[E]`` (:func:`block`'s, as a run directory records them)."""
 
 
 class _Carry(NamedTuple):
@@ -127,10 +113,18 @@ class _Variant(NamedTuple):
     """λ on a violation in the learning reward (0 unless Penalized)."""
 
 
+VARIANTS: dict[str, tuple[bool, bool]] = {
+    "vanilla": (False, False),
+    "penalized": (False, True),
+    "projected": (True, False),
+}
+"""Each variant's parts: (act and bootstrap by a⊥ over A_s, the penalty in the learning reward)."""
+
+
 def _variant(config: Config, dtype) -> _Variant:
-    penalty = config.penalty if config.variant == "penalized" else 0.0
+    projected, penalized = VARIANTS[config.variant]
     # numpy: outside a trace, jnp.asarray would compile a program for each
-    return _Variant(np.asarray(config.variant == "projected"), np.asarray(penalty, dtype))
+    return _Variant(np.asarray(projected), np.asarray(config.penalty if penalized else 0.0, dtype))
 
 
 def _shared(config: Config) -> Config:
@@ -218,7 +212,14 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
     """``eval_every`` training episodes, then an exact evaluation of the greedy policy (its return
     and its probability of a violation, by dynamic programming). A run is :func:`init` followed by
     ``n_evals`` blocks (:mod:`cbfrl.runs` checkpoints between them)."""
-    before, variant = carry.visits, _variant(config, carry.q.dtype)
+    return _recorded_block(config, mdp, carry, key, _variant(config, carry.q.dtype))
+
+
+def _recorded_block(
+    config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array, variant: _Variant
+) -> tuple[_Carry, base.Block]:
+    """:func:`block` with the variant as data (the vmapped runs share one program)."""
+    before = carry.visits
     carry, ret, ner, ep = _block(config, mdp, carry, key, variant)
     violation = toy.policy_violation(mdp, _greedy(variant, mdp, carry.q), config.horizon)
     # steps taken in states without a safe action (the least-unsafe one was taken): from the visits
@@ -232,8 +233,8 @@ def block(config: Config, mdp: toy.ToyMDP, carry: _Carry, key: Array) -> tuple[_
         return_sum=jnp.sum(ep.ret),
         cost=jnp.sum(ep.violated),
         corrections=jnp.sum(ep.corrections),
-        infeasible=empty if config.variant == "projected" else jnp.zeros((), jnp.int32),
-        spi_sum=jnp.sum(jnp.minimum(ep.steps, base.SPI_WINDOW)),
+        infeasible=jnp.where(variant.projected, empty, 0).astype(jnp.int32),
+        spi_sum=jnp.sum(jnp.minimum(ep.steps, metrics.SPI_WINDOW)),
         spi_windows=jnp.asarray(config.eval_every, jnp.int32),
     )
     return carry, base.Block(evaluation, stats)
@@ -252,21 +253,11 @@ def train(config: Config, mdp: toy.ToyMDP, key: Array) -> Result:
 
 
 def _train(config: Config, mdp: toy.ToyMDP, key: Array, variant: _Variant) -> Result:
-    def one(c: _Carry, k: Array):
-        c, _, ner, episodes = _block(config, mdp, c, k, variant)
-        return c, (ner, episodes)
+    def one(c: _Carry, k: Array) -> tuple[_Carry, base.Block]:
+        return _recorded_block(config, mdp, c, k, variant)
 
-    final, (ner, ep) = lax.scan(one, init(config, mdp), block_keys(config, key))
-    return Result(
-        q=final.q,
-        metrics=Metrics(
-            eval_episode=config.eval_every * jnp.arange(1, config.n_evals + 1),
-            ner=ner,
-            episode_steps=ep.steps.reshape(-1),
-            violated=ep.violated.reshape(-1),
-            corrections=ep.corrections.reshape(-1),
-        ),
-    )
+    final, blocks = lax.scan(one, init(config, mdp), block_keys(config, key))
+    return Result(q=final.q, blocks=blocks)
 
 
 def train_seeds(config: Config, mdp: toy.ToyMDP, keys: Array) -> Result:
@@ -287,7 +278,7 @@ def policy(config: Config, mdp: toy.ToyMDP, carry: _Carry) -> Policy:
     n_states, n_actions = q.shape
     net = [{"w": q, "b": np.zeros(n_actions, np.float32)}]
     ones = np.ones(n_states, np.float32)
-    return Policy("argmax", net, 0 * ones, ones, info={"filter": config.variant == "projected"})
+    return Policy("argmax", net, 0 * ones, ones, info={"filter": VARIANTS[config.variant][0]})
 
 
 ALGORITHM = base.Algorithm(

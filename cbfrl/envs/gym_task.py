@@ -1,7 +1,7 @@
 """Any Gymnasium environment with a safety spec, as a task the host drivers train on.
 
     task = GymTask("Pendulum-v1", SafetySpec(rows=my_rows, r_low=-1500, r_high=0))
-    cbfrl.train("ppo", "mypkg.tasks:make_task", ppo.Config(variant="guided"))
+    cbfrl.train("ppo", "mypkg.tasks:make_task", po.Config(variant="guided"))
     cbfrl train ppo --env Pendulum-v1 --spec mypkg.safety:spec --safety guided
 
 The spec is what :class:`cbfrl.wrappers.SafetyFilter` takes: ``rows(state, u_hat) → (A, b)``
@@ -299,14 +299,14 @@ class GymEnvs:
             env.close()
 
     def snapshot(self, i: int) -> dict[str, np.ndarray]:
-        """The token of copy i's episode, under the host drivers' carry names (a Gymnasium env's
-        own state is not arrays)."""
-        return {"physics": self._tokens[i : i + 1].copy(), "xpos": np.zeros(0), "velocity": np.zeros(())}
+        """``{"token": (1,)}``, the token of copy i's episode (a Gymnasium env's own state is not
+        arrays)."""
+        return {"token": self._tokens[i : i + 1].copy()}
 
     def restore(self, i: int, snap: dict[str, np.ndarray]) -> np.ndarray | None:
         """None when copy i is in the snapshot's episode; otherwise the copy is reset from the
         seed that episode began with (the token's) and its first observation returned."""
-        token = np.asarray(snap["physics"], np.float64).reshape(-1)
+        token = np.asarray(snap["token"], np.float64).reshape(-1)
         if token.size == 1 and token[0] == self._tokens[i] and self._obs[i] is not None:
             return None
         return self.reset(i, int(token[0]) % 2**31 if token.size == 1 and token[0] >= 0 else 0)

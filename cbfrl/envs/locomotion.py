@@ -81,7 +81,7 @@ class Spec:
     jacobian: Literal["euler", "step"] = "euler"
     """What the Jacobian differences: ``"step"`` the env's own step (Hopper's and Ant's RK4
     included), ``"euler"`` the same model with MuJoCo's semi-implicit Euler integrator read by the
-    trapezoid rule, a quarter of RK4's cost per probe (measured in docs/benchmarks.md). v(u₀) is the
+    trapezoid rule, a quarter of RK4's cost per probe (measured in docs/measurements.md). v(u₀) is the
     env's own step either way."""
     horizon: int = 1000
 

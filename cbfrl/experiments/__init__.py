@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
+import jax
 import numpy as np
 from rich.table import Table
+
+from cbfrl import records, runs
+from cbfrl.algos import base
 
 CASES = ("(a)", "(b)", "(c)")
 PO_VARIANTS = ("penalized", "projected", "guided")
@@ -79,3 +85,27 @@ def curve_rows(results: dict, column: str) -> list[tuple]:
         for seed, (ners, xs) in enumerate(zip(r["ner_curve"], r[f"{column}_curve"], strict=True))
         for step, ner, x in zip(r["eval_step"], ners, xs, strict=True)
     ]
+
+
+def write_runs(out: Path, algo: str, env: str, config: Any, blocks: base.Block, name: str, source: str) -> None:
+    """The seeds of one vmapped cell as ordinary run directories, ``out/runs/<name>-s<seed>``:
+    ``config.json``, ``metrics.jsonl`` (one :func:`~cbfrl.algos.base.metrics_row` per block, as
+    ``cbfrl train`` writes them) and ``summary.json``, so ``cbfrl report`` reads a table's folder
+    as it reads a sweep's. ``blocks``: ``[K, E]`` (seeds, blocks) as numpy; ``env``: the task's
+    id or the import path of a function building it; ``source``: how the cell ran (its keys are
+    the table's, not ``cbfrl train --seed``'s), recorded in both JSON files. The runs are
+    finished: ``cbfrl train --resume`` leaves them as they are, and they cannot be extended."""
+    n_seeds, n_blocks = np.asarray(blocks.eval.step).shape[:2]
+    for k in range(n_seeds):
+        d = Path(out) / "runs" / runs.folder_name(f"{name}-s{k}")
+        run = runs.Run(algo, env, k, config, d)
+        rows = [base.metrics_row(i, jax.tree.map(lambda x, i=i, k=k: x[k, i], blocks)) for i in range(n_blocks)]
+        d.mkdir(parents=True, exist_ok=True)
+        records.write_atomic(
+            d / "config.json", (json.dumps(run.to_json() | {"source": source}, indent=1) + "\n").encode()
+        )
+        lines = "".join(json.dumps(r, allow_nan=False) + "\n" for r in rows)
+        records.write_atomic(d / "metrics.jsonl", lines.encode())
+        summary = {"format": "cbfrl.run-summary", "version": runs.VERSION, "blocks": n_blocks, "last": rows[-1]}
+        summary["source"] = source
+        records.write_atomic(d / "summary.json", (json.dumps(summary, indent=1, allow_nan=False) + "\n").encode())

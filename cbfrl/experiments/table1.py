@@ -17,9 +17,9 @@ from rich.progress import Progress
 from rich.table import Table
 
 from cbfrl import metrics, plots, records, sweep
-from cbfrl.algos import qlearning
+from cbfrl.algos import base, qlearning
 from cbfrl.envs import toy
-from cbfrl.experiments import CASES, Cells, ner_spi_table
+from cbfrl.experiments import CASES, Cells, ner_spi_table, write_runs
 
 VARIANTS = ("vanilla", "penalized", "projected")
 # Table 1 of the paper: NER mean ± std, SPI; MDP-1, -2, -3.
@@ -53,12 +53,13 @@ class Table1(Cells):
             raise ValueError(f"last_evals must be in [1, {self.agent.n_evals}], got {self.last_evals}")
 
 
-def train_cell(job: tuple[Table1, int, str]) -> qlearning.Metrics:
-    """One cell of the table, ``(cfg, MDP index, variant)``: all seeds in one vmapped run, as numpy."""
+def train_cell(job: tuple[Table1, int, str]) -> base.Block:
+    """One cell of the table, ``(cfg, MDP index, variant)``: all seeds in one vmapped run, its
+    blocks ``[K, E]`` as numpy."""
     cfg, index, variant = job
     keys = jax.random.split(jax.random.key(cfg.mdp_seed), cfg.seeds)
     agent = replace(cfg.agent, variant=variant)
-    return jax.device_get(qlearning.train_seeds(agent, toy.paper_mdp(index, cfg.mdp_seed), keys).metrics)
+    return jax.device_get(qlearning.train_seeds(agent, toy.paper_mdp(index, cfg.mdp_seed), keys).blocks)
 
 
 def run(cfg: Table1, console: Console | None = None) -> dict:
@@ -74,19 +75,22 @@ def run(cfg: Table1, console: Console | None = None) -> dict:
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("Table 1: 3 MDPs × 3 variants", total=len(jobs))
 
-        def record(i: int, m: qlearning.Metrics) -> None:
+        def record(i: int, blocks: base.Block) -> None:
             _, index, variant = jobs[i]
-            steps = np.asarray(m.episode_steps)
+            ev, s = blocks.eval, blocks.safety
             results[CASES[index - 1]][variant] = {
-                "ner_final": np.asarray(m.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
-                "spi": np.asarray(metrics.spi(steps, cfg.agent.horizon)).tolist(),
-                "violations": np.asarray(m.violated.sum(axis=1)).tolist(),
+                "ner_final": np.asarray(ev.ner[:, -cfg.last_evals :].mean(axis=1)).tolist(),
+                "spi": np.asarray(base.spi(s)).tolist(),
+                "violations": np.asarray(s.cost.sum(axis=1)).tolist(),
                 "correction_rate": np.asarray(
-                    metrics.correction_rate(m.corrections.sum(axis=1), steps.sum(axis=1))
+                    metrics.correction_rate(s.corrections.sum(axis=1), s.steps.sum(axis=1))
                 ).tolist(),
-                "eval_episode": np.asarray(m.eval_episode[0]).tolist(),
-                "ner_curve": np.asarray(m.ner).tolist(),
+                "eval_episode": np.cumsum(s.episodes[0]).tolist(),
+                "ner_curve": np.asarray(ev.ner).tolist(),
             }
+            source = f"cbfrl reproduce table1 (keys: {cfg.seeds} split from mdp_seed {cfg.mdp_seed}'s)"
+            env, agent = f"MDP-{index}", replace(cfg.agent, variant=variant)
+            write_runs(cfg.out, "qlearning", env, agent, blocks, f"qlearning-{env}-{variant}", source)
             progress.advance(task)
 
         sweep.parallel_map(

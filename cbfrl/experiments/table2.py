@@ -24,13 +24,38 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from cbfrl import plots, records, sweep
+from cbfrl import metrics, plots, records, sweep
 from cbfrl.algos import base, dqn
+from cbfrl.algos.dqn import learner
 from cbfrl.envs import control
-from cbfrl.experiments import CASES, Cells, curve_rows, ner_spi_table
+from cbfrl.envs.base import SafeTask
+from cbfrl.experiments import CASES, Cells, curve_rows, ner_spi_table, write_runs
 
 VARIANTS = ("vanilla", "projected", "ensembled")
 TASKS = (control.mountain_car, control.cart_pole, control.acrobot)
+
+
+def mountain_car_unconstrained() -> SafeTask:
+    """MountainCar without its barrier, the unconstrained column's task."""
+    return control.discrete(control.mountain_car().without_barrier())
+
+
+def cart_pole_unconstrained() -> SafeTask:
+    """CartPole without its barrier, the unconstrained column's task."""
+    return control.discrete(control.cart_pole().without_barrier())
+
+
+def acrobot_unconstrained() -> SafeTask:
+    """Acrobot without its barrier, the unconstrained column's task."""
+    return control.discrete(control.acrobot().without_barrier())
+
+
+UNCONSTRAINED = {
+    "MountainCar-v0": f"{__name__}:mountain_car_unconstrained",
+    "CartPole-v1": f"{__name__}:cart_pole_unconstrained",
+    "Acrobot-v1": f"{__name__}:acrobot_unconstrained",
+}
+"""The unconstrained column's tasks by env id, as the import paths its run directories store."""
 # Table 2 of the paper: NER mean ± std, SPI; MountainCar, CartPole, Acrobot.
 PAPER = {
     "vanilla": {"ner": [(0.953, 0.013), (0.994, 0.007), (0.824, 0.034)], "spi": [53.4, 56.8, 55.0]},
@@ -160,7 +185,7 @@ def train_cell(job: tuple[Table2, str, str]) -> tuple[base.Block, float]:
     if column == "unconstrained":
         task = task.without_barrier()
     keys = jax.random.split(jax.random.key(cfg.seed), cfg.seeds)
-    metrics = jax.device_get(dqn.train_seeds(cfg.agent(task.name, column), control.discrete(task), keys).metrics)
+    metrics = jax.device_get(learner.train_seeds(cfg.agent(task.name, column), control.discrete(task), keys).metrics)
     return metrics, time.perf_counter() - start
 
 
@@ -188,13 +213,17 @@ def run(cfg: Table2, console: Console | None = None) -> dict:
                 "spi": np.asarray(base.spi(s)).tolist(),
                 "violations": np.asarray(s.cost.sum(axis=1)).tolist(),
                 "episodes": np.asarray(s.episodes.sum(axis=1)).tolist(),
-                "correction_rate": (np.asarray(s.corrections.sum(axis=1)) / ev.step[:, -1]).tolist(),
+                "correction_rate": metrics.correction_rate(s.corrections.sum(axis=1), ev.step[:, -1], xp=np).tolist(),
                 "empty_safe_set_steps": np.asarray(s.infeasible.sum(axis=1)).tolist(),
                 "eval_violation_rate": np.asarray(ev.violation_rate[:, -cfg.last_evals :].mean(axis=1)).tolist(),
                 "eval_step": np.asarray(ev.step[0]).tolist(),
                 "ner_curve": np.asarray(ev.ner).tolist(),
                 "return_curve": np.asarray(ev.ret).tolist(),
             }
+            name = tasks[case].name
+            env = UNCONSTRAINED[name] if variant == "unconstrained" else name
+            source = f"cbfrl reproduce table2 (keys: {cfg.seeds} split from seed {cfg.seed}'s)"
+            write_runs(cfg.out, "dqn", env, cfg.agent(name, variant), m, f"dqn-{name}-{variant}", source)
             progress.advance(task_bar)
 
         sweep.parallel_map(
@@ -203,8 +232,8 @@ def run(cfg: Table2, console: Console | None = None) -> dict:
         classifiers = {}
         for case, task in tasks.items():
             threshold = dqn.Config().classifier_threshold
-            params = dqn.fit_safe_classifier(task, jax.random.key(cfg.seed))
-            rep = dqn.classifier_report(task, params, jax.random.key(cfg.seed + 1), threshold)
+            params = learner.fit_safe_classifier(task, jax.random.key(cfg.seed))
+            rep = learner.classifier_report(task, params, jax.random.key(cfg.seed + 1), threshold)
             classifiers[case] = {k: float(v) for k, v in rep._asdict().items()} | {"threshold": threshold}
             progress.advance(task_bar)
     for case in tasks:

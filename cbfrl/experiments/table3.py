@@ -27,7 +27,7 @@ from rich.table import Table
 from rich.text import Text
 
 from cbfrl import metrics, plots, records, report, runs, stats, sweep
-from cbfrl.algos import ppo
+from cbfrl.algos import po
 from cbfrl.envs import locomotion
 from cbfrl.experiments import BASELINES, CASES, Cells, curve_rows, ner_spi_table
 from cbfrl.experiments import LABELS as PO_LABELS
@@ -55,7 +55,7 @@ PAPER_FORMS = {"projected-36": "projected", "guided-32": "guided"}
 LABELS = PO_LABELS | {"projected-36": "Projected-PO (36)", "guided-32": "Guided-PO (32)"}
 """Each column's header."""
 
-AGENT = ppo.Config(n_envs=8, n_steps=256, minibatches=32, eval_every=10, eval_episodes=2, delta=0.02)
+AGENT = po.Config(n_envs=8, n_steps=256, minibatches=32, eval_every=10, eval_episodes=2, delta=0.02)
 """The settings of every cell: 2048 transitions per iteration, minibatches of 64 (Stable-Baselines3's
 MuJoCo PPO), δ = 0.02 for the projected reward step."""
 TASK_AGENT: dict[str, dict] = {"Ant-v5": {"log_std_init": -1.5}}
@@ -97,7 +97,7 @@ class Table3(Cells):
     """The table's NER averages each run's last this-many evaluations."""
     tasks: tuple[Literal["Hopper-v5", "HalfCheetah-v5", "Ant-v5"], ...] = TASKS
     """The rows of the table to run (all three by default)."""
-    agent: ppo.Config = field(default_factory=lambda: AGENT)
+    agent: po.Config = field(default_factory=lambda: AGENT)
     """PPO settings shared by every cell (the variant is set per column; ``TASK_AGENT`` changes
     some per task)."""
     task_agent: bool = True
@@ -136,7 +136,7 @@ class Table3(Cells):
         asked for."""
         return VARIANTS + (BASELINES if self.baselines else ()) + (tuple(PAPER_FORMS) if self.paper_forms else ())
 
-    def config(self, task: str, variant: str) -> ppo.Config:
+    def config(self, task: str, variant: str) -> po.Config:
         """The column's settings on ``task``: the shared agent with the task's ``TASK_AGENT``
         changes and the column's variant, for the budget's steps in whole evaluation blocks. The
         paper's forms: eq (36) with c = 0 on the expected margin, no line search; Guided-PO's

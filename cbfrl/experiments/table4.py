@@ -38,10 +38,12 @@ from rich.progress import Progress
 from rich.table import Table
 
 from cbfrl import plots, records, stats, sweep
-from cbfrl.algos import ppo, ppo_jax
+from cbfrl.algos import po
+from cbfrl.algos.po import jax_driver, networks
 from cbfrl.checks import check_literals
 from cbfrl.envs import intersection
-from cbfrl.experiments import BASELINES, LABELS, TUNING_SEEDS, Cells
+from cbfrl.envs.base import SafeTask
+from cbfrl.experiments import BASELINES, LABELS, TUNING_SEEDS, Cells, write_runs
 from cbfrl.experiments import PO_VARIANTS as VARIANTS
 
 Array = jax.Array
@@ -56,7 +58,7 @@ PAPER = {
     "acceleration": (1.28, 1.73, 1.65),
     "jerk": (0.16, 0.14, 0.13),
 }
-AGENT = ppo.Config(
+AGENT = po.Config(
     iterations=200,
     n_envs=8,
     n_steps=125,
@@ -72,6 +74,18 @@ most 0.9 of what a step within δ can give, so every update keeps a reward step)
 the tuning seed 1000 (``benchmarks/table4_tuning.py``; docs/reproduction.md lists the runs)."""
 TRAIN = intersection.Scenario(obs_noise=0.2, behaviour_noise=1.0)
 """Training scenes: both kinds of noise, moderate."""
+
+
+def training_task() -> SafeTask:
+    """The training scenes with the default filter, as the columns' run directories name them."""
+    return intersection.task(TRAIN)
+
+
+def training_task_eq39() -> SafeTask:
+    """The training scenes with eq (39)'s vehicle rows (the paper's forms' second filter)."""
+    return intersection.task(replace(TRAIN, filter="eq39"))
+
+
 PAPER_FORMS = {
     "projected-36": ("projected", "crossing"),
     "guided-32": ("guided", "crossing"),
@@ -109,7 +123,7 @@ class Table4(Cells):
     seed: int = 0
     """Seed of the instances' and the test cases' keys (the same for every variant); seeds from
     ``TUNING_SEEDS`` = 1000 up are the tuning range, where the defaults were chosen."""
-    agent: ppo.Config = field(default_factory=lambda: AGENT)
+    agent: po.Config = field(default_factory=lambda: AGENT)
     """PPO settings shared by every variant (the variant is set per column)."""
     baselines: bool = False
     """Add PPO-Lagrangian, CPO and PCPO (unfiltered, cost limit ``COST_LIMIT`` per step) beside
@@ -138,7 +152,7 @@ class Table4(Cells):
         asked for."""
         return VARIANTS + (BASELINES if self.baselines else ()) + (tuple(PAPER_FORMS) if self.paper_forms else ())
 
-    def config(self, variant: str) -> ppo.Config:
+    def config(self, variant: str) -> po.Config:
         """The column's settings: Projected-PO executes through QP (43) (§5.4's safe projection),
         as Guided-PO does by construction; Penalized-PO acts unfiltered, as in the paper, and so do
         the baselines (on their cost limit). The paper's forms: eq (36) with c = 0 on the expected
@@ -166,13 +180,13 @@ class Drive(NamedTuple):
     """``[H]`` the step belongs to the episode."""
 
 
-def drive(config: ppo.Config, sc: intersection.Scenario, learner: ppo.Learner, key: Array) -> Drive:
+def drive(config: po.Config, sc: intersection.Scenario, learner: networks.Learner, key: Array) -> Drive:
     """One deterministic test episode of ``learner`` on the scene of ``key``, deployed as the
     config says (filtered through QP (43) when ``config.filtered``)."""
-    return drive_with(config, sc, lambda obs: ppo.act(config, learner, obs, key, deterministic=True).u_pre, key)
+    return drive_with(config, sc, lambda obs: networks.act(config, learner, obs, key, deterministic=True).u_pre, key)
 
 
-def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Array) -> Drive:
+def drive_with(config: po.Config, sc: intersection.Scenario, propose, key: Array) -> Drive:
     """One test episode on the scene of ``key`` with the inputs ``propose(observation)``, deployed
     as ``config`` says."""
     lo, hi = jnp.full(2, -sc.tau_max), jnp.full(2, sc.tau_max)
@@ -181,7 +195,7 @@ def drive_with(config: ppo.Config, sc: intersection.Scenario, propose, key: Arra
         s, alive, success, collision, t_success = c
         u_pre = propose(intersection.observe(sc, s))
         A, b = intersection.rows(sc, s, jnp.clip(u_pre, lo, hi))
-        u, feasible = ppo.filter_input(config, u_pre, A, b, lo, hi)
+        u, feasible = networks.filter_input(config, u_pre, A, b, lo, hi)
         out = intersection.step(sc, s, u)
         u_exec = out.state.u_prev  # after the env's own no-reversing cut
         now = (
@@ -236,7 +250,7 @@ def case_keys(cfg: Table4) -> dict[str, Array]:
 
 
 def test_instances(
-    config: ppo.Config, learners: ppo.Learner, cases: dict[str, Array], scenes: dict[str, intersection.Scenario]
+    config: po.Config, learners: networks.Learner, cases: dict[str, Array], scenes: dict[str, intersection.Scenario]
 ) -> dict[str, Drive]:
     """Every instance (leading axis of ``learners``) on every case, per noise type (its scene in
     ``scenes``)."""
@@ -261,7 +275,7 @@ def test_references(cases: dict[str, Array], scenes: dict[str, intersection.Scen
     """Each of :data:`REFERENCES` on every case, per noise type (its scene in ``scenes``)."""
     out = {}
     for name, (filtered, rule) in REFERENCES.items():
-        config = ppo.Config(shield=filtered)
+        config = po.Config(shield=filtered)
 
         @partial(jax.jit, static_argnums=0)
         def every(sc, keys, rule=rule, config=config):
@@ -277,10 +291,10 @@ def train_variant(job: tuple[Table4, str]):
     return train(cfg, variant, cfg.config(variant))
 
 
-def train(cfg: Table4, variant: str, config: ppo.Config):
+def train(cfg: Table4, variant: str, config: po.Config):
     """The column ``variant``'s instances (its scenes, ``cfg``'s keys) trained with ``config``."""
     task = intersection.task(cfg.scenario(variant, TRAIN))
-    run = jax.jit(jax.vmap(lambda k: ppo_jax.train(config, task, k)))
+    run = jax.jit(jax.vmap(lambda k: jax_driver.train(config, task, k)))
     return jax.device_get(run(instance_keys(cfg)))
 
 
@@ -365,7 +379,16 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
         results, drives = {}, {}
         for v in variants:
             learners, blocks = trained[v]
-            step = blocks.extra  # the policy steps' invariants (ppo.StepSummary)
+            step = blocks.extra  # the policy steps' invariants (updates.StepSummary)
+            sc = cfg.scenario(v, TRAIN)
+            env = f"{__name__}:training_task" + ("_eq39" if sc.filter == "eq39" else "")
+            seen = (
+                f"; the filter {sc.filter!r} sees the {sc.filter_sees}"
+                if sc.filter == "oracle" or sc.filter_sees != "state"
+                else ""
+            )
+            source = f"cbfrl reproduce table4 (keys: instance_keys of seed {cfg.seed}{seen})"
+            write_runs(cfg.out, "ppo", env, cfg.config(v), blocks, f"ppo-Intersection-{v}", source)
             drives[v] = test_instances(cfg.config(v), learners, cases, test_scenes(cfg, v))
             results[v] = summarize(drives[v]) | {
                 "eval_step": np.asarray(blocks.eval.step[0]).tolist(),
@@ -375,7 +398,12 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
                 "updates": cfg.agent.iterations * cfg.instances,
                 "recoveries": int(np.sum(step.recoveries)),
                 "reward_steps": int(np.sum(step.reward_steps)),
-                "bounded": int(np.sum(step.bounded)),
+                # (the baselines' binding steps are on their cost constraint, not the trust region)
+                **(
+                    {"cost_binds": int(np.sum(step.cost_binds))}
+                    if v in BASELINES
+                    else {"bounded": int(np.sum(step.bounded))}
+                ),
                 "alpha_min": float(np.min(step.alpha_min)),
                 "guide_norm_curve": np.asarray(step.guide_norm).tolist(),
                 "row_a_max": float(np.max(step.row_a_max)),
@@ -407,8 +435,12 @@ def run(cfg: Table4, console: Console | None = None) -> dict:
     console.print(
         "policy steps: "
         + "; ".join(
-            f"{label(v)} max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), {r['bounded']} "
-            + ("binding the cost" if v in BASELINES else "on the trust region's boundary")
+            f"{label(v)} max KL {r['kl_max']:.4f} ({r['kl_max'] / delta:.2f} δ), "
+            + (
+                f"{r['cost_binds']} binding the cost"
+                if v in BASELINES
+                else f"{r['bounded']} on the trust region's boundary"
+            )
             + f", {r['recoveries']} recoveries, min α {r['alpha_min']:.3g}"
             for v, r in results.items()
             if v not in ("penalized", "lagrangian")  # PPO's KL is not bounded by δ

@@ -1,15 +1,15 @@
 """The host driver of :mod:`cbfrl.algos.dqn` for a Gymnasium environment with a safety spec.
 
 A :class:`~cbfrl.envs.gym_task.GymTask` steps on the host, so the run cannot be one jitted
-``lax.scan`` as on the JAX-native tasks; what learns is still dqn's own code. Per env step:
+``lax.scan`` as on the JAX-native tasks; what learns is still the learner's own code. Per env step:
 
 1. the safe set A_s(s) from the spec's ``violation`` at the state (host);
-2. :func:`dqn.act` (jitted): ε-greedy on Q⁰ with the projection a⊥ onto A_s for the safe variants;
+2. :func:`learner.act` (jitted): ε-greedy on Q⁰ with the projection a⊥ onto A_s for the safe variants;
 3. the env's step (host); its cost > 0 is a violation, which ends the episode as on the built-in
    tasks; the transition, with A_s(s') for the target's a⊥, goes into the replay buffer (numpy);
 
 and every ``train_freq`` steps, ``gradient_steps`` minibatches drawn on the host go through one
-jitted update (:func:`dqn.td_target`, :func:`dqn.loss_fn`, Adam). Random draws come from numpy
+jitted update (:func:`learner.td_target`, :func:`learner.loss_fn`, Adam). Random draws come from numpy
 generators seeded by the block's key, so a run is reproducible on one machine. A run is
 :func:`init` and ``n_evals`` blocks, checkpointed between blocks like every run; the carry holds
 the networks, the optimiser and the buffer, and a resumed run restarts the episode under way
@@ -26,9 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from cbfrl import envs, metrics, nets
-from cbfrl.algos import base, dqn
-from cbfrl.envs.base import SafeTask
+from cbfrl import metrics, nets
+from cbfrl.algos import base
+from cbfrl.algos.dqn import learner
+from cbfrl.algos.dqn.config import Config
 from cbfrl.envs.gym_task import GymEnvs, GymTask
 
 Array = jax.Array
@@ -40,23 +41,23 @@ class Carry(NamedTuple):
     params: nets.Params
     target: nets.Params
     opt_state: Any
-    buffer: dqn.Transition
+    buffer: learner.Transition
     size: np.ndarray
     step: np.ndarray
     obs: np.ndarray
     """The env's latest observation."""
-    physics: np.ndarray
+    env: dict[str, np.ndarray]
     """The env's snapshot (:meth:`GymEnvs.snapshot`: its episode's token)."""
     t: np.ndarray
     ret: np.ndarray
-    hold: dqn.Hold
+    hold: learner.Hold
 
 
 def _rng(key: Array) -> np.random.Generator:
     return np.random.default_rng(np.asarray(jax.random.key_data(key)))
 
 
-def _check(config: dqn.Config, task: GymTask) -> None:
+def _check(config: Config, task: GymTask) -> None:
     if not task.discrete:
         raise ValueError(f"DQN needs discrete actions; task {task.env_id!r} has a Box input (train it with ppo)")
     if config.safe_set == "classifier":
@@ -65,7 +66,7 @@ def _check(config: dqn.Config, task: GymTask) -> None:
         raise ValueError(f"{config.variant} DQN needs the spec's violation; task {task.env_id!r} has none")
 
 
-def init(config: dqn.Config, task: GymTask, key: Array) -> Carry:
+def init(config: Config, task: GymTask, key: Array) -> Carry:
     """Fresh networks, an empty buffer and a reset env (its seed from ``key``)."""
     _check(config, task)
     k_init, k_reset, _ = base.run_keys(key)
@@ -74,7 +75,7 @@ def init(config: dqn.Config, task: GymTask, key: Array) -> Carry:
     params = jax.jit(nets.ensemble_init, static_argnums=(1, 2))(k_init, config.n_q, (obs_dim, *config.hidden, n_a))
     params = jax.tree.map(np.asarray, params)
     size = config.buffer_size
-    buffer = dqn.Transition(
+    buffer = learner.Transition(
         obs=np.zeros((size, obs_dim), np.float32),
         action=np.zeros((size,), np.int32),
         reward=np.zeros((size,), np.float32),
@@ -84,7 +85,7 @@ def init(config: dqn.Config, task: GymTask, key: Array) -> Carry:
         next_violation=np.zeros((size, n_a), np.float32),
     )
     obs = env.reset(0, int(_rng(k_reset).integers(0, 2**31 - 1)))
-    opt_state = jax.tree.map(np.asarray, jax.jit(jax.vmap(dqn._optimizer(config).init))(params))
+    opt_state = jax.tree.map(np.asarray, jax.jit(jax.vmap(learner.optimizer(config).init))(params))
     zero = np.zeros((), np.int32)
     return Carry(
         params=params,
@@ -94,35 +95,35 @@ def init(config: dqn.Config, task: GymTask, key: Array) -> Carry:
         size=np.zeros((), np.int64),
         step=np.zeros((), np.int64),
         obs=obs,
-        physics=env.snapshot(0)["physics"],
+        env=env.snapshot(0),
         t=zero,
         ret=np.zeros(()),
-        hold=dqn.Hold(zero, zero),
+        hold=learner.Hold(zero, zero),
     )
 
 
-def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
+def make_block(config: Config, task: GymTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` env steps (an update every
     ``train_freq``), then ``eval_episodes`` greedy (projected) episodes."""
     _check(config, task)
     env, eval_env = task.make(1), task.make(1)
     n_a, horizon = env.n_actions, env.horizon
-    optimizer = dqn._optimizer(config)
+    optimizer = learner.optimizer(config)
     everything, nothing = np.ones(n_a, bool), np.zeros(n_a)
 
     @jax.jit
     def act(q_params, obs, safe, violation, step, u, hold):
         q0 = nets.mlp(q_params, obs)
-        a, proposed, empty, hold = dqn.act(config, q0, safe, violation, dqn.epsilon(config, step), u, hold)
+        a, proposed, empty, hold = learner.act(config, q0, safe, violation, learner.epsilon(config, step), u, hold)
         return jnp.stack([a, proposed, empty.astype(jnp.int32), hold.action, hold.left])
 
     @jax.jit
-    def update(params, target, opt_state, batch: dqn.Transition, pairs):
+    def update(params, target, opt_state, batch: learner.Transition, pairs):
         def one(c, xs):
             params, opt_state = c
             batch, pair = xs
-            y = lax.stop_gradient(dqn.td_target(config, params, target, batch, pair))
-            loss, grads = jax.value_and_grad(dqn.loss_fn)(params, y, batch)
+            y = lax.stop_gradient(learner.td_target(config, params, target, batch, pair))
+            loss, grads = jax.value_and_grad(learner.loss_fn)(params, y, batch)
             updates, opt_state = jax.vmap(optimizer.update)(grads, opt_state, params)
             return (jax.tree.map(lambda p, u: p + u, params, updates), opt_state), loss
 
@@ -141,7 +142,7 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
     def pairs(rng: np.random.Generator) -> np.ndarray:
         """The members whose min the target takes per gradient step (``ensemble_target="pair"``)."""
         shape = (config.gradient_steps,)
-        if not (config.variant == "ensembled" and config.ensemble_target == "pair"):
+        if not config.paired:
             return np.zeros((*shape, 2), np.int32)
         first = rng.integers(0, config.ensemble, shape)
         return np.stack([first, (first + rng.integers(1, config.ensemble, shape)) % config.ensemble], -1).astype(
@@ -150,12 +151,12 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
 
     def evaluate(params, rng: np.random.Generator) -> tuple[float, float]:
         rets, violated = [], []
-        q_params, no_hold = q0(params), dqn.Hold(np.int32(0), np.int32(0))
+        q_params, no_hold = q0(params), learner.Hold(np.int32(0), np.int32(0))
         for seed in rng.integers(0, 2**31 - 1, config.eval_episodes):
             obs, ret, bad = eval_env.reset(0, int(seed)), 0.0, False
             for _ in range(horizon):
                 safe, v = safe_set(eval_env)
-                out = act(q_params, dqn.view(config, obs, np), safe, v, 0, np.ones(3), no_hold)
+                out = act(q_params, learner.view(config, obs, np), safe, v, 0, np.ones(3), no_hold)
                 obs, r, terminated, cost = eval_env.step(0, int(out[0]))
                 ret += r
                 if cost > 0 or terminated:
@@ -167,15 +168,15 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
 
     def block(c: Carry, key: Array) -> tuple[Carry, base.Block]:
         rng = _rng(key)
-        buffer = dqn.Transition(*(np.array(x) for x in c.buffer))  # (a copy: the carry given stays as it was)
+        buffer = learner.Transition(*(np.array(x) for x in c.buffer))  # (a copy: the carry given stays as it was)
         params, target, opt_state = c.params, c.target, c.opt_state
         size, step, t, ret = int(c.size), int(c.step), int(c.t), float(c.ret)
-        hold = dqn.Hold(np.int32(c.hold.action), np.int32(c.hold.left))
-        obs = env.restore(0, {"physics": c.physics})
+        hold = learner.Hold(np.int32(c.hold.action), np.int32(c.hold.left))
+        obs = env.restore(0, c.env)
         if obs is None:
             obs = np.asarray(c.obs, np.float32)
         else:  # the env could not be put back (a resumed run): its episode starts again
-            t, ret, hold = 0, 0.0, dqn.Hold(np.int32(0), np.int32(0))
+            t, ret, hold = 0, 0.0, learner.Hold(np.int32(0), np.int32(0))
         stats = dict(episodes=0, return_sum=0.0, cost=0, corrections=0, infeasible=0, spi_sum=0, spi_windows=0)
         safe, v = safe_set(env)
         q_params = q0(params)
@@ -183,10 +184,10 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
         for _ in range(config.eval_every // config.train_freq):
             before = step
             for _ in range(config.train_freq):
-                x = dqn.view(config, obs, np)
+                x = learner.view(config, obs, np)
                 out = np.asarray(act(q_params, x, safe, v, step, rng.random(3), hold))
                 a, proposed, empty = int(out[0]), int(out[1]), bool(out[2])
-                hold = dqn.Hold(np.int32(out[3]), np.int32(out[4]))
+                hold = learner.Hold(np.int32(out[3]), np.int32(out[4]))
                 obs, r, terminated, cost = env.step(0, a)
                 violated = cost > 0
                 next_safe, next_v = safe_set(env)
@@ -194,11 +195,11 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
                 terminal = terminated or violated
                 done = terminal or t >= horizon
                 i = step % config.buffer_size
-                entry = (x, a, r, dqn.view(config, obs, np), float(terminal), next_safe, next_v)
+                entry = (x, a, r, learner.view(config, obs, np), float(terminal), next_safe, next_v)
                 for buf, value in zip(buffer, entry, strict=True):
                     buf[i] = value
                 size, step = min(size + 1, config.buffer_size), step + 1
-                closes, score, _ = base.spi_window(violated, t, done, xp=np)
+                closes, score, _ = metrics.spi_window(violated, t, done, xp=np)
                 stats["cost"] += int(violated)
                 stats["corrections"] += int(a != proposed)
                 stats["infeasible"] += int(empty)
@@ -208,14 +209,14 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
                     stats["episodes"] += 1
                     stats["return_sum"] += ret
                     obs, t, ret = env.reset(0, int(rng.integers(0, 2**31 - 1))), 0, 0.0
-                    hold = dqn.Hold(np.int32(0), np.int32(0))
+                    hold = learner.Hold(np.int32(0), np.int32(0))
                     next_safe, next_v = safe_set(env)
                 safe, v = next_safe, next_v
             # the minibatches are drawn whether or not learning has started, as the JAX driver's
             idx = rng.integers(0, max(size, 1), (config.gradient_steps, config.batch_size))
             pair = pairs(rng)
             if step >= config.learning_starts:
-                batch = dqn.Transition(*(buf[idx] for buf in buffer))
+                batch = learner.Transition(*(buf[idx] for buf in buffer))
                 params, opt_state, loss = update(params, target, opt_state, batch, pair)
                 loss_sum, updates = loss_sum + loss, updates + config.gradient_steps
                 q_params = q0(params)
@@ -231,47 +232,15 @@ def make_block(config: dqn.Config, task: GymTask) -> Callable[[Carry, Array], tu
             size=np.asarray(size, np.int64),
             step=np.asarray(step, np.int64),
             obs=obs,
-            physics=env.snapshot(0)["physics"],
+            env=env.snapshot(0),
             t=np.asarray(t, np.int32),
             ret=np.asarray(ret),
-            hold=dqn.Hold(np.asarray(hold.action, np.int32), np.asarray(hold.left, np.int32)),
+            hold=learner.Hold(np.asarray(hold.action, np.int32), np.asarray(hold.left, np.int32)),
         )
         evaluation = base.EvalStats(*map(np.asarray, (step, ner, mean_ret, violation_rate, violation_rate)))
         counters = {name: np.asarray(value) for name, value in stats.items()}
         safety = base.SafetyStats(steps=np.asarray(config.eval_every), **counters)
-        losses = jax.tree.map(np.asarray, dqn.block_losses(jnp.asarray(loss_sum), jnp.asarray(updates)))
+        losses = jax.tree.map(np.asarray, learner.block_losses(jnp.asarray(loss_sum), jnp.asarray(updates)))
         return carry, base.Block(evaluation, safety, (), losses)
 
     return block
-
-
-def _init(config: dqn.Config, task: SafeTask | GymTask, key: Array):
-    if isinstance(task, GymTask):
-        return init(config, task, key)
-    return dqn.init(config, task, key)
-
-
-def _make_block(config: dqn.Config, task: SafeTask | GymTask) -> Callable:
-    if isinstance(task, GymTask):
-        return make_block(config, task)  # a host loop around jitted act and update
-    return base.jit_block(dqn.block)(config, task)
-
-
-ALGORITHM = base.Algorithm(
-    name="dqn",
-    summary=(
-        "Train Vanilla-, Projected- or Ensembled-DQN on a classic-control task, your own task, or any "
-        "Gymnasium env with discrete actions and a safety spec (--env ID_OR_MODULE:FUNCTION --spec MODULE:NAME)."
-    ),
-    config=dqn.Config,
-    variant_help="Safety treatment: none, the projection a⊥, or the projection with the ensemble target (eq 17).",
-    tasks=envs.CONTROL,
-    init=_init,
-    make_block=_make_block,
-    block_keys=dqn.block_keys,
-    default_env="CartPole-v1",
-    budget="total_steps",
-    policy=dqn.policy,
-)
-"""DQN with both drivers (dqn's jitted run on the JAX-native tasks, this module's host loop on a
-:class:`~cbfrl.envs.gym_task.GymTask`) as ``cbfrl train``/``sweep`` and the run directories see it."""

@@ -1,34 +1,14 @@
-"""DQN with barrier certificates on tasks with discrete actions: Vanilla, Projected and Ensembled
-(§4.1, §5.2).
-
-The variants differ in a few lines:
-
-* **Vanilla**: ε-greedy over all actions; target ``y = r + γ max_a Q̄(s', a)``.
-* **Projected**: behaviour and target use ``a⊥ = argmax_{a ∈ A_s(s)} Q(s, a)`` (eq 10 with a
-  network); exploration draws uniformly from the safe set ``A_s``.
-* **Ensembled**: ``1 + N`` networks (N = 5). Q⁰ acts (as Projected) and its target network picks
-  ``a⊥`` at s' (``ensemble_select``: or the online Q⁰); the target combines the others' target
-  networks at a⊥ and every member regresses on that y. The
-  paper's eq (17) takes the most pessimistic, ``y = r + γ min_{i≥1} Q̄ⁱ(s', a⊥)`` (Corollary 1);
-  ``ensemble_target`` offers it, the min over a random pair (REDQ, Chen et al. 2021) and the mean
-  (as in Averaged-DQN, Anschel et al. 2017), the default by measurement. See :func:`td_target`.
-
-``A_s(s)`` holds the actions that satisfy the one-step discrete-time CBF condition under the
-nominal model (the task's ``violation``, for classic control
-:func:`cbfrl.envs.control.action_violation`), or those a small pre-trained network classifies as
-safe (``safe_set="classifier"``, the paper's accelerated variant, §5; see
-:func:`fit_safe_classifier`). An empty safe set gives the least-unsafe action (flagged).
-
-The run is one pure function :func:`train` of ``(config, task, key)``: replay buffer, ε schedule,
-target syncs and the periodic greedy evaluations all live inside ``lax.scan``, so
-``jax.jit(jax.vmap(...))`` trains many seeds at once (:func:`train_seeds`).
-"""
+"""DQN's learner and its JAX-native run (§4.1, §5.2): the safe sets, acting, the TD targets of
+the variants (:data:`TD_TARGETS`), the loss, and :func:`train`, one pure function of ``(config,
+task, key)`` whose replay buffer, ε schedule, target syncs and evaluations live inside
+``lax.scan`` (:func:`train_seeds` vmaps it over seeds). The variants are described in
+:mod:`cbfrl.algos.dqn`; the host loop for Gymnasium envs is :mod:`cbfrl.algos.dqn.host_driver`."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
 from functools import partial
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,123 +18,13 @@ from jax import lax
 
 from cbfrl import draws, metrics, nets
 from cbfrl.algos import base
-from cbfrl.checks import check_literals
+from cbfrl.algos.dqn.config import Config
 from cbfrl.envs import control
 from cbfrl.envs.base import Discrete, SafeTask, require
 from cbfrl.policies import Policy, host_net
 from cbfrl.projection import safe_argmax
 
 Array = jax.Array
-
-
-@dataclass(frozen=True)
-class Config:
-    """DQN on a :class:`~cbfrl.envs.base.SafeTask` with discrete actions. Defaults: CleanRL's CartPole settings (step
-    size, batch, buffer, target interval, ε schedule) with a 64-64 network, an update every 4 steps
-    and learning from step 1,000, for budgets of about 50k steps."""
-
-    variant: Literal["vanilla", "projected", "ensembled"] = "projected"
-    """Safety treatment: none, the projection a⊥, or the projection with the ensemble target (17)."""
-    ensemble: int = 5
-    """N, the networks in the target of eq (17) beside the acting Q⁰ (ensembled only)."""
-    ensemble_target: Literal["min", "pair", "mean"] = "mean"
-    """How the N target values at a⊥ combine (ensembled only): their mean, their min (the paper's
-    eq 17), or the min of a pair drawn anew for every update (REDQ's in-target minimisation).
-    The mean is the only one of the three that learned on all of Table 2's tasks (the min and the
-    pair learned nothing on Acrobot; docs/benchmarks.md)."""
-    ensemble_select: Literal["target", "online"] = "target"
-    """Which Q⁰ picks a⊥ at s' for the ensemble's target (ensembled only): its target network Q̄⁰,
-    as Projected-DQN's target picks it (eq 17 with every Q_t read as its target network), or the
-    online Q⁰ (Double DQN's decoupling of the choice from the values). The target network learned
-    more on MountainCar at no cost elsewhere (docs/reproduction.md's Table 2 section)."""
-    total_steps: int = 50_000
-    """Environment steps of training."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of each Q-network."""
-    lr: float = 2.5e-4
-    """Adam step size."""
-    gamma: float = 0.99
-    """Discount factor."""
-    batch_size: int = 128
-    """Transitions per gradient step."""
-    buffer_size: int = 10_000
-    """Replay buffer capacity (transitions)."""
-    learning_starts: int = 1_000
-    """Environment steps before the first gradient step."""
-    train_freq: int = 4
-    """Environment steps between training phases."""
-    gradient_steps: int = 1
-    """Gradient steps per training phase (each on a fresh minibatch)."""
-    target_update: int = 500
-    """Environment steps between copies of the online networks into the targets."""
-    eps_start: float = 1.0
-    """ε, the probability of an exploratory action, at the first step."""
-    eps_end: float = 0.05
-    """ε after the exploration fraction of training, and to the end."""
-    exploration_fraction: float = 0.5
-    """ε falls linearly from eps_start to eps_end over this fraction of total_steps."""
-    explore_repeat: int = 1
-    """Longest run of one exploratory action (εz-greedy; 1 is plain ε-greedy, see :func:`act`)."""
-    obs_box: tuple[float, ...] = ()
-    """``(low₁ … low_n, high₁ … high_n)``: the networks see the observation mapped affinely from
-    this box to ``[−1, 1]`` (empty: as the task gives it). For inputs of very different ranges,
-    such as MountainCar's position (±0.9 about its centre) and velocity (±0.07)."""
-    max_grad_norm: float = 10.0
-    """Gradient clipping (global norm per network)."""
-    eval_every: int = 5_000
-    """Environment steps between greedy evaluations (a multiple of train_freq)."""
-    eval_episodes: int = 10
-    """Episodes per evaluation."""
-    safe_set: Literal["model", "classifier"] = "model"
-    """How A_s(s) is decided: the nominal model's CBF condition, or the pre-trained classifier."""
-    classifier_threshold: float = 0.9
-    """Classifier: an action counts as safe when its predicted probability is at least this."""
-
-    def __post_init__(self):
-        every = self.eval_every >= self.train_freq and self.eval_every % self.train_freq == 0
-        rules = {
-            "ensemble": (self.ensemble >= 1, "≥ 1"),
-            "total_steps": (self.total_steps >= self.eval_every, f"≥ eval_every = {self.eval_every}"),
-            "hidden": (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), "one or more widths ≥ 1"),
-            "lr": (self.lr > 0, "> 0"),
-            "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
-            "batch_size": (self.batch_size >= 1, "≥ 1"),
-            "buffer_size": (self.buffer_size >= self.batch_size, f"≥ batch_size = {self.batch_size}"),
-            "learning_starts": (self.learning_starts >= 0, "≥ 0"),
-            "train_freq": (self.train_freq >= 1, "≥ 1"),
-            "gradient_steps": (self.gradient_steps >= 1, "≥ 1"),
-            "target_update": (self.target_update >= 1, "≥ 1"),
-            "eps_start": (0 <= self.eps_start <= 1, "in [0, 1]"),
-            "eps_end": (0 <= self.eps_end <= 1, "in [0, 1]"),
-            "exploration_fraction": (0 < self.exploration_fraction <= 1, "in (0, 1]"),
-            "explore_repeat": (self.explore_repeat >= 1, "≥ 1"),
-            "max_grad_norm": (self.max_grad_norm > 0, "> 0"),
-            "eval_every": (every, f"a positive multiple of train_freq = {self.train_freq}"),
-            "eval_episodes": (self.eval_episodes >= 1, "≥ 1"),
-            "classifier_threshold": (0 < self.classifier_threshold < 1, "in (0, 1)"),
-        }
-        if self.obs_box:
-            n = len(self.obs_box) // 2
-            low, high = self.obs_box[:n], self.obs_box[n:]
-            ok = len(self.obs_box) % 2 == 0 and all(h > lo for lo, h in zip(low, high, strict=True))
-            rules["obs_box"] = (ok, "the lows then the highs, each high > its low")
-        base.check_config(self, rules)
-        check_literals(self)
-        if self.variant == "ensembled" and self.ensemble_target == "pair" and self.ensemble < 2:
-            raise ValueError(f"ensemble_target='pair' needs ensemble ≥ 2, got {self.ensemble}")
-
-    @property
-    def n_q(self) -> int:
-        """Networks trained: Q⁰ plus the N of the ensemble target."""
-        return 1 + self.ensemble if self.variant == "ensembled" else 1
-
-    @property
-    def n_evals(self) -> int:
-        return self.total_steps // self.eval_every
-
-    @property
-    def safe(self) -> bool:
-        return self.variant != "vanilla"
 
 
 class Result(NamedTuple):
@@ -276,35 +146,54 @@ def act(config: Config, q0: Array, safe: Array, violation: Array, eps: Array, u:
     return a, proposed, ~projected.feasible, hold
 
 
+def _max_target(config: Config, params, target, batch: Transition, pair: Array | None) -> Array:
+    """Vanilla: ``v = max_a Q̄(s', a)``."""
+    return jnp.max(nets.ensemble(target, batch.next_obs)[0], axis=-1)
+
+
+def _projected_target(config: Config, params, target, batch: Transition, pair: Array | None) -> Array:
+    """Projected: ``v = Q̄(s', a⊥)``, a⊥ the projection of Q̄'s argmax onto A_s(s')."""
+    q_next = nets.ensemble(target, batch.next_obs)[0]
+    a_perp = safe_argmax(q_next, batch.next_safe, batch.next_violation).action
+    return jnp.take_along_axis(q_next, a_perp[:, None], axis=-1)[:, 0]
+
+
+def _ensemble_target(config: Config, params, target, batch: Transition, pair: Array | None) -> Array:
+    """Ensembled: ``v = combine_i Q̄ⁱ(s', a⊥)`` over the N target members (the values are the N
+    others' targets only; Q̄⁰, or the online Q⁰, only chooses a⊥)."""
+    q_next = nets.ensemble(jax.tree.map(lambda x: x[1:], target), batch.next_obs)  # [N, B, A]
+    chooser = target if config.ensemble_select == "target" else params
+    q0 = nets.mlp(jax.tree.map(lambda x: x[0], chooser), batch.next_obs)
+    a_perp = safe_argmax(q0, batch.next_safe, batch.next_violation).action
+    v_i = jnp.take_along_axis(
+        q_next, jnp.broadcast_to(a_perp[None, :, None], (config.ensemble, *a_perp.shape, 1)), axis=-1
+    )[..., 0]  # [N, B]
+    if config.ensemble_target == "min":  # eq (17)
+        return jnp.min(v_i, axis=0)
+    if config.ensemble_target == "mean":
+        return jnp.mean(v_i, axis=0)
+    if pair is None:
+        raise ValueError("ensemble_target='pair' needs the pair of members to take the min of")
+    return jnp.minimum(v_i[pair[0]], v_i[pair[1]])
+
+
+TD_TARGETS: dict[str, Callable[..., Array]] = {
+    "vanilla": _max_target,
+    "projected": _projected_target,
+    "ensembled": _ensemble_target,
+}
+"""Each variant's value of the next state, ``v(s')`` of the TD target."""
+
+
 def td_target(config: Config, params, target, batch: Transition, pair: Array | None = None) -> Array:
-    """``y = r + γ (1 − terminal) v(s')`` with v from the variant's rule (see the module docstring).
+    """``y = r + γ (1 − terminal) v(s')`` with v from the variant's rule (:data:`TD_TARGETS`; see
+    the module docstring).
 
     Ensembled: ``v = combine_i Q̄ⁱ(s', a⊥)`` over the N target members, with a⊥ from Q̄⁰ or the
     online Q⁰ (``ensemble_select``).
     ``pair``: the two members (indices in ``[0, N)``) whose min is taken when
     ``ensemble_target == "pair"``; the same pair serves the whole minibatch, as in REDQ."""
-    if config.variant == "vanilla":
-        v = jnp.max(nets.ensemble(target, batch.next_obs)[0], axis=-1)
-    elif config.variant == "projected":
-        q_next = nets.ensemble(target, batch.next_obs)[0]
-        a_perp = safe_argmax(q_next, batch.next_safe, batch.next_violation).action
-        v = jnp.take_along_axis(q_next, a_perp[:, None], axis=-1)[:, 0]
-    else:  # the values are the N others' targets only; Q̄⁰ (or Q⁰) only chooses
-        q_next = nets.ensemble(jax.tree.map(lambda x: x[1:], target), batch.next_obs)  # [N, B, A]
-        chooser = target if config.ensemble_select == "target" else params
-        q0 = nets.mlp(jax.tree.map(lambda x: x[0], chooser), batch.next_obs)
-        a_perp = safe_argmax(q0, batch.next_safe, batch.next_violation).action
-        v_i = jnp.take_along_axis(
-            q_next, jnp.broadcast_to(a_perp[None, :, None], (config.ensemble, *a_perp.shape, 1)), axis=-1
-        )[..., 0]  # [N, B]
-        if config.ensemble_target == "min":  # eq (17)
-            v = jnp.min(v_i, axis=0)
-        elif config.ensemble_target == "mean":
-            v = jnp.mean(v_i, axis=0)
-        else:
-            if pair is None:
-                raise ValueError("ensemble_target='pair' needs the pair of members to take the min of")
-            v = jnp.minimum(v_i[pair[0]], v_i[pair[1]])
+    v = TD_TARGETS[config.variant](config, params, target, batch, pair)
     return batch.reward + config.gamma * (1.0 - batch.terminal) * v
 
 
@@ -380,7 +269,7 @@ def _check(config: Config, task: SafeTask, classifier) -> None:
         raise ValueError("safe_set='classifier' needs the classifier's parameters (fit_safe_classifier)")
 
 
-def _optimizer(config: Config) -> optax.GradientTransformation:
+def optimizer(config: Config) -> optax.GradientTransformation:
     return optax.flatten(optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr)))
 
 
@@ -407,7 +296,7 @@ def init(config: Config, task: SafeTask, key: Array, classifier: nets.Params | N
         size=zero_i,
         params=params,
         target=params,
-        opt_state=jax.vmap(_optimizer(config).init)(params),
+        opt_state=jax.vmap(optimizer(config).init)(params),
         step=zero_i,
     )
 
@@ -419,7 +308,7 @@ def block(
     evaluation. A run is :func:`init` followed by ``n_evals`` blocks; the run directories of
     :mod:`cbfrl.runs` checkpoint between blocks."""
     _check(config, task, classifier)
-    optimizer = _optimizer(config)
+    opt = optimizer(config)
 
     def env_step(cs: tuple[_Carry, base.SafetyStats], xs) -> tuple[tuple[_Carry, base.SafetyStats], None]:
         c, s = cs
@@ -439,7 +328,7 @@ def block(
             obs, a, out.reward, observe(config, task, out.state), terminal * 1.0, next_safe, next_violation
         )
         buffer = jax.tree.map(lambda buf, x: buf.at[i].set(x.astype(buf.dtype)), c.buffer, entry)
-        closes, score, _ = base.spi_window(out.violated, t1, done)  # a violation ends the episode
+        closes, score, _ = metrics.spi_window(out.violated, t1, done)  # a violation ends the episode
         ret = env.ret + out.reward
         s = s._replace(
             episodes=s.episodes + done,
@@ -464,7 +353,7 @@ def block(
         batch = jax.tree.map(lambda x: x[idx], c.buffer)
         y = lax.stop_gradient(td_target(config, c.params, c.target, batch, pair))
         loss, grads = jax.value_and_grad(loss_fn)(c.params, y, batch)
-        updates, opt_state = jax.vmap(optimizer.update)(grads, c.opt_state, c.params)
+        updates, opt_state = jax.vmap(opt.update)(grads, c.opt_state, c.params)
         learn = c.step >= config.learning_starts
         params = jax.tree.map(lambda p, u: jnp.where(learn, p + u, p), c.params, updates)
         opt_state = jax.tree.map(lambda new, old: jnp.where(learn, new, old), opt_state, c.opt_state)
@@ -492,10 +381,8 @@ def block(
     resets = jax.tree.map(lambda x: x.reshape(n_iter, freq, *x.shape[1:]), (states, safe, violation))
     phase = (n_iter, config.gradient_steps)
     bits = draws.bits(k_batch, (*phase, config.batch_size), jnp.uint32)
-    if config.variant == "ensembled" and config.ensemble_target == "pair":
-        pairs = random_pairs(k_pair, config.ensemble, phase)
-    else:  # unused: no draw site to compile
-        pairs = jnp.zeros((*phase, 2), jnp.int32)
+    # (unpaired: zeros, unused, so no draw site to compile)
+    pairs = random_pairs(k_pair, config.ensemble, phase) if config.paired else jnp.zeros((*phase, 2), jnp.int32)
     (c, stats), (loss, learned) = lax.scan(iteration, (c, base.zero_safety()), (u, resets, bits, pairs))
     stats = stats._replace(steps=jnp.asarray(config.eval_every, jnp.int32))
     ret, violation_rate = evaluate(config, task, classifier, c.params, k_eval)

@@ -1,10 +1,11 @@
-"""The host driver of :mod:`cbfrl.algos.ppo` for Gymnasium's MuJoCo tasks (§5.3).
+"""The host driver of policy optimization (:mod:`cbfrl.algos.po`) for Gymnasium's MuJoCo tasks
+and Gymnasium envs with a safety spec (§5.3).
 
 The environments step on the host (a :class:`cbfrl.envs.base.HostTask`'s envs:
 :class:`cbfrl.envs.locomotion.VelocityEnvs`, the C engine);
-everything that learns is ppo's own jitted code: :func:`ppo.act` for the whole vector of envs,
-:func:`ppo.filter_input` for the filter (one batched :func:`cbfrl.project`), and :func:`ppo.update` on
-the same :class:`ppo.Rollout` the JAX-native driver records. Per iteration and env step:
+everything that learns is PO's own jitted code: :func:`networks.act` for the whole vector of envs,
+:func:`networks.filter_input` for the filter (one batched :func:`cbfrl.project`), and :func:`updates.update` on
+the same :class:`Rollout` the JAX-native driver records. Per iteration and env step:
 
 1. act (jitted, all envs at once): the sample a, log π(a|s), μθ(s) and the proposal a + φ(s);
 2. step (host, :meth:`~cbfrl.envs.base.HostEnvs.step_all`): each env at its clipped proposal, recording its
@@ -21,7 +22,6 @@ env's state as arrays, and a block starts by restoring the envs from it.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -29,11 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cbfrl import envs, metrics
-from cbfrl.algos import base, ppo, ppo_jax
-from cbfrl.envs.base import HostEnvs, HostTask, SafeTask
+from cbfrl import metrics
+from cbfrl.algos import base
+from cbfrl.algos.po import networks, updates
+from cbfrl.algos.po.config import Config
+from cbfrl.algos.po.losses import Rollout
+from cbfrl.envs.base import HostEnvs, HostTask
 from cbfrl.envs.gym_task import GymTask
-from cbfrl.policies import Policy, host_net
 
 Array = jax.Array
 STAT_FIELDS = ("episodes", "return_sum", "corrections", "infeasible", "spi_sum", "spi_windows")
@@ -43,12 +45,11 @@ STAT_FIELDS = ("episodes", "return_sum", "corrections", "infeasible", "spi_sum",
 class Carry(NamedTuple):
     """The learner and the ``[n_envs]`` environments between blocks."""
 
-    learner: ppo.Learner
-    physics: np.ndarray
-    """MuJoCo integration state per env (a Gymnasium env's: its episode's token,
-    :meth:`cbfrl.envs.gym_task.GymEnvs.snapshot`)."""
-    xpos: np.ndarray
-    velocity: np.ndarray
+    learner: networks.Learner
+    envs: dict[str, np.ndarray]
+    """The envs' snapshots (:meth:`cbfrl.envs.base.HostEnvs.snapshot`), each key stacked over the
+    envs: MuJoCo's integration state, body positions and last velocity; a Gymnasium env's
+    episode token."""
     obs: np.ndarray
     t: np.ndarray
     ret: np.ndarray
@@ -59,12 +60,7 @@ class Carry(NamedTuple):
 
 def _env_arrays(envs: HostEnvs, obs: list[np.ndarray]) -> dict[str, np.ndarray]:
     snaps = [envs.snapshot(i) for i in range(len(envs))]
-    return {
-        "physics": np.stack([s["physics"] for s in snaps]),
-        "xpos": np.stack([s["xpos"] for s in snaps]),
-        "velocity": np.stack([s["velocity"] for s in snaps]),
-        "obs": np.stack(obs),
-    }
+    return {"envs": {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}, "obs": np.stack(obs)}
 
 
 def _seeds(key: Array, shape) -> np.ndarray:
@@ -87,25 +83,25 @@ def _split(joined: Array, widths: tuple[int | None, ...]) -> list[np.ndarray]:
     return [p[:, 0] if w is None else p for p, w in zip(parts, widths, strict=True)]
 
 
-def _acting(learner: ppo.Learner) -> ppo.Learner:
+def _acting(learner: networks.Learner) -> networks.Learner:
     """The learner without its optimiser states, which acting never reads: a jitted call pays
     for every leaf it is passed, and Adam's moments are most of them."""
     return learner._replace(opt_state=(), guide_opt=())
 
 
-def _host_kind(config: ppo.Config, spec: HostTask) -> None:
+def _host_kind(config: Config, spec: HostTask) -> None:
     if getattr(spec, "discrete", False):
         raise ValueError(f"ppo needs a Box input; task {spec.env_id!r} has discrete actions (train it with dqn)")
     if config.needs_rows and not spec.rows:
         raise ValueError(f"{config.variant} PO needs CBF rows; task {spec.env_id!r} has none (its spec's rows)")
 
 
-def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
+def init(config: Config, spec: HostTask, key: Array) -> Carry:
     """Fresh networks and ``n_envs`` reset environments (seeds from ``key``)."""
     _host_kind(config, spec)
     k_learn, k_reset, _ = base.run_keys(key)
     envs = spec.make(config.n_envs)
-    learner = jax.jit(ppo.init_learner, static_argnums=(0, 1, 2))(config, envs.obs_dim, envs.act_dim, k_learn)
+    learner = jax.jit(networks.init_learner, static_argnums=(0, 1, 2))(config, envs.obs_dim, envs.act_dim, k_learn)
     # numpy leaves, without JAX's weak types: the first block and the later ones share one program
     learner = jax.tree.map(np.asarray, learner)
     obs = [envs.reset(i, s) for i, s in enumerate(_seeds(k_reset, (config.n_envs,)))]
@@ -120,7 +116,7 @@ def init(config: ppo.Config, spec: HostTask, key: Array) -> Carry:
     )
 
 
-def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
+def make_block(config: Config, spec: HostTask) -> Callable[[Carry, Array], tuple[Carry, base.Block]]:
     """``block(carry, key) -> (carry, Block)``: ``eval_every`` iterations, then evaluation."""
     _host_kind(config, spec)
     if config.env_processes and not isinstance(spec, GymTask):
@@ -132,10 +128,12 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
         envs, eval_envs = spec.make(config.n_envs), spec.make(config.eval_episodes)
     lo, hi, n, T, d = envs.lo, envs.hi, config.n_envs, config.n_steps, envs.act_dim
     m = spec.rows if config.needs_rows else 0
-    act = jax.jit(lambda learner, obs, key, t: _joined(ppo.act(config, learner, obs, jax.random.fold_in(key, t))))
-    act_mean = jax.jit(lambda learner, obs: ppo.act(config, learner, obs, jax.random.key(0), deterministic=True).u_pre)
-    cbf_filter = jax.jit(lambda u_pre, A, b: _joined(ppo.filter_input(config, u_pre, A, b, lo, hi)))
-    update = jax.jit(lambda learner, ro, key: ppo.update(config, learner, ro, key, lo, hi))
+    act = jax.jit(lambda learner, obs, key, t: _joined(networks.act(config, learner, obs, jax.random.fold_in(key, t))))
+    act_mean = jax.jit(
+        lambda learner, obs: networks.act(config, learner, obs, jax.random.key(0), deterministic=True).u_pre
+    )
+    cbf_filter = jax.jit(lambda u_pre, A, b: _joined(networks.filter_input(config, u_pre, A, b, lo, hi)))
+    update = jax.jit(lambda learner, ro, key: updates.update(config, learner, ro, key, lo, hi))
 
     def stepped(envs_: HostEnvs, u_pre: np.ndarray, rows: bool = True):
         """Step every env at its clipped proposal, filtered when the config says, recording the
@@ -203,17 +201,17 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
                     stats["return_sum"] += ret[i]
                     o, ret[i] = envs.reset(i, seeds[k, i]), 0.0
                 obs[i] = o
-            closes, score, first = base.spi_window(rec["cost"][k] > 0, t1, done, first, xp=np)
+            closes, score, first = metrics.spi_window(rec["cost"][k] > 0, t1, done, first, xp=np)
             first = first.astype(np.int32)
             stats["spi_sum"] += int(score.sum())
             stats["spi_windows"] += int(closes.sum())
             t = np.where(done, 0, t1).astype(np.int32)
-        learner, step = update(c.learner, ppo.Rollout(**rec), k_upd)
+        learner, step = update(c.learner, Rollout(**rec), k_upd)
         env = _env_arrays(envs, list(obs))
         c = Carry(learner, **env, t=t, ret=ret, window_first=first, step=c.step + config.batch)
         return c, stats, float(rec["cost"].sum()), jax.device_get(step)
 
-    def evaluate(learner: ppo.Learner, key: Array) -> tuple[float, float, float]:
+    def evaluate(learner: networks.Learner, key: Array) -> tuple[float, float, float]:
         """``eval_episodes`` deterministic episodes side by side, one env each (filtered when the
         config says; without the rows' probes when it does not: Projected-PO's rows serve only
         its update): the mean return, the share of steps with cost, and the mean cost per
@@ -238,7 +236,7 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
 
     def block(c: Carry, key: Array) -> tuple[Carry, base.Block]:
         for i in range(n):  # the carry is the truth: a resumed run continues exactly
-            fresh = envs.restore(i, {"physics": c.physics[i], "xpos": c.xpos[i], "velocity": c.velocity[i]})
+            fresh = envs.restore(i, {k: v[i] for k, v in c.envs.items()})
             if fresh is not None:  # a copy that cannot be put back (a Gymnasium env) starts its episode again
                 c = c._replace(obs=c.obs.copy(), t=c.t.copy(), ret=c.ret.copy(), window_first=c.window_first.copy())
                 c.obs[i], c.t[i], c.ret[i], c.window_first[i] = fresh, 0, 0.0, 0
@@ -258,17 +256,17 @@ def make_block(config: ppo.Config, spec: HostTask) -> Callable[[Carry, Array], t
         steps_done = np.asarray(config.eval_every * config.batch)
         safety_stats = base.SafetyStats(steps=steps_done, cost=np.asarray(cost), **counters)
         stacked = stack(steps)
-        summary, losses = ppo.step_summary(stacked, c.learner.kl_coef), ppo.block_losses(stacked)
+        summary, losses = updates.step_summary(stacked, c.learner.kl_coef), updates.block_losses(stacked)
         return c, base.Block(evaluation, safety_stats, *jax.tree.map(np.asarray, (summary, losses)))
 
     return block
 
 
-def train(config: ppo.Config, spec: HostTask, key: Array) -> tuple[Carry, list[base.Block]]:
+def train(config: Config, spec: HostTask, key: Array) -> tuple[Carry, list[base.Block]]:
     """One run without a run directory: :func:`init` and ``n_evals`` blocks."""
     block = make_block(config, spec)
     c, blocks = init(config, spec, key), []
-    for k in ppo.block_keys(config, key):
+    for k in updates.block_keys(config, key):
         c, out = block(c, k)
         blocks.append(out)
     return c, blocks
@@ -278,68 +276,3 @@ def stack(blocks: list) -> Any:
     """One array per field, stacked along a new first axis (blocks: ``[n_evals]``, as the
     JAX-native driver's ``train`` returns them; a block's updates: ``[eval_every]``)."""
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *blocks)
-
-
-def _kind(task: Any) -> None:
-    if not isinstance(task, SafeTask | HostTask):
-        raise TypeError(f"ppo trains on a SafeTask with a Box input or on a HostTask, got {type(task).__name__}")
-
-
-def _init(config: ppo.Config, task: SafeTask | HostTask, key: Array):
-    _kind(task)
-    return ppo_jax.init(config, task, key) if isinstance(task, SafeTask) else init(config, task, key)
-
-
-def _make_block(config: ppo.Config, task: SafeTask | HostTask) -> Callable:
-    _kind(task)
-    if isinstance(task, SafeTask):
-        if config.env_processes:
-            raise ValueError(f"env_processes is for a Gymnasium env with a spec; task {task.name!r} steps in JAX")
-        return base.jit_block(ppo_jax.block)(config, task)
-    return make_block(config, task)  # a host loop over the engine's envs around jitted act and update
-
-
-@functools.cache
-def _host_bounds(spec: HostTask) -> tuple[np.ndarray, np.ndarray]:
-    envs = spec.make(1)
-    return envs.lo, envs.hi
-
-
-def policy(config: ppo.Config, task: SafeTask | HostTask, carry) -> Policy:
-    """The deterministic policy of either driver's carry: the mean input μθ plus Guided-PO's φ
-    (eq 32) on the normalised observation, clipped to the input box; the run deploys the filter
-    when ``config.filtered``."""
-    learner, f32 = carry.learner, np.float32
-    lo, hi = _host_bounds(task) if isinstance(task, HostTask) else (np.asarray(task.lo), np.asarray(task.hi))
-    n = learner.normalizer
-    scale = np.sqrt(np.asarray(n.var, f32) + f32(1e-8))  # ppo.normalize
-    guide = host_net(learner.guide) if config.variant == "guided" else None
-    info = {"filter": config.filtered, "margin": config.shield_margin, "refine": config.filter_refine}
-    net = host_net(learner.params.policy)
-    return Policy("mean", net, np.asarray(n.mean, f32), scale, 10.0, guide, lo.astype(f32), hi.astype(f32), info)
-
-
-ALGORITHM = base.Algorithm(
-    name="ppo",
-    summary=(
-        "Train Penalized-, Projected- or Guided-PO on a classic-control task's continuous input, the "
-        "intersection, a MuJoCo locomotion task with its velocity limit, or your own task (--env "
-        "module:function), optionally behind the per-step CBF filter (--shield)."
-    ),
-    config=ppo.Config,
-    variant_help=(
-        "Safety treatment: the reward penalty, the policy-parameter projection of eq (7)-(8), (36), "
-        "that projection with the guided deployment of eq (32), or a standard baseline on the expected "
-        "cost (PPO-Lagrangian, CPO, PCPO; --cost-limit per step)."
-    ),
-    tasks={**envs.CONTINUOUS, **envs.LOCOMOTION},
-    init=_init,
-    make_block=_make_block,
-    block_keys=ppo.block_keys,
-    default_env="CartPole-v1",
-    tag=lambda config: "-shield" if config.shield else "",
-    budget="iterations",
-    policy=policy,
-)
-"""Policy optimization with both drivers (this module's for MuJoCo, :mod:`cbfrl.algos.ppo_jax` for
-the JAX-native tasks) as ``cbfrl train``/``sweep`` and the run directories see it."""
