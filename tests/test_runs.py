@@ -121,7 +121,9 @@ def test_run_directories_refuse_mixups_and_bad_files(tmp_path):
     assert main(["train", "dqn", "--env", "Pendulum-v1"]) == 2  # not a task of dqn's, nor an import path
     assert main(["train", "qlearning", "--name", "../elsewhere"]) == 2
     assert main(["train", "qlearning", "--runs", str(tmp_path), "--name", "q"]) == 2  # exists: --resume it
-    assert main(["train", "--resume"]) == 2
+    with pytest.raises(SystemExit) as exit_:  # tyro's usage error, as for every flag of cbfrl train
+        main(["train", "--resume"])
+    assert exit_.value.code == 2
     with pytest.raises(ValueError, match="algorithm"):
         runs.Run.from_json({**data, "algo": "sac"}, run.dir)
 
@@ -256,8 +258,8 @@ def test_a_finished_run_is_extended_keeping_its_blocks(tmp_path):
     for flags, message in [
         (["--total-steps", "200"], "extended by --episodes N"),
         (["--episodes", "50"], "above the run's 120"),
-        (["--episodes", "many"], "needs an integer"),
-        (["--episodes"], "usage"),
+        (["--episodes", "many"], "Error parsing --episodes"),
+        (["--episodes"], "Missing value for argument '--episodes'"),
     ]:
         bad = subprocess.run([*cmd[:6], *flags], capture_output=True, text=True, env=env)
         assert bad.returncode == 2 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

@@ -13,7 +13,9 @@ import safety_layer
 
 
 def test_the_safety_layer_trains_through_the_projection_and_never_breaks_the_band():
-    params, history = safety_layer.train(updates=100)
+    # 200 updates: the objective stays near its start for about 100 and then rises within some 30
+    # (seeds 0-3 alike), so that at 100 whether it has risen yet depends on the CPU's floats
+    params, history = safety_layer.train(updates=200)
     assert history[-1] > 0.5 * history[0]  # (the objective is ≤ 0: it rose by more than half)
     _, costs, ner = safety_layer.evaluate(params, episodes=10)
     assert costs.sum() == 0 and ner > 0.5
@@ -24,16 +26,31 @@ def test_the_safety_layer_trains_through_the_projection_and_never_breaks_the_ban
     assert all(np.isfinite(g).all() for g in leaves) and max(np.abs(g).max() for g in leaves) > 0
     # where a row binds, the layer's input is that row's solution u = (b(s) − margin)/A(s): its
     # derivative in the state is the row's (through A(s), b(s)), not the network's
-    states = safety_layer.rollout(params, starts[0], 300)
+    sl = safety_layer
+
+    @jax.jit
+    def layer_at(states):
+        """Per state: the proposal, the layer's input and its active rows."""
+
+        def one(s):
+            proposal = sl.HI * jnp.tanh(sl.nets.mlp(params, s))
+            A, b = sl.control.cbf_rows(sl.TASK, s, proposal[0])
+            out = sl.cbfrl.project(proposal, A, b - sl.MARGIN, sl.LO, sl.HI)
+            return proposal[0], out.u[0], out.active
+
+        return jax.vmap(one)(states)
+
     binding = None
-    for s in np.asarray(states):
-        proposal = safety_layer.HI * jnp.tanh(safety_layer.nets.mlp(params, jnp.asarray(s)))
-        A, b = safety_layer.control.cbf_rows(safety_layer.TASK, jnp.asarray(s), proposal[0])
-        out = safety_layer.cbfrl.project(proposal, A, b - safety_layer.MARGIN, safety_layer.LO, safety_layer.HI)
-        if bool(out.active.any()) and abs(float(out.u[0])) < safety_layer.HI - 1e-3:
-            binding, row = jnp.asarray(s), int(np.argmax(np.asarray(out.active)))
+    for start in starts:  # (a policy may keep clear of the band from some starts)
+        states = sl.rollout(params, start, 300)
+        proposal, u, active = (np.asarray(x) for x in layer_at(states))
+        # a row that cuts the proposal (not one it meets to rounding, where the two sides'
+        # derivatives differ), away from the force's bounds
+        where = np.flatnonzero(active.any(axis=1) & (np.abs(u - proposal) > 1e-3) & (np.abs(u) < sl.HI - 1e-3))
+        if len(where):
+            binding, row = states[where[0]], int(np.argmax(active[where[0]]))
             break
-    assert binding is not None, "the trained policy meets its band somewhere along 300 steps"
+    assert binding is not None, "the trained policy meets its band somewhere along 300 steps from 8 starts"
 
     def solution(s):
         A, b = safety_layer.control.cbf_rows(safety_layer.TASK, s, 0.0)
