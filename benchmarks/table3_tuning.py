@@ -6,7 +6,7 @@ Each COLUMN is ``task:variant[:key=value,...]``, a Table 3 cell (``Hopper-v5:pro
 ``HalfCheetah-v5:guided:kappa=1.0``, ``Hopper-v5:projected:margin=0.1``,
 ``HalfCheetah-v5:projected:condition_input=mean``) whose velocity spec
 (:class:`cbfrl.envs.locomotion.Spec`) has κ or the rows' margin changed, or whose PPO setting (any
-other key: a field of :class:`cbfrl.algos.ppo.Config`) is changed; everything else is Table 3's
+other key: a field of :class:`cbfrl.algos.po.Config`) is changed; everything else is Table 3's
 (its agent, its per-task budget unless ``--steps``). Each column runs seeds ``--seed`` … ``--seed + seeds − 1`` as
 ordinary, resumable run directories under ``--out``, two at a time. Printed per column: NER mean ±
 std over seeds and per seed, SPI (the safe variants are held to ≥ 95), the evaluation cost per

@@ -4,7 +4,7 @@
         COLUMN [COLUMN ...]
 
 Each COLUMN is ``variant[:field=value,...]``, a Table 4 column (penalized, projected, guided, or
-one of ``table4.PAPER_FORMS``) with :class:`cbfrl.algos.ppo.Config` fields changed, e.g.
+one of ``table4.PAPER_FORMS``) with :class:`cbfrl.algos.po.Config` fields changed, e.g.
 ``projected:constraint_reach=0.5`` or ``guided:guide_decay=1.0,delta=0.1``. Every column trains
 its instances at ``--seed``'s keys and drives the same test cases (Table 4's protocol, its
 instance and case streams of that seed). Printed per column: success and collisions (% of test

@@ -169,7 +169,7 @@ def require(task: Any, actions: type, safety: str | None, algorithm: str) -> Saf
 @runtime_checkable
 class HostEnvs(Protocol):
     """``len(envs)`` copies of a task whose engine steps on the host (the MuJoCo tasks): what a
-    host-side driver (:mod:`cbfrl.algos.ppo_host`) calls. Their state lives in the engine, not in
+    host-side driver (:mod:`cbfrl.algos.po.host_driver`) calls. Their state lives in the engine, not in
     JAX; a snapshot of plain arrays restores it (checkpoints)."""
 
     obs_dim: int

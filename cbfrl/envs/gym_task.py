@@ -8,8 +8,8 @@ The spec is what :class:`cbfrl.wrappers.SafetyFilter` takes: ``rows(state, u_hat
 for a Box input (the CBF condition linearised at the proposed input), ``violation(state) →
 (n,)`` for discrete actions (safe where ≤ 0), and ``state(env)``, what those read (default: the
 latest observation). The environment steps on the host, so a :class:`GymTask` is a
-:class:`~cbfrl.envs.base.HostTask`: PPO trains on it with :mod:`cbfrl.algos.ppo_host`, DQN with
-:mod:`cbfrl.algos.dqn_host`.
+:class:`~cbfrl.envs.base.HostTask`: PPO trains on it with :mod:`cbfrl.algos.po.host_driver`, DQN with
+:mod:`cbfrl.algos.dqn.host_driver`.
 
 A step's cost is Safety-Gymnasium's (the sixth value of its ``step``), else ``info["cost"]``,
 else the spec's ``cost(state)`` of the state reached; a step with cost > 0 is a violation (SPI;

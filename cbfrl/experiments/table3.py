@@ -2,7 +2,7 @@
 with Safety-Gymnasium's velocity limits.
 
 3 tasks × 3 variants × seeds; every cell is an ordinary run directory under ``OUT/runs`` (the
-MuJoCo host driver, :mod:`cbfrl.algos.ppo_host`), so an interrupted reproduction started again
+MuJoCo host driver, :mod:`cbfrl.algos.po.host_driver`), so an interrupted reproduction started again
 resumes each cell from its checkpoint. ``cbfrl reproduce table3`` is the table (5 seeds × 10⁶
 steps per run, with progress and an estimate of the time left); ``--budget quick`` a short look;
 ``--steps N``, ``--seeds K`` and ``--out DIR`` change either. Besides the paper's NER / SPI table
