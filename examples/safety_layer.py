@@ -62,8 +62,9 @@ def objective(params, starts, horizon: int):
     return -jnp.mean(angle**2 + position**2 + 0.1 * states[..., 1] ** 2)
 
 
-def train(updates: int = 100, batch: int = 32, horizon: int = 100, seed: int = 0, lr: float = 3e-3):
-    """θ by Adam on the objective's gradient through the layer: ``(params, objective per update)``."""
+def train(updates: int = 200, batch: int = 32, horizon: int = 100, seed: int = 0, lr: float = 3e-3):
+    """θ by Adam on the objective's gradient through the layer: ``(params, objective per update)``.
+    The objective stays near its start for about 100 updates and then rises within some 30."""
     key = jax.random.key(seed)
     params = nets.mlp_init(jax.random.fold_in(key, 0), (TASK.obs_dim, 32, 32, 1))
     opt = optax.adam(lr)
