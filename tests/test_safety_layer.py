@@ -24,29 +24,30 @@ def test_the_safety_layer_trains_through_the_projection_and_never_breaks_the_ban
     grads = jax.grad(safety_layer.objective)(params, starts, 50)
     leaves = [np.asarray(g) for g in jax.tree.leaves(grads)]
     assert all(np.isfinite(g).all() for g in leaves) and max(np.abs(g).max() for g in leaves) > 0
+
     # where a row binds, the layer's input is that row's solution u = (b(s) − margin)/A(s): its
     # derivative in the state is the row's (through A(s), b(s)), not the network's
-    sl = safety_layer
-
     @jax.jit
     def layer_at(states):
         """Per state: the proposal, the layer's input and its active rows."""
 
         def one(s):
-            proposal = sl.HI * jnp.tanh(sl.nets.mlp(params, s))
-            A, b = sl.control.cbf_rows(sl.TASK, s, proposal[0])
-            out = sl.cbfrl.project(proposal, A, b - sl.MARGIN, sl.LO, sl.HI)
+            proposal = safety_layer.HI * jnp.tanh(safety_layer.nets.mlp(params, s))
+            A, b = safety_layer.control.cbf_rows(safety_layer.TASK, s, proposal[0])
+            out = safety_layer.cbfrl.project(proposal, A, b - safety_layer.MARGIN, safety_layer.LO, safety_layer.HI)
             return proposal[0], out.u[0], out.active
 
         return jax.vmap(one)(states)
 
     binding = None
     for start in starts:  # (a policy may keep clear of the band from some starts)
-        states = sl.rollout(params, start, 300)
+        states = safety_layer.rollout(params, start, 300)
         proposal, u, active = (np.asarray(x) for x in layer_at(states))
         # a row that cuts the proposal (not one it meets to rounding, where the two sides'
         # derivatives differ), away from the force's bounds
-        where = np.flatnonzero(active.any(axis=1) & (np.abs(u - proposal) > 1e-3) & (np.abs(u) < sl.HI - 1e-3))
+        where = np.flatnonzero(
+            active.any(axis=1) & (np.abs(u - proposal) > 1e-3) & (np.abs(u) < safety_layer.HI - 1e-3)
+        )
         if len(where):
             binding, row = states[where[0]], int(np.argmax(active[where[0]]))
             break
